@@ -1,0 +1,12 @@
+"""kama: 3D body keypoints (or a photo) to a posed, shaped body mesh in camera space.
+
+Pipeline: keypoints -> `articulate` (closed form, KAMA section 2) -> `refine` (Adam with priors,
+section 3) -> outputs (meshes, parameters, pictures).
+"""
+
+from kama.bodies import load_body
+from kama.keypoints import get_keypoint_set, keypoint_sets
+
+__version__ = "0.1.0"
+
+__all__ = ["load_body", "get_keypoint_set", "keypoint_sets", "__version__"]

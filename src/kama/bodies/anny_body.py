@@ -1,0 +1,180 @@
+"""The default body: anny 0.6.2 (NAVER; code Apache-2.0, MakeHuman-derived assets CC0).
+
+Native anny data: metres, Z up, face toward -Y, subject's left toward +X, rig "anny" (104 bones),
+topology "anny" (13,718 vertices, 27,420 triangles), 6 phenotype parameters in [0, 1]. We load
+anny's own (compacted) model data once and rotate it into the kama body frame
+(x = X, y = -Z, z = Y: upright, facing -z, i.e. facing a camera at the origin).
+
+Pose is anny's "local-ref" parameterisation: each bone's rotation relative to its parent in
+world-aligned axes, applied to the *reference pose* (the A-pose mesh at identity), which is what
+`SkinnedBody` calls the zero pose. Only the "anny" topology is used; the "smpl"/"smplx" topologies
+download non-commercial files and are never touched.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import pathlib
+
+import roma
+import torch
+
+from kama.bodies.base import SkinnedBody
+from kama.cache import cache_dir
+from kama.keypoints import KAMA26_NAMES
+
+log = logging.getLogger(__name__)
+
+# kama body frame = ANNY_TO_KAMA @ anny frame
+ANNY_TO_KAMA = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]], dtype=torch.float64)
+
+ANNY_VERSION = "0.6.2"
+PHENOTYPES = ("gender", "age", "muscle", "weight", "height", "proportions")
+PHENOTYPE_MEANING = {
+    "gender": "0 female .. 1 male",
+    "age": "0 newborn .. 1 old (about 0.5 = 25 years)",
+    "muscle": "0 minimum .. 1 maximum",
+    "weight": "0 minimum .. 1 maximum",
+    "height": "0 short .. 1 tall",
+    "proportions": "0 uncommon .. 1 ideal",
+}
+
+
+def _anny_cache_path() -> tuple[pathlib.Path, bool]:
+    """anny's cache folder and whether it is ours to prune ($ANNY_CACHE_DIR is the user's)."""
+    env = os.environ.get("ANNY_CACHE_DIR")
+    if env:
+        return pathlib.Path(env), False
+    return cache_dir() / "anny", True
+
+
+def load_anny_model(dtype: torch.dtype = torch.float64):
+    """anny's own torch model (rig and topology "anny"), building the cache once if needed."""
+    import anny
+    import anny.paths
+
+    path, ours = _anny_cache_path()
+    anny.paths.set_anny_cache_path(path)
+    compact = list(path.glob("v*/build_compact_model_data_*.safetensors"))
+    if not compact:
+        log.warning(
+            "kama: building the anny body-model cache in %s once (about 1-2 minutes, "
+            "~0.8 GB while building, 51 MB kept); set KAMA_CACHE_DIR to move it",
+            path,
+        )
+    model = anny.Anny(rig="anny", topology="anny", skinning_method="lbs")
+    if not compact and ours:
+        # The compact model data is all that anny reads back; the rest is build scratch.
+        for scratch in list(path.glob("v*/build_model_data_*")) + list(path.glob("v*/load_data_*")):
+            scratch.unlink(missing_ok=True)
+        log.warning("kama: anny cache ready")
+    return model.to(dtype)
+
+
+class AnnyBody(SkinnedBody):
+    """anny in the kama interface. Shape: the 6 phenotypes (gender, age, muscle, weight,
+    height, proportions), each in [0, 1], mean 0.5 (anny's default adult)."""
+
+    def __init__(self, dtype: torch.dtype = torch.float32, device=None) -> None:
+        import anny
+        from anny.models.phenotype import phenotype_blendshape_weights
+
+        m = load_anny_model(torch.float64)
+        C = ANNY_TO_KAMA
+
+        def rot(x):
+            return x @ C.T
+
+        kp = anny.KeypointsRegressor.coco(m)
+        coco = {n: kp.regression_weights[i] for i, n in enumerate(kp.labels)}
+        reference = m()  # the mesh at identity deltas: anny's reference pose
+        ref_vertices = rot(reference["vertices"][0])
+        regressors = {"kama26": _kama26_regressor(coco, ref_vertices, m)}
+
+        super().__init__(
+            name="anny",
+            joint_names=list(m.bone_labels),
+            parents=list(m.bone_parents),
+            faces=m.faces,
+            template_vertices=rot(m.template_vertices),
+            shape_dirs=rot(m.blendshapes),
+            template_joints=rot(m.template_bone_heads),
+            joint_dirs=rot(m.bone_heads_blendshapes),
+            skin_weights=m.vertex_bone_weights,
+            skin_indices=m.vertex_bone_indices,
+            shape_names=list(PHENOTYPES),
+            shape_mean=torch.full((len(PHENOTYPES),), 0.5),
+            shape_bounds=torch.tensor([[0.0, 1.0]] * len(PHENOTYPES)),
+            regressors=regressors,
+            dtype=torch.float64,
+            device="cpu",
+        )
+        if list(m.phenotype_labels) != list(PHENOTYPES):
+            raise RuntimeError(f"anny {ANNY_VERSION} phenotypes changed: {m.phenotype_labels}")
+        self._phenotype_weights = phenotype_blendshape_weights
+        self.register_buffer("_pheno_mask", m.stacked_phenotype_blend_shapes_mask.double(), persistent=False)
+        self.register_buffer("_pheno_projection", m.phenotype_blendshape_projection.double(), persistent=False)
+        self._anchors = {k: v.double() for k, v in m.anchors.named_buffers()}
+        self.register_buffer("_U", C @ m.reference_bone_orientations.double() @ C.T, persistent=False)
+        self.register_buffer("_orient0", m.bone_template_orientation_matrices.double(), persistent=False)
+        self.register_buffer("_orient_dirs", m.bone_orientation_blendshapes.double(), persistent=False)
+        self.register_buffer("_C", C.clone(), persistent=False)
+        self.register_buffer("_root_offset_eye", torch.eye(3, dtype=torch.float64), persistent=False)
+        self.texture_coordinates = m.texture_coordinates
+        self.face_texture_coordinate_indices = m.face_texture_coordinate_indices
+        self.to(device=device, dtype=dtype)
+
+    def _apply(self, fn, recurse=True):
+        super()._apply(fn, recurse)
+        if getattr(self, "_anchors", None) is not None:
+            self._anchors = {k: fn(v) for k, v in self._anchors.items()}
+        return self
+
+    def blend_coefficients(self, shape: torch.Tensor) -> torch.Tensor:
+        w = self._phenotype_weights(
+            shape, list(PHENOTYPES), self._anchors, self._pheno_mask, extrapolate=False
+        )
+        return w @ self._pheno_projection
+
+    def bone_alignment(self, coeffs: torch.Tensor) -> torch.Tensor:
+        # anny's "cached" rest orientations: the rotation nearest to an affine function of the
+        # blend coefficients; A_c = U_c R_c^T takes rest bones to reference bones.
+        M = self._orient0 + torch.einsum("bc,cjkl->bjkl", coeffs, self._orient_dirs)
+        R = roma.special_procrustes(M)
+        R = self._C @ R @ self._C.T
+        return self._U @ R.transpose(-1, -2)
+
+    def offset_alignment(self, A: torch.Tensor | None) -> torch.Tensor | None:
+        # anny moves the root's children by the root's posed rotation alone (its A_0 is I).
+        A_off = A.clone()
+        A_off[:, 0] = self._root_offset_eye
+        return A_off
+
+
+def _kama26_regressor(coco: dict[str, torch.Tensor], ref_vertices: torch.Tensor, m) -> torch.Tensor:
+    """kama26 rows on anny: anny's COCO-23 regressors, plus derived rows.
+
+    neck = mean of the shoulders; mid_hip = mean of the hips (both as in OpenPose BODY_25);
+    head_top = the mean of the head vertices within 1.5 cm (vertically) of the crown, the
+    highest point of the reference mesh.
+    """
+    V = ref_vertices.shape[0]
+    rows = []
+    for name in KAMA26_NAMES:
+        if name in coco:
+            row = coco[name].double()
+        elif name == "neck":
+            row = 0.5 * (coco["left_shoulder"] + coco["right_shoulder"]).double()
+        elif name == "mid_hip":
+            row = 0.5 * (coco["left_hip"] + coco["right_hip"]).double()
+        elif name == "head_top":
+            y = ref_vertices[:, 1]  # kama frame: y down, so the crown has the smallest y
+            crown = y.min()
+            ids = torch.nonzero(y < crown + 0.015).squeeze(1)
+            row = torch.zeros(V, dtype=torch.float64)
+            row[ids] = 1.0 / len(ids)
+        else:  # pragma: no cover - the table and this function are kept in step
+            raise KeyError(name)
+        rows.append(row / row.sum())
+    return torch.stack(rows)

@@ -1,0 +1,390 @@
+"""One interface for every skinned body model (anny, SMPL, SMPL-H, SMPL-X).
+
+Coordinate frame ("kama body frame"), shared by every adapter: metres, x to the subject's left
+(image right when the subject faces the camera), y down, z away from the camera. A body with zero
+pose therefore stands upright facing a camera at the origin looking down +z, which is camera space
+with an identity root rotation. Adapters rotate their native data into this frame when they load.
+
+The forward model is linear blend skinning with, per bone c of parent p:
+
+    G_c = G_p R_c                              global rotation, R_c = exp(pose_c) parent-relative
+                                               rotation in the world-aligned axes of the frame
+    p_0 = h_0,  p_c = p_p + G_p A_p (h_c - h_p)  posed joint (bone head) positions
+    T_c = [G_c A_c | p_c - G_c A_c h_c]        skinning transform of the rest mesh
+
+where h (J, 3) are the rest joints of the shaped body and A_c (3, 3) the rotation that takes the
+rest mesh to the body's *reference pose* (the mesh at zero pose). For SMPL A_c = I; for anny it
+turns the rest bones into the reference A-pose (anny's "local-ref" parameterisation). Output
+positions are `scale * x + translation`.
+
+Keypoints are a fixed linear map W (K, V) of the posed vertices. Since skinning is linear too,
+W composed with LBS collapses to per-(keypoint, bone) moments
+
+    a_kc = sum_v W_kv w_vc,    n_kc = sum_v W_kv w_vc v_v     (v: rest vertices, linear in shape)
+
+and keypoint_k = sum_c a_kc p_c + G_c A_c (n_kc - a_kc h_c). This is exact (the same numbers as
+regressing the skinned mesh) and costs a few hundred small products instead of skinning the
+mesh: the `vertices=False` fast path.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import roma
+import torch
+
+from kama.keypoints import KeypointSet, get_keypoint_set
+
+
+@dataclass
+class BodyOutput:
+    """Posed body. All positions in metres in the kama body frame (or camera space).
+
+    vertices: (B, V, 3) or None on the fast path; joints: (B, J, 3) posed joint positions;
+    keypoints: (B, K, 3) of the requested keypoint set; global_rotations: (B, J, 3, 3).
+    """
+
+    joints: torch.Tensor
+    keypoints: torch.Tensor | None
+    global_rotations: torch.Tensor
+    vertices: torch.Tensor | None = None
+    keypoint_names: list[str] = field(default_factory=list)
+
+
+def _depth_levels(parents: Sequence[int]) -> list[torch.Tensor]:
+    """Bones grouped by depth: level 0 is the root, each level's parents lie in earlier levels."""
+    depth = [0] * len(parents)
+    for j, p in enumerate(parents):
+        if j == 0:
+            if p >= 0:
+                raise ValueError("the root must be bone 0 with parent -1")
+            continue
+        if not 0 <= p < j:
+            raise ValueError(f"bone {j} has parent {p}: parents must precede their children")
+        depth[j] = depth[p] + 1
+    levels: list[list[int]] = [[] for _ in range(max(depth) + 1)]
+    for j, d in enumerate(depth):
+        levels[d].append(j)
+    return [torch.tensor(level, dtype=torch.long) for level in levels]
+
+
+class SkinnedBody(torch.nn.Module):
+    """Generic linear-blend-skinned body model; adapters supply the data (see module docstring).
+
+    Args (all tensors in the kama body frame, metres):
+        name: registry name ("anny", "smpl", ...).
+        joint_names: J names; parents: J parent indices (-1 for the root at index 0).
+        faces: (F, 3) triangle vertex indices.
+        template_vertices: (V, 3) rest vertices at zero blend coefficients.
+        shape_dirs: (C, V, 3) rest-vertex blend directions; the C coefficients come from
+            `blend_coefficients(shape)` (identity for SMPL betas, anny's phenotype weights).
+        template_joints: (J, 3), joint_dirs: (C, J, 3): rest joints, affine in the coefficients.
+        skin_weights, skin_indices: (V, I) sparse skinning weights (rows sum to 1).
+        pose_dirs: optional (P, V, 3) pose-corrective blend shapes driven by `pose_features`.
+        shape_names, shape_bounds (S, 2) or None, shape_mean (S,): the shape space.
+        regressors: keypoint set name -> (K, V) dense regressor, rows summing to 1.
+    """
+
+    def __init__(
+        self,
+        *,
+        name: str,
+        joint_names: list[str],
+        parents: list[int],
+        faces: torch.Tensor,
+        template_vertices: torch.Tensor,
+        shape_dirs: torch.Tensor,
+        template_joints: torch.Tensor,
+        joint_dirs: torch.Tensor,
+        skin_weights: torch.Tensor,
+        skin_indices: torch.Tensor,
+        shape_names: list[str],
+        shape_mean: torch.Tensor,
+        shape_bounds: torch.Tensor | None,
+        regressors: dict[str, torch.Tensor],
+        pose_dirs: torch.Tensor | None = None,
+        dtype: torch.dtype = torch.float32,
+        device: torch.device | str | None = None,
+    ) -> None:
+        super().__init__()
+        self.name = name
+        self.joint_names = list(joint_names)
+        self.parents = list(int(p) for p in parents)
+        self.num_joints = len(self.parents)
+        self.shape_names = list(shape_names)
+        self.num_shape = len(self.shape_names)
+        self._levels = _depth_levels(self.parents)
+        V = template_vertices.shape[0]
+        self.num_vertices = V
+
+        def buf(name_: str, tensor: torch.Tensor | None, float_: bool = True) -> None:
+            if tensor is not None:
+                tensor = torch.as_tensor(tensor)
+                tensor = tensor.double() if float_ else tensor.long()
+            self.register_buffer(name_, tensor, persistent=False)
+
+        buf("faces", faces, float_=False)
+        buf("template_vertices", template_vertices)
+        buf("shape_dirs", shape_dirs)
+        buf("template_joints", template_joints)
+        buf("joint_dirs", joint_dirs)
+        buf("skin_weights", skin_weights)
+        buf("skin_indices", skin_indices, float_=False)
+        buf("pose_dirs", pose_dirs)
+        buf("shape_mean", shape_mean)
+        buf("shape_bounds", shape_bounds)
+        parents_t = torch.tensor([max(p, 0) for p in self.parents], dtype=torch.long)
+        buf("_parent_index", parents_t, float_=False)
+        # ancestor matrix: p = ancestors @ offsets sums each bone's chain of offsets
+        anc = torch.zeros(self.num_joints, self.num_joints)
+        for j in range(self.num_joints):
+            k = j
+            while k >= 0:
+                anc[j, k] = 1.0
+                k = self.parents[k]
+        buf("_ancestors", anc)
+        # dense skinning matrix (V, J): one GEMM skins the whole batch
+        dense = torch.zeros(V, self.num_joints, dtype=torch.float64)
+        dense.scatter_add_(1, torch.as_tensor(skin_indices).long(), torch.as_tensor(skin_weights).double())
+        buf("_skin_dense", dense)
+
+        self._regressors: dict[str, torch.Tensor] = {}
+        self._moments: dict[str, dict[str, torch.Tensor]] = {}
+        for set_name, W in regressors.items():
+            self._add_regressor(set_name, torch.as_tensor(W, dtype=torch.float64), dense)
+        # everything above is computed in float64, then cast once
+        self.to(device=device, dtype=dtype)
+
+    # ------------------------------------------------------------------ data
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.template_vertices.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.template_vertices.device
+
+    @property
+    def keypoint_sets(self) -> list[str]:
+        return list(self._regressors)
+
+    def add_keypoint_set(self, set_name: str, regressor: torch.Tensor) -> None:
+        """Register a (K, V) vertex regressor (rows sum to 1) for a known keypoint set."""
+        self._add_regressor(set_name, torch.as_tensor(regressor).double().cpu(), self._skin_dense.double().cpu())
+
+    def _add_regressor(self, set_name: str, W: torch.Tensor, dense_skin: torch.Tensor) -> None:
+        """Precompute the keypoint moments (a_kc, n_kc) of a regressor (see module docstring)."""
+        W, dense_skin = W.to(dense_skin.device), dense_skin
+        kp_set = get_keypoint_set(set_name)
+        if W.shape != (len(kp_set.names), self.num_vertices):
+            raise ValueError(
+                f"regressor for {set_name!r} has shape {tuple(W.shape)}, expected "
+                f"({len(kp_set.names)}, {self.num_vertices})"
+            )
+        sums = W.sum(1)
+        if not torch.allclose(sums, torch.ones_like(sums), atol=1e-6):
+            raise ValueError(f"regressor rows for {set_name!r} must sum to 1, got {sums.tolist()}")
+        a = W @ dense_skin  # (K, J)
+        k_idx, c_idx = torch.nonzero(a.abs() > 1e-12, as_tuple=True)
+        # Q[(k,c), v] = W_kv w_vc restricted to the pairs that matter
+        Q = W[k_idx] * dense_skin.T[c_idx]  # (P, V)
+        Q = Q.to(self.template_vertices.device)
+        moments = {
+            "k": k_idx,
+            "c": c_idx,
+            "a": a[k_idx, c_idx],
+            "n0": Q @ self.template_vertices.double(),
+            "nS": torch.einsum("pv,cvd->cpd", Q, self.shape_dirs.double()),
+        }
+        if self.pose_dirs is not None:
+            moments["nP"] = torch.einsum("pv,qvd->qpd", Q, self.pose_dirs.double())
+        cast = dict(device=self.device, dtype=self.dtype)
+        self._regressors[set_name] = W.to(**cast)
+        self._moments[set_name] = {
+            key: (v.to(self.device) if not v.is_floating_point() else v.to(**cast))
+            for key, v in moments.items()
+        }
+
+    def _apply(self, fn, recurse=True):  # keep the non-buffer tensors in step with .to()
+        super()._apply(fn, recurse)
+        self._regressors = {k: fn(v) for k, v in self._regressors.items()}
+        self._moments = {
+            s: {k: fn(v) for k, v in m.items()} for s, m in self._moments.items()
+        }
+        return self
+
+    def keypoint_regressor(self, keypoint_set: str = "kama26") -> torch.Tensor:
+        """The (K, V) matrix W with keypoints = W @ vertices; rows sum to 1."""
+        self._check_set(keypoint_set)
+        return self._regressors[keypoint_set]
+
+    def keypoint_names(self, keypoint_set: str = "kama26") -> list[str]:
+        self._check_set(keypoint_set)
+        return list(get_keypoint_set(keypoint_set).names)
+
+    def keypoints_from_vertices(self, vertices: torch.Tensor, keypoint_set: str = "kama26") -> torch.Tensor:
+        """(B, V, 3) vertices -> (B, K, 3) keypoints."""
+        return torch.einsum("kv,bvd->bkd", self.keypoint_regressor(keypoint_set).to(vertices.dtype), vertices)
+
+    def _check_set(self, keypoint_set: str) -> None:
+        if keypoint_set not in self._regressors:
+            raise KeyError(
+                f"body {self.name!r} has no keypoint set {keypoint_set!r}; "
+                f"it has: {', '.join(self._regressors)}"
+            )
+
+    # ------------------------------------------------------------ shape space
+    def blend_coefficients(self, shape: torch.Tensor) -> torch.Tensor:
+        """(B, S) shape parameters -> (B, C) blend coefficients. Identity by default."""
+        return shape
+
+    def bone_alignment(self, coeffs: torch.Tensor) -> torch.Tensor | None:
+        """(B, C) -> (B, J, 3, 3) rotations A_c from rest to reference bones, or None for I."""
+        return None
+
+    def offset_alignment(self, A: torch.Tensor | None) -> torch.Tensor | None:
+        """Rotations applied to each bone's child offsets; the skinning alignment by default."""
+        return A
+
+    def pose_features(self, local_rotations: torch.Tensor) -> torch.Tensor:
+        """(B, J, 3, 3) -> (B, P) features driving `pose_dirs` (only used when it exists)."""
+        raise NotImplementedError
+
+    def mean_shape(self, batch_size: int = 1) -> torch.Tensor:
+        return self.shape_mean.expand(batch_size, -1).clone()
+
+    def rest_joints(self, shape: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, J, 3) rest joints h of the shaped body."""
+        coeffs = self.blend_coefficients(self._shape_or_mean(shape, 1))
+        return self.template_joints + torch.einsum("bc,cjd->bjd", coeffs, self.joint_dirs)
+
+    def _shape_or_mean(self, shape: torch.Tensor | None, batch_size: int) -> torch.Tensor:
+        if shape is None:
+            return self.mean_shape(batch_size)
+        if shape.dim() != 2 or shape.shape[1] != self.num_shape:
+            raise ValueError(f"shape must be (B, {self.num_shape}), got {tuple(shape.shape)}")
+        return shape
+
+    # ---------------------------------------------------------------- forward
+    def global_rotations(self, local_rotations: torch.Tensor) -> torch.Tensor:
+        """(B, J, 3, 3) parent-relative -> (B, J, 3, 3) global rotations, one product per depth."""
+        G = local_rotations.clone()
+        for level in self._levels[1:]:
+            level = level.to(G.device)
+            G[:, level] = G[:, self._parent_index[level]] @ local_rotations[:, level]
+        return G
+
+    def forward(
+        self,
+        pose: torch.Tensor | None = None,
+        shape: torch.Tensor | None = None,
+        scale: torch.Tensor | None = None,
+        translation: torch.Tensor | None = None,
+        vertices: bool = True,
+        keypoint_set: str | None = "kama26",
+        pose_is_rotmat: bool = False,
+    ) -> BodyOutput:
+        """Pose the body.
+
+        Args:
+            pose: (B, J, 3) parent-relative axis-angle in radians (or (B, J, 3, 3) rotation
+                matrices with pose_is_rotmat=True); None for zero pose.
+            shape: (B, S) shape parameters; None for the prior mean.
+            scale: (B,) uniform scale about the body-frame origin; None for 1.
+            translation: (B, 3) metres; None for 0.
+            vertices: skin the full mesh (True) or take the keypoints-only fast path (False).
+            keypoint_set: which keypoints to return (None: none).
+        Returns:
+            BodyOutput with positions scale * x + translation.
+        """
+        B = self._batch_size(pose, shape, scale, translation)
+        if pose is None:
+            R = torch.eye(3, dtype=self.dtype, device=self.device).expand(B, self.num_joints, 3, 3)
+        elif pose_is_rotmat:
+            R = pose
+        else:
+            if pose.shape[1:] != (self.num_joints, 3):
+                raise ValueError(f"pose must be (B, {self.num_joints}, 3), got {tuple(pose.shape)}")
+            R = roma.rotvec_to_rotmat(pose)
+        R = R.expand(B, -1, -1, -1)
+        shape = self._shape_or_mean(shape, B).expand(B, -1)
+        coeffs = self.blend_coefficients(shape)
+        h = self.template_joints + torch.einsum("bc,cjd->bjd", coeffs, self.joint_dirs)
+        A = self.bone_alignment(coeffs)
+        G = self.global_rotations(R)
+        GA = G if A is None else G @ A
+        A_off = self.offset_alignment(A)
+        GA_off = G if A_off is None else G @ A_off
+        offsets = h - h[:, self._parent_index]
+        offsets = (GA_off[:, self._parent_index] @ offsets.unsqueeze(-1)).squeeze(-1)
+        offsets[:, 0] = h[:, 0]
+        joints = torch.einsum("ij,bjd->bid", self._ancestors, offsets)  # (B, J, 3)
+        trans_skin = joints - (GA @ h.unsqueeze(-1)).squeeze(-1)  # (B, J, 3)
+        pose_feat = self.pose_features(R) if self.pose_dirs is not None else None
+
+        verts = None
+        kps = None
+        if vertices:
+            rest = self.template_vertices + torch.einsum("bc,cvd->bvd", coeffs, self.shape_dirs)
+            if pose_feat is not None:
+                rest = rest + torch.einsum("bq,qvd->bvd", pose_feat, self.pose_dirs)
+            T = torch.cat([GA, trans_skin.unsqueeze(-1)], dim=-1).reshape(B, self.num_joints, 12)
+            blended = (self._skin_dense @ T).reshape(B, -1, 3, 4)  # (B, V, 3, 4)
+            verts = (blended[..., :3] @ rest.unsqueeze(-1)).squeeze(-1) + blended[..., 3]
+            if keypoint_set is not None:
+                kps = self.keypoints_from_vertices(verts, keypoint_set)
+        elif keypoint_set is not None:
+            kps = self._fast_keypoints(keypoint_set, coeffs, GA, joints, h, pose_feat)
+
+        s = None if scale is None else scale.reshape(B, 1, 1)
+        t = None if translation is None else translation.reshape(B, 1, 3)
+
+        def place(x):
+            if x is None:
+                return None
+            if s is not None:
+                x = x * s
+            if t is not None:
+                x = x + t
+            return x
+
+        return BodyOutput(
+            joints=place(joints),
+            keypoints=place(kps),
+            global_rotations=G,
+            vertices=place(verts),
+            keypoint_names=[] if keypoint_set is None else self.keypoint_names(keypoint_set),
+        )
+
+    def _fast_keypoints(self, keypoint_set, coeffs, GA, joints, h, pose_feat):
+        self._check_set(keypoint_set)
+        m = self._moments[keypoint_set]
+        k, c, a = m["k"], m["c"], m["a"]
+        n = m["n0"] + torch.einsum("bc,cpd->bpd", coeffs, m["nS"])  # (B, P, 3)
+        if pose_feat is not None:
+            n = n + torch.einsum("bq,qpd->bpd", pose_feat, m["nP"])
+        local = n - a[:, None] * h[:, c]
+        contrib = (GA[:, c] @ local.unsqueeze(-1)).squeeze(-1) + a[:, None] * joints[:, c]
+        K = len(get_keypoint_set(keypoint_set).names)
+        out = torch.zeros(contrib.shape[0], K, 3, dtype=contrib.dtype, device=contrib.device)
+        return out.index_add_(1, k, contrib)
+
+    def _batch_size(self, *tensors) -> int:
+        sizes = {t.shape[0] for t in tensors if t is not None}
+        if len(sizes) > 1 and not (len(sizes) == 2 and 1 in sizes):
+            raise ValueError(f"inconsistent batch sizes {sorted(sizes)} in pose/shape/scale/translation")
+        return max(sizes) if sizes else 1
+
+    def rest_keypoints(self, keypoint_set: str = "kama26", shape: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, K, 3) keypoints of the zero-pose body (the reference pose), metres."""
+        return self.forward(shape=shape, vertices=False, keypoint_set=keypoint_set).keypoints
+
+    def describe(self) -> str:
+        return (
+            f"{self.name}: {self.num_joints} joints, {self.num_vertices} vertices, "
+            f"{self.faces.shape[0]} faces, {self.num_shape} shape parameters "
+            f"({', '.join(self.shape_names[:8])}{'...' if self.num_shape > 8 else ''}), "
+            f"keypoint sets: {', '.join(self.keypoint_sets)}"
+        )
