@@ -1,0 +1,1 @@
+"""One module per `kama` sub-command: add_parser(subparsers) registers it, its func runs it."""
