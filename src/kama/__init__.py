@@ -4,9 +4,11 @@ Pipeline: keypoints -> `articulate` (closed form, KAMA section 2) -> `refine` (A
 section 3) -> outputs (meshes, parameters, pictures).
 """
 
+from kama.articulate import articulate
 from kama.bodies import load_body
+from kama.fit import Fit
 from kama.keypoints import get_keypoint_set, keypoint_sets
 
 __version__ = "0.1.0"
 
-__all__ = ["load_body", "get_keypoint_set", "keypoint_sets", "__version__"]
+__all__ = ["articulate", "Fit", "load_body", "get_keypoint_set", "keypoint_sets", "__version__"]

@@ -22,7 +22,7 @@ import torch
 
 from kama.bodies.base import SkinnedBody
 from kama.cache import cache_dir
-from kama.keypoints import KAMA26_NAMES
+from kama.keypoints import KAMA26_NAMES, get_keypoint_set
 
 log = logging.getLogger(__name__)
 
@@ -107,6 +107,7 @@ class AnnyBody(SkinnedBody):
             shape_mean=torch.full((len(PHENOTYPES),), 0.5),
             shape_bounds=torch.tensor([[0.0, 1.0]] * len(PHENOTYPES)),
             regressors=regressors,
+            joint_sets={"anny_joints": list(get_keypoint_set("anny_joints").names)},
             dtype=torch.float64,
             device="cpu",
         )

@@ -85,6 +85,8 @@ class SkinnedBody(torch.nn.Module):
         pose_dirs: optional (P, V, 3) pose-corrective blend shapes driven by `pose_features`.
         shape_names, shape_bounds (S, 2) or None, shape_mean (S,): the shape space.
         regressors: keypoint set name -> (K, V) dense regressor, rows summing to 1.
+        joint_sets: keypoint set name -> the body joints it consists of (keypoints = posed
+            joints exactly, no vertex regressor), e.g. the SMPL joints or anny's main skeleton.
     """
 
     def __init__(
@@ -105,6 +107,7 @@ class SkinnedBody(torch.nn.Module):
         shape_bounds: torch.Tensor | None,
         regressors: dict[str, torch.Tensor],
         pose_dirs: torch.Tensor | None = None,
+        joint_sets: dict[str, list[str]] | None = None,
         dtype: torch.dtype = torch.float32,
         device: torch.device | str | None = None,
     ) -> None:
@@ -152,6 +155,12 @@ class SkinnedBody(torch.nn.Module):
 
         self._regressors: dict[str, torch.Tensor] = {}
         self._moments: dict[str, dict[str, torch.Tensor]] = {}
+        self._joint_sets: dict[str, torch.Tensor] = {}
+        for set_name, names in (joint_sets or {}).items():
+            kp_names = get_keypoint_set(set_name).names
+            if list(kp_names) != list(names):
+                raise ValueError(f"joint set {set_name!r} must list the set's names in order")
+            self._joint_sets[set_name] = torch.tensor([self.joint_names.index(n) for n in names])
         for set_name, W in regressors.items():
             self._add_regressor(set_name, torch.as_tensor(W, dtype=torch.float64), dense)
         # everything above is computed in float64, then cast once
@@ -168,7 +177,10 @@ class SkinnedBody(torch.nn.Module):
 
     @property
     def keypoint_sets(self) -> list[str]:
-        return list(self._regressors)
+        return list(self._regressors) + list(self._joint_sets)
+
+    def is_joint_set(self, keypoint_set: str) -> bool:
+        return keypoint_set in self._joint_sets
 
     def add_keypoint_set(self, set_name: str, regressor: torch.Tensor) -> None:
         """Register a (K, V) vertex regressor (rows sum to 1) for a known keypoint set."""
@@ -210,6 +222,7 @@ class SkinnedBody(torch.nn.Module):
     def _apply(self, fn, recurse=True):  # keep the non-buffer tensors in step with .to()
         super()._apply(fn, recurse)
         self._regressors = {k: fn(v) for k, v in self._regressors.items()}
+        self._joint_sets = {k: fn(v) for k, v in self._joint_sets.items()}
         self._moments = {
             s: {k: fn(v) for k, v in m.items()} for s, m in self._moments.items()
         }
@@ -218,6 +231,11 @@ class SkinnedBody(torch.nn.Module):
     def keypoint_regressor(self, keypoint_set: str = "kama26") -> torch.Tensor:
         """The (K, V) matrix W with keypoints = W @ vertices; rows sum to 1."""
         self._check_set(keypoint_set)
+        if keypoint_set in self._joint_sets:
+            raise ValueError(
+                f"keypoint set {keypoint_set!r} is the body's own joints (posed by forward "
+                "kinematics), not a linear map of the vertices"
+            )
         return self._regressors[keypoint_set]
 
     def keypoint_names(self, keypoint_set: str = "kama26") -> list[str]:
@@ -229,10 +247,10 @@ class SkinnedBody(torch.nn.Module):
         return torch.einsum("kv,bvd->bkd", self.keypoint_regressor(keypoint_set).to(vertices.dtype), vertices)
 
     def _check_set(self, keypoint_set: str) -> None:
-        if keypoint_set not in self._regressors:
+        if keypoint_set not in self._regressors and keypoint_set not in self._joint_sets:
             raise KeyError(
                 f"body {self.name!r} has no keypoint set {keypoint_set!r}; "
-                f"it has: {', '.join(self._regressors)}"
+                f"it has: {', '.join(self.keypoint_sets)}"
             )
 
     # ------------------------------------------------------------ shape space
@@ -326,6 +344,10 @@ class SkinnedBody(torch.nn.Module):
 
         verts = None
         kps = None
+        if keypoint_set is not None:
+            self._check_set(keypoint_set)
+        if keypoint_set in self._joint_sets:
+            kps = joints[:, self._joint_sets[keypoint_set]]
         if vertices:
             rest = self.template_vertices + torch.einsum("bc,cvd->bvd", coeffs, self.shape_dirs)
             if pose_feat is not None:
@@ -333,9 +355,9 @@ class SkinnedBody(torch.nn.Module):
             T = torch.cat([GA, trans_skin.unsqueeze(-1)], dim=-1).reshape(B, self.num_joints, 12)
             blended = (self._skin_dense @ T).reshape(B, -1, 3, 4)  # (B, V, 3, 4)
             verts = (blended[..., :3] @ rest.unsqueeze(-1)).squeeze(-1) + blended[..., 3]
-            if keypoint_set is not None:
+            if keypoint_set is not None and kps is None:
                 kps = self.keypoints_from_vertices(verts, keypoint_set)
-        elif keypoint_set is not None:
+        elif keypoint_set is not None and kps is None:
             kps = self._fast_keypoints(keypoint_set, coeffs, GA, joints, h, pose_feat)
 
         s = None if scale is None else scale.reshape(B, 1, 1)

@@ -1,6 +1,7 @@
 """Keypoint conventions as data (kama26, the 14 evaluation joints, and common formats)."""
 
 from kama.keypoints.base import KeypointSet, get_keypoint_set, keypoint_sets, register_keypoint_set
+from kama.keypoints import body_joints  # noqa: F401  (registers anny_joints)
 from kama.keypoints.kama26 import EVAL14, EVAL14_INDICES, EVAL14_NAMES, KAMA26, KAMA26_NAMES
 
 __all__ = [

@@ -1,0 +1,300 @@
+"""The closed-form KAMA articulation (method.md section 2): 3D keypoints -> pose, scale, translation.
+
+Walks the keypoint tree from the root. For each keypoint k with children it estimates a global
+rotation of the body part that k heads:
+
+- one child c: the minimal rotation taking the rest bone vector (x_bar_c - x_bar_k) onto the
+  observed one (x_c - x_k);
+- several children: the confidence-weighted Kabsch rotation of k's neighbourhood (k, its parent,
+  its children), rest onto observed; collinear or too sparse neighbourhoods fall back to the
+  one-child rule on the mean child direction;
+- no child: nothing (its bone stays at zero).
+
+Twist about one-child bones is undetermined by the keypoints. Three variants:
+- twist="top-down" (default): each child's local rotation is the minimal rotation from its rest
+  bone vector to the observed one seen in its parent's *final* frame. This is the swing of the
+  local rotation with the twist removed, and keeps every observed bone direction exactly.
+- twist="local": the paper's literal order: local = theta_parent^-1 theta_k with the raw
+  (minimal) global estimates, then its twist about the rest bone axis is dropped. The parents'
+  twist removal then leaves the children's bone directions off the observations.
+- twist="keep" (remove_twist=False): local = theta_parent^-1 theta_k, no removal.
+BENCHMARKS.md compares them. Scale and translation come last, in closed form (eq. 5).
+
+Everything is batched over frames in torch (a loop over the 26 keypoints, never over frames).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import roma
+import torch
+
+from kama.bodies import SkinnedBody, load_body
+from kama.fit import Fit
+from kama.geometry import minimal_rotation, similarity_fit, swing_twist, weighted_kabsch
+from kama.keypoints import get_keypoint_set
+from kama.rigmaps import rig_map
+
+log = logging.getLogger(__name__)
+
+TwistMode = Literal["top-down", "local", "keep"]
+
+# A body whose valid keypoints span more than this (metres) is not a human in metres.
+MAX_SPAN_M = 4.0
+
+
+@dataclass
+class _Plan:
+    """Per (body, keypoint set) data for the articulation, computed once."""
+
+    order: list[int]  # keypoints in tree order (parents first)
+    parents: list[int]
+    children: list[list[int]]
+    rest: torch.Tensor  # (K, 3) rest keypoints, mean shape, zero pose
+    drives: dict[int, list[tuple[int, float]]]  # keypoint -> [(bone index, fraction)]
+
+
+_PLANS: dict[tuple[int, str, torch.dtype, str], _Plan] = {}
+
+
+def _plan(body: SkinnedBody, keypoint_set: str) -> _Plan:
+    key = (id(body), keypoint_set, body.dtype, str(body.device))
+    if key in _PLANS:
+        return _PLANS[key]
+    kp = get_keypoint_set(keypoint_set)
+    if kp.parents is None:
+        raise ValueError(
+            f"keypoint set {keypoint_set!r} has no tree; convert it to kama26 first "
+            "(kama.keypoints.convert)"
+        )
+    table = rig_map(body.name, keypoint_set)
+    drives: dict[int, list[tuple[int, float]]] = {}
+    for kp_name, bones in table.items():
+        k = kp.index(kp_name)
+        entries = []
+        for bone, fraction in bones.items():
+            if bone not in body.joint_names:
+                raise KeyError(f"rig map for {body.name}/{keypoint_set} names unknown bone {bone!r}")
+            entries.append((body.joint_names.index(bone), float(fraction)))
+        drives[k] = entries
+    with torch.no_grad():
+        rest = body.rest_keypoints(keypoint_set)[0]
+    children = kp.children()
+    order: list[int] = [k for k, p in enumerate(kp.parents) if p < 0]
+    i = 0
+    while i < len(order):
+        order.extend(children[order[i]])
+        i += 1
+    plan = _Plan(order=order, parents=list(kp.parents), children=children, rest=rest, drives=drives)
+    _PLANS[key] = plan
+    return plan
+
+
+def _prepare(keypoints, confidence, num_keypoints: int, body: SkinnedBody):
+    x = torch.as_tensor(keypoints)
+    if x.dim() == 2:
+        x = x.unsqueeze(0)
+        if confidence is not None:
+            confidence = torch.as_tensor(confidence)
+            if confidence.dim() == 1:
+                confidence = confidence.unsqueeze(0)
+    if x.dim() != 3 or x.shape[-1] != 3 or x.shape[1] != num_keypoints:
+        raise ValueError(f"keypoints must be (B, {num_keypoints}, 3) or ({num_keypoints}, 3), got {tuple(x.shape)}")
+    x = x.to(device=body.device, dtype=body.dtype)
+    B, K = x.shape[:2]
+    if confidence is None:
+        c = torch.ones(B, K, dtype=body.dtype, device=body.device)
+    else:
+        c = torch.as_tensor(confidence).to(device=body.device, dtype=body.dtype)
+        if c.shape != (B, K):
+            raise ValueError(f"confidence must be (B, K) = ({B}, {K}), got {tuple(c.shape)}")
+        if torch.isnan(c).any():
+            raise ValueError("confidence contains NaN; use 0 for missing keypoints")
+        if (c < 0).any() or (c > 1).any():
+            raise ValueError("confidence must lie in [0, 1]")
+    finite = torch.isfinite(x).all(-1)
+    valid = finite & (c > 0)
+    c = torch.where(valid, c, torch.zeros_like(c))
+    x = torch.where(valid.unsqueeze(-1), x, torch.zeros_like(x))
+    counts = valid.sum(1)
+    if (counts == 0).any():
+        frames = torch.nonzero(counts == 0).squeeze(1).tolist()
+        raise ValueError(
+            f"no valid keypoint (finite, confidence > 0) in frame(s) {frames[:10]}"
+            f"{'...' if len(frames) > 10 else ''}: need at least one for the translation, two for the scale"
+        )
+    big = torch.where(valid.unsqueeze(-1), x, torch.full_like(x, float("nan")))
+    span = (_nanmax(big, 1) - _nanmin(big, 1)).norm(dim=-1)  # (B,)
+    if (span > MAX_SPAN_M).any():
+        f = int(torch.argmax(span))
+        raise ValueError(
+            f"keypoints in frame {f} span {span[f].item():.1f} units; kama expects metres and a "
+            f"human spans under {MAX_SPAN_M:.0f} m: the input looks like millimetres or centimetres "
+            "(divide by 1000 or 100, or set units in the keypoint file)"
+        )
+    return x, c, valid
+
+
+def _nanmax(x, dim):
+    return torch.where(torch.isnan(x), torch.full_like(x, -math.inf), x).amax(dim)
+
+
+def _nanmin(x, dim):
+    return torch.where(torch.isnan(x), torch.full_like(x, math.inf), x).amin(dim)
+
+
+def articulate(
+    keypoints,
+    confidence=None,
+    body: SkinnedBody | str | None = None,
+    keypoint_set: str = "kama26",
+    remove_twist: bool = True,
+    twist: TwistMode = "top-down",
+    chunk_size: int = 16384,
+) -> Fit:
+    """Closed-form fit of a body to 3D keypoints (KAMA section 2).
+
+    Args:
+        keypoints: (B, K, 3) or (K, 3) positions in metres, camera space (x right, y down,
+            z forward). NaN marks a missing keypoint.
+        confidence: (B, K) or (K,) in [0, 1]; 0 marks a missing keypoint. None: all 1.
+        body: a loaded body, a body name, or None for the default ("anny").
+        keypoint_set: the convention of `keypoints` ("kama26", or a body's own joint set
+            such as "anny_joints" / "smpl24").
+        remove_twist: False keeps the twist implied by the minimal global rotations.
+        twist: with remove_twist, "top-down" (default) or "local" (the paper's literal order).
+        chunk_size: frames per batch; longer inputs are processed chunk by chunk.
+    Returns:
+        Fit with pose (B, J, 3), shape (B, S) (the mean), scale (B,), translation (B, 3),
+        keypoints (B, K, 3) of the fitted body, residuals (B, K) (metres; NaN where missing).
+    """
+    body = load_body() if body is None else load_body(body) if isinstance(body, str) else body
+    mode: TwistMode = twist if remove_twist else "keep"
+    if mode not in ("top-down", "local", "keep"):
+        raise ValueError(f"twist must be 'top-down' or 'local', got {twist!r}")
+    kp = get_keypoint_set(keypoint_set)
+    x, c, valid = _prepare(keypoints, confidence, kp.num_keypoints, body)
+    plan = _plan(body, keypoint_set)
+    B = x.shape[0]
+    parts = []
+    for start in range(0, B, chunk_size):
+        sl = slice(start, start + chunk_size)
+        parts.append(_articulate_chunk(body, plan, keypoint_set, x[sl], c[sl], valid[sl], mode))
+    if len(parts) == 1:
+        pose, scale, trans, fitted = parts[0]
+    else:
+        pose, scale, trans, fitted = (torch.cat(t) for t in zip(*parts))
+    residuals = (fitted - x).norm(dim=-1)
+    residuals = torch.where(valid, residuals, torch.full_like(residuals, float("nan")))
+    return Fit(
+        body=body,
+        keypoint_set=keypoint_set,
+        pose=pose,
+        shape=body.mean_shape(B),
+        scale=scale,
+        translation=trans,
+        keypoints=fitted,
+        residuals=residuals,
+        target=torch.where(valid.unsqueeze(-1), x, torch.full_like(x, float("nan"))),
+        confidence=c,
+        method=f"articulation (twist: {mode})",
+    )
+
+
+@torch.no_grad()
+def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode):
+    B, K = c.shape
+    dtype, device = x.dtype, x.device
+    eye = torch.eye(3, dtype=dtype, device=device).expand(B, 3, 3)
+    rest = plan.rest.to(device=device, dtype=dtype)
+    G_final: list[torch.Tensor | None] = [None] * K  # twist-free global rotations
+    G_raw: list[torch.Tensor | None] = [None] * K  # raw estimates (for twist="local")
+    local: dict[int, torch.Tensor] = {}
+
+    for k in plan.order:
+        p = plan.parents[k]
+        Gp = eye if p < 0 else G_final[p]
+        Gp_raw = eye if p < 0 else G_raw[p]
+        kids = plan.children[k]
+        if not kids:
+            G_final[k] = Gp
+            G_raw[k] = Gp_raw
+            continue
+        vk = valid[:, k]
+        if len(kids) == 1:
+            ch = kids[0]
+            ok = vk & valid[:, ch]
+            v_rest = (rest[ch] - rest[k]).expand(B, 3)
+            v_obs = x[:, ch] - x[:, k]
+            R_loc, G, G_r = _one_child(mode, v_rest, v_obs, ok, Gp, Gp_raw)
+        else:
+            nbr = ([p] if p >= 0 else []) + [k] + list(kids)
+            w = c[:, nbr]
+            theta, rank_ok = weighted_kabsch(rest[nbr].expand(B, -1, 3), x[:, nbr], w)
+            # fallback where the neighbourhood does not fix a rotation: mean child direction
+            wk = c[:, kids] * vk.unsqueeze(1).to(dtype)
+            wsum = wk.sum(1, keepdim=True)
+            v_obs = ((x[:, kids] - x[:, k : k + 1]) * wk.unsqueeze(-1)).sum(1) / wsum.clamp_min(1e-12)
+            v_rest = ((rest[kids] - rest[k]).unsqueeze(0) * wk.unsqueeze(-1)).sum(1) / wsum.clamp_min(1e-12)
+            ok_one = wsum.squeeze(1) > 0
+            R1, G1, G1r = _one_child(mode if mode != "local" else "top-down", v_rest, v_obs, ok_one, Gp, Gp_raw)
+            use_k = rank_ok.view(B, 1, 1)
+            G = torch.where(use_k, theta, G1)
+            G_r = torch.where(use_k, theta, G1r)
+            R_loc = Gp.transpose(-1, -2) @ G
+        G_final[k], G_raw[k] = G, G_r
+        if k in plan.drives:
+            local[k] = R_loc
+
+    # local rotations -> body bones
+    J = body.num_joints
+    R_body = torch.eye(3, dtype=dtype, device=device).repeat(B, J, 1, 1)
+    pose = torch.zeros(B, J, 3, dtype=dtype, device=device)
+    for k, entries in plan.drives.items():
+        if k not in local:
+            continue
+        rv = roma.rotmat_to_rotvec(local[k])
+        for bone, fraction in entries:
+            pose[:, bone] = fraction * rv
+            R_body[:, bone] = local[k] if fraction == 1.0 else roma.rotvec_to_rotmat(fraction * rv)
+
+    out = body(pose=R_body, pose_is_rotmat=True, vertices=False, keypoint_set=keypoint_set)
+    model_kp = out.keypoints
+    n_valid = valid.sum(1)
+    scale, trans = similarity_fit(model_kp, x, c)
+    # one valid point fixes the translation only: keep the body's own size there
+    single = n_valid < 2
+    if single.any():
+        log.warning("%d frame(s) have a single valid keypoint: scale fixed to 1", int(single.sum()))
+        w1 = c / c.sum(1, keepdim=True)
+        t1 = ((x - model_kp) * w1.unsqueeze(-1)).sum(1)
+        scale = torch.where(single, torch.ones_like(scale), scale)
+        trans = torch.where(single.unsqueeze(-1), t1, trans)
+    fitted = scale.view(B, 1, 1) * model_kp + trans.unsqueeze(1)
+    return pose, scale, trans, fitted
+
+
+def _one_child(mode, v_rest, v_obs, ok, Gp, Gp_raw):
+    """Local rotation, final global and raw global rotation for a one-child keypoint."""
+    B = v_rest.shape[0]
+    eye = torch.eye(3, dtype=v_rest.dtype, device=v_rest.device).expand(B, 3, 3)
+    okm = ok.view(B, 1, 1)
+    if mode == "top-down":
+        R_loc = minimal_rotation(v_rest, (Gp.transpose(-1, -2) @ v_obs.unsqueeze(-1)).squeeze(-1))
+        R_loc = torch.where(okm, R_loc, eye)
+        G = Gp @ R_loc
+        return R_loc, G, G
+    theta = minimal_rotation(v_rest, v_obs)  # global, no twist of its own
+    if mode == "keep":
+        G = torch.where(okm, theta, Gp)
+        return Gp.transpose(-1, -2) @ G, G, G
+    # "local": paper order, relative to the parent's raw estimate, twist dropped
+    G_r = torch.where(okm, theta, Gp_raw)
+    R_loc = Gp_raw.transpose(-1, -2) @ G_r
+    swing, _ = swing_twist(R_loc, v_rest)
+    R_loc = torch.where(okm, swing, eye)
+    return R_loc, Gp @ R_loc, G_r

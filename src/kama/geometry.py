@@ -1,0 +1,128 @@
+"""Rotation geometry for the articulation: minimal rotations, weighted Kabsch, swing-twist.
+
+All functions are batched over any leading dimensions and differentiable almost everywhere;
+degenerate inputs (zero-length, parallel or anti-parallel vectors, collinear point sets) give a
+defined rotation, never NaN. Quaternions follow roma's (x, y, z, w) convention.
+"""
+
+from __future__ import annotations
+
+import roma
+import torch
+
+_EPS = 1e-9
+
+
+def _any_perpendicular(v: torch.Tensor) -> torch.Tensor:
+    """(..., 3) unit vectors perpendicular to v (v need not be normalised; zero v gives x)."""
+    # cross with the coordinate axis least aligned with v
+    a = v.abs()
+    axis = torch.zeros_like(v)
+    idx = a.argmin(dim=-1, keepdim=True)
+    axis.scatter_(-1, idx, 1.0)
+    p = torch.linalg.cross(v, axis)
+    n = p.norm(dim=-1, keepdim=True)
+    fallback = torch.zeros_like(v)
+    fallback[..., 0] = 1.0
+    return torch.where(n > _EPS, p / n.clamp_min(_EPS), fallback)
+
+
+def minimal_rotation(v_from: torch.Tensor, v_to: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) the rotation of smallest angle taking direction v_from onto v_to.
+
+    Zero-length inputs give the identity; anti-parallel ones a half turn about an axis
+    perpendicular to v_from.
+    """
+    a = v_from / v_from.norm(dim=-1, keepdim=True).clamp_min(_EPS)
+    b = v_to / v_to.norm(dim=-1, keepdim=True).clamp_min(_EPS)
+    valid = (v_from.norm(dim=-1) > _EPS) & (v_to.norm(dim=-1) > _EPS)
+    cross = torch.linalg.cross(a, b)
+    dot = (a * b).sum(-1, keepdim=True)
+    q = torch.cat([cross, 1.0 + dot], dim=-1)  # unnormalised half-angle quaternion
+    opposite = (1.0 + dot).squeeze(-1) < 1e-7
+    q_opposite = torch.cat([_any_perpendicular(a), torch.zeros_like(dot)], dim=-1)
+    q = torch.where(opposite.unsqueeze(-1), q_opposite, q)
+    identity = torch.zeros_like(q)
+    identity[..., 3] = 1.0
+    q = torch.where(valid.unsqueeze(-1), q, identity)
+    q = q / q.norm(dim=-1, keepdim=True).clamp_min(_EPS)
+    return roma.unitquat_to_rotmat(q)
+
+
+def weighted_kabsch(
+    source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rotation R minimising sum_i w_i |R (s_i - s_bar) - (t_i - t_bar)|^2 (weighted centroids).
+
+    Args:
+        source, target: (..., N, 3) point sets; weights: (..., N) non-negative.
+    Returns:
+        R (..., 3, 3) with det +1, and `rank_ok` (...,) bool: False where the weighted source or
+        target points are collinear (or fewer than 3 carry weight), so R is not determined about
+        their common line; the caller decides the fallback.
+    """
+    w = weights.clamp_min(0)
+    wsum = w.sum(-1, keepdim=True).clamp_min(_EPS)
+    s_bar = (w.unsqueeze(-1) * source).sum(-2, keepdim=True) / wsum.unsqueeze(-1)
+    t_bar = (w.unsqueeze(-1) * target).sum(-2, keepdim=True) / wsum.unsqueeze(-1)
+    s = source - s_bar
+    t = target - t_bar
+    H = torch.einsum("...n,...ni,...nj->...ij", w, t, s)  # cross-covariance (target x source)
+    R = roma.special_procrustes(H)
+    sv = torch.linalg.svdvals(H)
+    rank_ok = sv[..., 1] > 1e-6 * sv[..., 0].clamp_min(_EPS)
+    rank_ok = rank_ok & (sv[..., 0] > 1e-12)
+    return R, rank_ok
+
+
+def swing_twist(R: torch.Tensor, axis: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Split R = swing @ twist, twist about `axis` (applied first), swing perpendicular to it.
+
+    Args:
+        R: (..., 3, 3) rotations; axis: (..., 3) twist axes (any length > 0).
+    Returns:
+        swing, twist: (..., 3, 3). swing @ axis == R @ axis.
+    """
+    q = roma.rotmat_to_unitquat(R)
+    n = axis / axis.norm(dim=-1, keepdim=True).clamp_min(_EPS)
+    proj = (q[..., :3] * n).sum(-1, keepdim=True) * n
+    qt = torch.cat([proj, q[..., 3:]], dim=-1)
+    norm = qt.norm(dim=-1, keepdim=True)
+    identity = torch.zeros_like(qt)
+    identity[..., 3] = 1.0
+    # a half turn about an axis perpendicular to `axis` has no defined twist: call it none
+    qt = torch.where(norm > 1e-9, qt / norm.clamp_min(1e-12), identity)
+    twist = roma.unitquat_to_rotmat(qt)
+    swing = R @ twist.transpose(-1, -2)
+    return swing, twist
+
+
+def twist_angle(R: torch.Tensor, axis: torch.Tensor) -> torch.Tensor:
+    """(...,) signed twist angle (radians) of R about `axis`, in (-pi, pi]."""
+    _, twist = swing_twist(R, axis)
+    rv = roma.rotmat_to_rotvec(twist)
+    n = axis / axis.norm(dim=-1, keepdim=True).clamp_min(_EPS)
+    return (rv * n).sum(-1)
+
+
+def similarity_fit(
+    source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Closed-form scale s and translation t minimising sum_k w_k |s x_k + t - y_k|^2 (eq. 5).
+
+    Args:
+        source: (B, K, 3) model points; target: (B, K, 3) observations; weights: (B, K).
+    Returns:
+        s (B,), t (B, 3).
+    """
+    w = weights.clamp_min(0)
+    wsum = w.sum(-1, keepdim=True).clamp_min(_EPS)
+    m = (w.unsqueeze(-1) * source).sum(-2) / wsum
+    y = (w.unsqueeze(-1) * target).sum(-2) / wsum
+    dm = source - m.unsqueeze(-2)
+    dy = target - y.unsqueeze(-2)
+    num = (w * (dm * dy).sum(-1)).sum(-1)
+    den = (w * (dm * dm).sum(-1)).sum(-1).clamp_min(_EPS)
+    s = num / den
+    t = y - s.unsqueeze(-1) * m
+    return s, t
