@@ -101,7 +101,7 @@ class Fit:
                 with open(tmp, "wb") as fh:
                     np.savez(fh, **{k: np.asarray(v) for k, v in params.items()})
         elif path.suffix == ".json":
-            text = json.dumps(_jsonable(params), indent=1, allow_nan=True)
+            text = json.dumps(_jsonable(params), indent=1, allow_nan=False)
             with atomic_path(path) as tmp:
                 tmp.write_text(text)
         else:
@@ -122,6 +122,9 @@ def _np(x):
 
 def _jsonable(x):
     if isinstance(x, np.ndarray):
+        if x.dtype.kind == "f" and not np.isfinite(x).all():
+            # strict JSON has no NaN: missing values become null
+            return np.where(np.isfinite(x), x, None).tolist()
         return x.tolist()
     if isinstance(x, dict):
         return {k: _jsonable(v) for k, v in x.items()}

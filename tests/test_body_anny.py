@@ -1,0 +1,117 @@
+"""The anny adapter against anny's own forward, and the generic body interface."""
+
+import roma
+import torch
+
+from kama.bodies.anny_body import ANNY_TO_KAMA, load_anny_model
+
+
+def _random_inputs(body, B, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    pose = torch.randn(B, body.num_joints, 3, generator=g, dtype=torch.float64) * 0.3
+    shape = torch.rand(B, body.num_shape, generator=g, dtype=torch.float64)
+    return pose, shape
+
+
+def test_matches_anny_forward(anny64):
+    body = anny64
+    model = load_anny_model(torch.float64)
+    pose, shape = _random_inputs(body, 4)
+    ours = body(pose=pose, shape=shape)
+    C = ANNY_TO_KAMA
+    deltas = torch.zeros(4, body.num_joints, 4, 4, dtype=torch.float64)
+    deltas[..., :3, :3] = C.T @ roma.rotvec_to_rotmat(pose) @ C
+    deltas[..., 3, 3] = 1.0
+    ref = model(pose_parameters=deltas, phenotype_kwargs=shape)
+    # anny puts the root at its origin; kama keeps the rest root joint h_0 (SMPL's convention)
+    h0 = body.rest_joints(shape)[:, :1]
+    v_ref = ref["vertices"] @ C.T + h0
+    j_ref = ref["bone_poses"][..., :3, 3] @ C.T + h0
+    assert (ours.vertices - v_ref).abs().max() < 1e-5
+    assert (ours.joints - j_ref).abs().max() < 1e-5
+
+
+def test_fast_path_equals_full_path(anny64):
+    pose, shape = _random_inputs(anny64, 3, seed=1)
+    scale = torch.tensor([1.0, 0.9, 1.2], dtype=torch.float64)
+    trans = torch.randn(3, 3, dtype=torch.float64)
+    for kset in ("kama26", "anny_joints"):
+        full = anny64(pose=pose, shape=shape, scale=scale, translation=trans, keypoint_set=kset)
+        fast = anny64(pose=pose, shape=shape, scale=scale, translation=trans, vertices=False, keypoint_set=kset)
+        assert fast.vertices is None
+        assert (full.keypoints - fast.keypoints).abs().max() < 1e-9
+        assert (full.joints - fast.joints).abs().max() < 1e-12
+
+
+def test_keypoints_are_regressor_times_vertices(anny64):
+    W = anny64.keypoint_regressor("kama26")
+    assert W.shape == (26, anny64.num_vertices)
+    assert torch.allclose(W.sum(1), torch.ones(26, dtype=W.dtype))
+    pose, shape = _random_inputs(anny64, 2, seed=2)
+    out = anny64(pose=pose, shape=shape)
+    assert torch.allclose(out.keypoints, torch.einsum("kv,bvd->bkd", W, out.vertices), atol=1e-12)
+    assert torch.allclose(anny64.keypoints_from_vertices(out.vertices), out.keypoints, atol=1e-12)
+
+
+def test_frame_upright_facing_camera(anny64):
+    out = anny64(keypoint_set="kama26")
+    kp = dict(zip(anny64.keypoint_names(), out.keypoints[0]))
+    assert kp["head_top"][1] < kp["neck"][1] < kp["mid_hip"][1] < kp["left_ankle"][1]  # y down
+    assert kp["left_shoulder"][0] > kp["right_shoulder"][0]  # subject's left at +x
+    assert kp["nose"][2] < kp["neck"][2]  # the face points at the camera (-z)
+    height = out.vertices[0, :, 1].max() - out.vertices[0, :, 1].min()
+    assert 1.4 < height < 2.0
+
+
+def test_scale_translation_and_rotation_equivariance(anny64):
+    pose, shape = _random_inputs(anny64, 2, seed=3)
+    base = anny64(pose=pose, shape=shape)
+    s = torch.tensor([2.0, 0.5], dtype=torch.float64)
+    t = torch.tensor([[1.0, 2.0, 3.0], [-1.0, 0.0, 5.0]], dtype=torch.float64)
+    moved = anny64(pose=pose, shape=shape, scale=s, translation=t)
+    assert torch.allclose(moved.vertices, s.view(2, 1, 1) * base.vertices + t.unsqueeze(1), atol=1e-10)
+    # a root rotation turns the body about its root joint
+    Q = roma.random_rotmat(2, dtype=torch.float64)
+    pose2 = pose.clone()
+    pose2[:, 0] = roma.rotmat_to_rotvec(Q @ roma.rotvec_to_rotmat(pose[:, 0]))
+    turned = anny64(pose=pose2, shape=shape)
+    root = base.joints[:, :1]
+    expected = (Q.unsqueeze(1) @ (base.vertices - root).unsqueeze(-1)).squeeze(-1) + root
+    assert torch.allclose(turned.vertices, expected, atol=1e-9)
+
+
+def test_float32_close_to_float64(anny32, anny64):
+    pose, shape = _random_inputs(anny64, 2, seed=4)
+    a = anny64(pose=pose, shape=shape)
+    b = anny32(pose=pose.float(), shape=shape.float())
+    assert b.vertices.dtype == torch.float32
+    assert (a.vertices - b.vertices.double()).abs().max() < 1e-4
+
+
+def test_differentiable(anny64):
+    pose, shape = _random_inputs(anny64, 1, seed=5)
+    pose.requires_grad_(True)
+    shape.requires_grad_(True)
+    out = anny64(pose=pose, shape=shape, vertices=False)
+    out.keypoints.square().sum().backward()
+    assert torch.isfinite(pose.grad).all() and pose.grad.abs().sum() > 0
+    assert torch.isfinite(shape.grad).all() and shape.grad.abs().sum() > 0
+
+
+def test_bad_inputs(anny64):
+    import pytest
+
+    with pytest.raises(ValueError, match="pose must be"):
+        anny64(pose=torch.zeros(1, 5, 3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="shape must be"):
+        anny64(shape=torch.zeros(1, 3, dtype=torch.float64))
+    with pytest.raises(KeyError, match="no keypoint set"):
+        anny64(keypoint_set="nope")
+    with pytest.raises(ValueError, match="inconsistent batch"):
+        anny64(pose=torch.zeros(2, 104, 3, dtype=torch.float64), shape=torch.zeros(3, 6, dtype=torch.float64))
+    import kama
+
+    with pytest.raises(ValueError, match="unknown body"):
+        kama.load_body("nobody")
+    with pytest.raises(ValueError, match="needs the path"):
+        kama.load_body("smpl")
