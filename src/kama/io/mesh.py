@@ -37,6 +37,58 @@ def save_mesh(path: str | os.PathLike, vertices, faces) -> pathlib.Path:
     return path
 
 
+def save_meshes(
+    directory: str | os.PathLike,
+    vertices,
+    faces,
+    fmt: str = ".obj",
+    stem: str = "frame",
+    names=None,
+) -> list[pathlib.Path]:
+    """Write one mesh per frame into `directory`: ``{stem}_{i:05d}{fmt}`` or ``{name}{fmt}``.
+
+    vertices: (B, V, 3) metres; faces: (F, 3) vertex indices, shared by all frames; names: B file
+    stems, or None. All frames are checked before anything is written, and if a write still fails
+    the files this call already wrote are removed, so a batch appears whole or not at all (files
+    that were there before are replaced only on success of their own write).
+    """
+    directory = pathlib.Path(directory)
+    fmt = fmt if fmt.startswith(".") else "." + fmt
+    if fmt.lower() not in MESH_FORMATS:
+        raise ValueError(f"unsupported mesh format {fmt!r}; use one of {', '.join(MESH_FORMATS)}")
+    v = np.asarray(_to_numpy(vertices), dtype=np.float64)
+    f = np.asarray(_to_numpy(faces), dtype=np.int64)
+    if v.ndim != 3 or v.shape[2] != 3:
+        raise ValueError(f"vertices must be (B, V, 3), got {v.shape}")
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"faces must be (F, 3), got {f.shape}")
+    if f.size and (f.min() < 0 or f.max() >= v.shape[1]):
+        raise ValueError(f"faces index vertices 0..{v.shape[1] - 1}, got indices {f.min()}..{f.max()}")
+    bad = np.flatnonzero(~np.isfinite(v).all(axis=(1, 2)))
+    if bad.size:
+        raise ValueError(f"refusing to write meshes to {directory}: frame(s) {bad[:10].tolist()} contain NaN or inf")
+    if names is None:
+        names = [f"{stem}_{i:05d}" for i in range(v.shape[0])]
+    names = [str(n) for n in names]
+    if len(names) != v.shape[0]:
+        raise ValueError(f"{len(names)} names for {v.shape[0]} frames")
+    if len(set(names)) != len(names):
+        raise ValueError("mesh file names must be unique")
+    paths = [directory / f"{n}{fmt}" for n in names]
+    written: list[pathlib.Path] = []
+    try:
+        for path, verts in zip(paths, v):
+            existed = path.exists()
+            save_mesh(path, verts, f)
+            if not existed:
+                written.append(path)
+    except BaseException:
+        for p in written:
+            p.unlink(missing_ok=True)
+        raise
+    return paths
+
+
 def _to_numpy(x):
     if hasattr(x, "detach"):
         return x.detach().cpu().numpy()

@@ -1,0 +1,433 @@
+"""Keypoint files, parameter files and batched mesh export: round trips, validation, atomicity."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from kama.io import keypoint_file as kf
+from kama.io.keypoint_file import CameraIntrinsics, KeypointData, load_keypoints, save_keypoints
+from kama.io.mesh import save_meshes
+from kama.io.params import load_params, save_params
+from kama.keypoints.conventions import COCO17_NAMES
+from kama.keypoints.kama26 import KAMA26_NAMES
+
+
+def _data(frames=3, seed=0):
+    rng = np.random.default_rng(seed)
+    k = rng.normal(size=(frames, 26, 3)) * 0.3 + [0, 0, 3]
+    c = rng.uniform(0.2, 1.0, size=(frames, 26))
+    k[1, 5] = np.nan  # one missing point
+    c[1, 5] = 0.0
+    k2 = rng.uniform(0, 640, size=(frames, 26, 2))
+    k2[1, 5] = np.nan
+    return KeypointData(
+        keypoints=k,
+        confidence=c,
+        keypoints2d=k2,
+        camera=CameraIntrinsics(fx=1000.0, fy=1001.5, cx=320.0, cy=240.0, width=640, height=480),
+        frame_ids=list(range(10, 10 + frames)),
+        metadata={"source": "unit test"},
+    )
+
+
+def _write_json(path, doc):
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def _doc(**over):
+    doc = {
+        "version": 1,
+        "keypoint_set": "kama26",
+        "units": "m",
+        "keypoints3d": np.zeros((2, 26, 3)).tolist(),
+        "confidence": np.ones((2, 26)).tolist(),
+    }
+    doc.update(over)
+    return {k: v for k, v in doc.items() if v is not None}
+
+
+# --- keypoint files: round trips ----------------------------------------------------------------
+
+
+@pytest.mark.parametrize("ext", [".json", ".npz"])
+@pytest.mark.parametrize("units", ["m", "mm"])
+def test_keypoint_round_trip(tmp_path, ext, units):
+    d = _data()
+    path = save_keypoints(tmp_path / f"kp{ext}", d, units=units)
+    back = load_keypoints(path)
+    assert back.keypoint_set == "kama26" and back.source == path
+    if units == "m":
+        np.testing.assert_array_equal(back.keypoints, d.keypoints)
+    else:
+        np.testing.assert_allclose(back.keypoints, d.keypoints, rtol=1e-12, atol=1e-15, equal_nan=True)
+    assert np.isnan(back.keypoints[1, 5]).all() and back.confidence[1, 5] == 0
+    np.testing.assert_array_equal(back.confidence, d.confidence)
+    np.testing.assert_array_equal(back.keypoints2d, d.keypoints2d)
+    assert back.camera == d.camera and back.frame_ids == d.frame_ids and back.metadata == d.metadata
+
+
+def test_mm_file_is_loaded_in_metres(tmp_path):
+    pts = np.zeros((26, 3))
+    pts[:, 2] = 3000.0
+    pts[KAMA26_NAMES.index("head_top")] = [12.5, -850.0, 2900.0]
+    p = _write_json(tmp_path / "a.json", _doc(units="mm", keypoints3d=pts.tolist(), confidence=None))
+    d = load_keypoints(p)
+    assert d.keypoints.shape == (1, 26, 3)  # a single frame gets a frame axis
+    np.testing.assert_allclose(d.keypoints[0, KAMA26_NAMES.index("head_top")], [0.0125, -0.85, 2.9])
+    assert (d.confidence == 1).all()
+    assert json.loads(p.read_text())["units"] == "mm"
+
+
+def test_json_written_is_strict_json_with_null_for_missing(tmp_path):
+    path = save_keypoints(tmp_path / "kp.json", _data())
+    text = path.read_text()
+    assert "NaN" not in text
+    doc = json.loads(text)
+    assert doc["keypoints3d"][1][5] == [None, None, None]
+    assert doc["format"] == "kama-keypoints" and doc["version"] == 1
+
+
+def test_names_subset_placed_by_name(tmp_path):
+    names = ["left_hip", "right_hip", "nose"]
+    pts = [[[0.1, 0.9, 3.0], [-0.1, 0.9, 3.0], [0.0, 0.0, 3.1]]]
+    p = _write_json(tmp_path / "s.json", _doc(names=names, keypoints3d=pts, confidence=[[1.0, 0.5, 0.7]]))
+    d = load_keypoints(p)
+    assert d.keypoints.shape == (1, 26, 3)
+    np.testing.assert_array_equal(d.keypoints[0, KAMA26_NAMES.index("right_hip")], [-0.1, 0.9, 3.0])
+    assert d.confidence[0, KAMA26_NAMES.index("right_hip")] == 0.5
+    others = [i for i, n in enumerate(KAMA26_NAMES) if n not in names]
+    assert np.isnan(d.keypoints[0, others]).all() and (d.confidence[0, others] == 0).all()
+
+
+def test_other_convention_loads_and_converts(tmp_path):
+    pts = np.random.default_rng(3).normal(size=(2, 17, 3))
+    p = _write_json(tmp_path / "c.json", _doc(keypoint_set="coco17", keypoints3d=pts.tolist(), confidence=None))
+    d = load_keypoints(p)
+    assert d.keypoint_set == "coco17"
+    k = d.to("kama26")
+    mid = (pts[:, COCO17_NAMES.index("left_hip")] + pts[:, COCO17_NAMES.index("right_hip")]) / 2
+    np.testing.assert_array_equal(k.keypoints[:, KAMA26_NAMES.index("mid_hip")], mid)
+    assert k.keypoint_set == "kama26" and (k.confidence[:, KAMA26_NAMES.index("head_top")] == 0).all()
+
+
+def test_filled_replaces_only_missing(tmp_path):
+    d = _data()
+    f = d.filled()
+    assert np.isfinite(f).all() and (f[1, 5] == 0).all()
+    np.testing.assert_array_equal(f[0], d.keypoints[0])
+
+
+# --- keypoint files: every error path -----------------------------------------------------------
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="keypoint file not found: .*nope.json"):
+        load_keypoints(tmp_path / "nope.json")
+
+
+def test_unsupported_extension(tmp_path):
+    (tmp_path / "a.csv").write_text("x")
+    with pytest.raises(ValueError, match="unsupported keypoint file type '.csv'"):
+        load_keypoints(tmp_path / "a.csv")
+
+
+def test_not_json(tmp_path):
+    (tmp_path / "a.json").write_text("{keypoints3d: [1, 2")
+    with pytest.raises(ValueError, match=r"a.json: not a valid JSON file"):
+        load_keypoints(tmp_path / "a.json")
+
+
+def test_corrupt_npz(tmp_path):
+    (tmp_path / "a.npz").write_bytes(b"PK\x03\x04 this is not a zip archive")
+    with pytest.raises(ValueError, match="a.npz: not a valid NPZ file"):
+        load_keypoints(tmp_path / "a.npz")
+
+
+def test_npz_with_pickled_object_is_refused(tmp_path):
+    p = tmp_path / "o.npz"
+    np.savez(p, keypoints3d=np.zeros((26, 3)), keypoint_set=np.array("kama26"), units=np.array("m"),
+             metadata=np.array([{"a": 1}], dtype=object))
+    with pytest.raises(ValueError, match="o.npz: unreadable NPZ file"):
+        load_keypoints(p)
+
+
+def test_unknown_keypoint_set_lists_known(tmp_path):
+    p = _write_json(tmp_path / "a.json", _doc(keypoint_set="smpl99"))
+    with pytest.raises(KeyError, match=r"unknown keypoint set 'smpl99'; known sets: .*coco17.*kama26"):
+        load_keypoints(p)
+
+
+def test_unknown_keypoint_names(tmp_path):
+    p = _write_json(tmp_path / "a.json", _doc(names=["nose", "left_knuckle"], keypoints3d=[[0, 0, 1], [0, 0, 1]],
+                                              confidence=None))
+    with pytest.raises(KeyError, match=r"unknown keypoint name\(s\) \['left_knuckle'\] for set 'kama26'"):
+        load_keypoints(p)
+
+
+def test_duplicate_names(tmp_path):
+    p = _write_json(tmp_path / "a.json", _doc(names=["nose", "nose"], keypoints3d=[[0, 0, 1], [0, 0, 1]],
+                                              confidence=None))
+    with pytest.raises(ValueError, match=r"\['nose'\] given more than once"):
+        load_keypoints(p)
+
+
+def test_wrong_keypoint_shape(tmp_path):
+    p = _write_json(tmp_path / "a.json", _doc(keypoints3d=np.zeros((2, 25, 3)).tolist()))
+    with pytest.raises(ValueError, match=r"field 'keypoints3d' has shape \(2, 25, 3\), expected \(F, 26, 3\)"):
+        load_keypoints(p)
+
+
+def test_ragged_keypoints(tmp_path):
+    p = _write_json(tmp_path / "a.json", _doc(keypoints3d=[[[0, 0, 1]] * 26, [[0, 0]] * 26]))
+    with pytest.raises(ValueError, match="field 'keypoints3d' is not a regular numeric array"):
+        load_keypoints(p)
+
+
+def test_nan_with_confidence_names_frame_and_keypoint(tmp_path):
+    pts = np.zeros((2, 26, 3)).tolist()
+    pts[1][KAMA26_NAMES.index("left_knee")][0] = None
+    p = _write_json(tmp_path / "a.json", _doc(keypoints3d=pts))
+    with pytest.raises(ValueError, match=r"keypoints3d has NaN/null at frame 1, keypoint 'left_knee' with confidence 1"):
+        load_keypoints(p)
+    conf = np.ones((2, 26))
+    conf[1, KAMA26_NAMES.index("left_knee")] = 0
+    d = load_keypoints(_write_json(tmp_path / "b.json", _doc(keypoints3d=pts, confidence=conf.tolist())))
+    assert np.isnan(d.keypoints[1, KAMA26_NAMES.index("left_knee")]).all()
+
+
+def test_inf_is_refused_even_at_zero_confidence(tmp_path):
+    p = tmp_path / "a.npz"
+    pts = np.zeros((2, 26, 3))
+    pts[0, 3, 2] = np.inf
+    conf = np.ones((2, 26))
+    conf[0, 3] = 0
+    np.savez(p, keypoints3d=pts, confidence=conf, keypoint_set=np.array("kama26"), units=np.array("m"))
+    with pytest.raises(ValueError, match=r"infinite value at frame 0, keypoint 'right_elbow'"):
+        load_keypoints(p)
+
+
+def test_confidence_out_of_range(tmp_path):
+    conf = np.ones((2, 26))
+    conf[1, 2] = 1.5
+    p = _write_json(tmp_path / "a.json", _doc(confidence=conf.tolist()))
+    with pytest.raises(ValueError, match=r"confidence must be in \[0, 1\]; frame 1, keypoint 'right_shoulder' has 1.5"):
+        load_keypoints(p)
+
+
+def test_unknown_units(tmp_path):
+    p = _write_json(tmp_path / "a.json", _doc(units="inch"))
+    with pytest.raises(ValueError, match="unknown units 'inch'; use one of m, cm, mm"):
+        load_keypoints(p)
+
+
+def test_missing_and_unknown_fields(tmp_path):
+    p = _write_json(tmp_path / "a.json", _doc(units=None))
+    with pytest.raises(ValueError, match=r"missing required field\(s\) \['units'\]"):
+        load_keypoints(p)
+    p = _write_json(tmp_path / "b.json", _doc(keypoint3d=[]))
+    with pytest.raises(ValueError, match=r"unknown field\(s\) \['keypoint3d'\]"):
+        load_keypoints(p)
+
+
+def test_newer_version(tmp_path):
+    p = _write_json(tmp_path / "a.json", _doc(version=7))
+    with pytest.raises(ValueError, match="format version 7 is not supported"):
+        load_keypoints(p)
+
+
+def test_inconsistent_frame_counts(tmp_path):
+    p = _write_json(tmp_path / "a.json", _doc(confidence=np.ones((3, 26)).tolist()))
+    with pytest.raises(ValueError, match=r"'confidence' has shape \(3, 26\).*inconsistent frame counts: 3 here, 2"):
+        load_keypoints(p)
+    p = _write_json(tmp_path / "b.json", _doc(keypoints2d=np.ones((1, 26, 2)).tolist()))
+    with pytest.raises(ValueError, match="keypoints2d.*inconsistent frame counts"):
+        load_keypoints(p)
+    p = _write_json(tmp_path / "c.json", _doc(frame_ids=[1, 2, 3]))
+    with pytest.raises(ValueError, match="'frame_ids' has 3 entries, 'keypoints3d' has 2 frames"):
+        load_keypoints(p)
+
+
+@pytest.mark.parametrize(
+    "camera, message",
+    [
+        ({"fx": 0.0, "fy": 500, "cx": 1, "cy": 1}, r"camera.fx: focal length must be positive, got 0.0"),
+        ({"fx": 500, "fy": -3, "cx": 1, "cy": 1}, r"camera.fy: focal length must be positive"),
+        ({"fx": 500, "fy": 500, "cx": None, "cy": 1}, r"camera.cx: must be a finite number"),
+        ({"fx": 500, "fy": 500, "cx": 1}, r"camera: missing field\(s\) \['cy'\]"),
+        ({"fx": 500, "fy": 500, "cx": 1, "cy": 1, "width": 0}, r"camera.width: image size must be a positive integer"),
+        ({"fx": 500, "fy": 500, "cx": 1, "cy": 1, "skew": 0}, r"camera: unknown field\(s\) \['skew'\]"),
+        ([500, 500, 1, 1], r"camera: must be an object"),
+    ],
+)
+def test_bad_camera(tmp_path, camera, message):
+    p = _write_json(tmp_path / "a.json", _doc(camera=camera))
+    with pytest.raises(ValueError, match=message):
+        load_keypoints(p)
+
+
+def test_non_finite_focal_in_npz(tmp_path):
+    p = tmp_path / "a.npz"
+    np.savez(p, keypoints3d=np.zeros((26, 3)), keypoint_set=np.array("kama26"), units=np.array("m"),
+             camera=np.array('{"fx": Infinity, "fy": 5, "cx": 0, "cy": 0}'))
+    with pytest.raises(ValueError, match="camera.fx: must be a finite number, got inf"):
+        load_keypoints(p)
+
+
+def test_save_validates_before_writing(tmp_path):
+    d = _data()
+    d.confidence[0, 0] = 2.0
+    with pytest.raises(ValueError, match="while saving.*confidence must be in"):
+        save_keypoints(tmp_path / "kp.json", d)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("ext", [".json", ".npz"])
+def test_keypoint_save_is_atomic(tmp_path, monkeypatch, ext):
+    path = tmp_path / f"kp{ext}"
+    save_keypoints(path, _data(seed=1))
+    before = path.read_bytes()
+
+    def fail_midway(tmp, raw):
+        with open(tmp, "w") as f:
+            f.write('{"keypoints3d": [[')  # half a file, then the failure
+        raise OSError("disk full")
+
+    monkeypatch.setattr(kf, "_write_json" if ext == ".json" else "_write_npz", fail_midway)
+    with pytest.raises(OSError, match="disk full"):
+        save_keypoints(path, _data(seed=2))
+    assert path.read_bytes() == before  # old file untouched
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no temporary left
+    with pytest.raises(OSError):
+        save_keypoints(tmp_path / f"new{ext}", _data())
+    assert not (tmp_path / f"new{ext}").exists()
+
+
+# --- parameter files ----------------------------------------------------------------------------
+
+
+def _params():
+    return {
+        "pose": torch.randn(2, 104, 3, dtype=torch.float32),
+        "shape": np.random.default_rng(0).uniform(size=(2, 6)),
+        "scale": torch.tensor([1.02, 0.98], dtype=torch.float64),
+        "frame_count": 2,
+        "empty": np.zeros((0, 3)),
+        "body": "anny",
+        "camera": {"K": np.eye(3), "size": np.array([640, 480], dtype=np.int32)},
+    }
+
+
+@pytest.mark.parametrize("ext", [".json", ".npz"])
+def test_params_round_trip(tmp_path, ext):
+    p = _params()
+    back = load_params(save_params(tmp_path / f"params{ext}", p))
+    assert back["pose"].shape == (2, 104, 3) and back["pose"].dtype == np.float32
+    np.testing.assert_array_equal(back["pose"], p["pose"].numpy())
+    np.testing.assert_array_equal(back["shape"], p["shape"])
+    assert back["scale"].dtype == np.float64
+    np.testing.assert_array_equal(back["scale"], p["scale"].numpy())
+    assert back["frame_count"].shape == () and int(back["frame_count"]) == 2
+    assert back["empty"].shape == (0, 3)
+    assert back["body"] == "anny"
+    np.testing.assert_array_equal(back["camera"]["K"], np.eye(3))
+    assert back["camera"]["size"].dtype == np.int32
+
+
+def test_params_json_records_shapes(tmp_path):
+    path = save_params(tmp_path / "p.json", {"pose": np.arange(6.0).reshape(2, 3)})
+    doc = json.loads(path.read_text())
+    assert doc["params"]["pose"] == {"shape": [2, 3], "dtype": "float64", "data": [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]}
+
+
+def test_params_errors(tmp_path):
+    with pytest.raises(ValueError, match="parameter 'camera/t' contains NaN or inf"):
+        save_params(tmp_path / "p.json", {"camera": {"t": np.array([0.0, np.nan, 1.0])}})
+    with pytest.raises(ValueError, match="unsupported parameter file type '.pkl'"):
+        save_params(tmp_path / "p.pkl", {"a": 1})
+    with pytest.raises(ValueError, match="bad parameter name 'a/b'"):
+        save_params(tmp_path / "p.npz", {"a/b": 1})
+    with pytest.raises(TypeError, match="parameter 'f' has unsupported type"):
+        save_params(tmp_path / "p.npz", {"f": object()})
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(FileNotFoundError, match="parameter file not found"):
+        load_params(tmp_path / "none.json")
+    (tmp_path / "x.json").write_text('{"pose": [1, 2]}')
+    with pytest.raises(ValueError, match="not a kama parameter file"):
+        load_params(tmp_path / "x.json")
+    (tmp_path / "y.json").write_text(
+        '{"format": "kama-params", "version": 1, "params": {"a": {"shape": [2, 2], "dtype": "float32", "data": [1, 2, 3]}}}')
+    with pytest.raises(ValueError, match=r"parameter 'a' does not match its shape \[2, 2\]"):
+        load_params(tmp_path / "y.json")
+
+
+def test_params_save_is_atomic(tmp_path, monkeypatch):
+    path = tmp_path / "p.npz"
+
+    def fail(f, **arrays):
+        f.write(b"PK partial")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(np, "savez", fail)
+    with pytest.raises(OSError, match="disk full"):
+        save_params(path, {"a": np.ones(3)})
+    assert list(tmp_path.iterdir()) == []
+
+
+# --- meshes -------------------------------------------------------------------------------------
+
+
+def _tetra(batch=3):
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=np.float64)
+    verts = np.stack([v * (i + 1) for i in range(batch)])
+    faces = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    return verts, faces
+
+
+@pytest.mark.parametrize("fmt", [".obj", ".ply"])
+def test_save_meshes_one_file_per_frame(tmp_path, fmt):
+    import trimesh
+
+    verts, faces = _tetra()
+    paths = save_meshes(tmp_path / "meshes", torch.tensor(verts), faces, fmt=fmt)
+    assert [p.name for p in paths] == [f"frame_{i:05d}{fmt}" for i in range(3)]
+    for i, p in enumerate(paths):
+        m = trimesh.load(p, process=False)
+        np.testing.assert_allclose(np.asarray(m.vertices), verts[i], atol=1e-6)
+        np.testing.assert_array_equal(np.asarray(m.faces), faces)
+
+
+def test_save_meshes_checks_all_frames_first(tmp_path):
+    verts, faces = _tetra()
+    verts[2, 1, 0] = np.nan
+    with pytest.raises(ValueError, match=r"frame\(s\) \[2\] contain NaN"):
+        save_meshes(tmp_path, verts, faces)
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(ValueError, match="faces index vertices 0..3"):
+        save_meshes(tmp_path, _tetra()[0], faces + 1)
+    with pytest.raises(ValueError, match=r"vertices must be \(B, V, 3\)"):
+        save_meshes(tmp_path, _tetra()[0][0], faces)
+
+
+def test_save_meshes_removes_batch_on_failure(tmp_path, monkeypatch):
+    import kama.io.mesh as mesh_mod
+
+    verts, faces = _tetra(4)
+    real = mesh_mod.save_mesh
+    calls = []
+
+    def flaky(path, v, f):
+        calls.append(path)
+        if len(calls) == 3:
+            raise OSError("disk full")
+        return real(path, v, f)
+
+    monkeypatch.setattr(mesh_mod, "save_mesh", flaky)
+    with pytest.raises(OSError, match="disk full"):
+        save_meshes(tmp_path, verts, faces, fmt="obj")
+    assert len(calls) == 3
+    assert list(tmp_path.iterdir()) == []
+    assert os.listdir(tmp_path) == []
