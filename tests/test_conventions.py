@@ -179,3 +179,10 @@ def test_markdown_table_lists_every_kama26_point():
     rows = [ln for ln in md.splitlines() if ln.startswith("| ") and not ln.startswith("| kama26")]
     assert len(rows) == 26
     assert "mean(left_hip, right_hip)" in md and "left_foot_index" in md
+
+
+def test_docs_table_is_current():
+    import pathlib
+
+    doc = pathlib.Path(__file__).resolve().parents[1] / "docs" / "keypoint-format.md"
+    assert mapping_markdown() in doc.read_text()

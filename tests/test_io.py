@@ -431,3 +431,16 @@ def test_save_meshes_removes_batch_on_failure(tmp_path, monkeypatch):
     assert len(calls) == 3
     assert list(tmp_path.iterdir()) == []
     assert os.listdir(tmp_path) == []
+
+
+def test_docs_example_loads(tmp_path):
+    import pathlib
+    import re
+
+    doc = (pathlib.Path(__file__).resolve().parents[1] / "docs" / "keypoint-format.md").read_text()
+    example = re.search(r"```json\n(.*?)```", doc, re.S).group(1)
+    d = load_keypoints(_write_json(tmp_path / "person.json", json.loads(example)))
+    i = KAMA26_NAMES.index
+    np.testing.assert_allclose(d.keypoints[0, i("neck")], [0.005, -0.52, 3.01])
+    assert d.confidence[0, i("left_wrist")] == 0 and np.isnan(d.keypoints[0, i("left_wrist")]).all()
+    assert d.confidence[0, i("nose")] == 0 and d.camera.fx == 1150.0 and d.camera.width == 1280
