@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 import kama
 from kama.bodies.smpl import SMPLBody, kama_to_smpl, load_smpl_data, smpl_to_kama
 from kama.keypoints import get_keypoint_set
-from kama.keypoints.smpl_joints import KAMA26_VERTEX_IDS, SMPL_JOINT_NAMES, SMPL_PARENTS
+from kama.keypoints.smpl_joints import SMPL24_ROWS, KAMA26_VERTEX_IDS, SMPL_JOINT_NAMES, SMPL_PARENTS
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 import smpl_synthetic as synth  # noqa: E402
@@ -112,8 +112,11 @@ def test_fast_path_equals_full_path(body64):
         full = body64(pose=pose, shape=shape, scale=scale, translation=trans, keypoint_set=kset)
         fast = body64(pose=pose, shape=shape, scale=scale, translation=trans, keypoint_set=kset, vertices=False)
         assert fast.vertices is None
-        via_vertices = body64.keypoints_from_vertices(full.vertices, kset)
-        assert (fast.keypoints - via_vertices).abs().max() < 1e-6
+        if kset == "kama26":  # smpl24 is the posed joints themselves, not a vertex map
+            via_vertices = body64.keypoints_from_vertices(full.vertices, kset)
+            assert (fast.keypoints - via_vertices).abs().max() < 1e-6
+        else:
+            assert torch.equal(fast.keypoints, fast.joints[:, :24])
         assert (fast.keypoints - full.keypoints).abs().max() < 1e-6
         assert (fast.joints - full.joints).abs().max() < 1e-9
 
@@ -131,9 +134,8 @@ def test_keypoint_regressors(body64, smpl_files):
     np.testing.assert_allclose(W[names.index("left_elbow")], Jr[18] / Jr[18].sum(), atol=1e-12)
     np.testing.assert_allclose(W[names.index("neck")], (Jr[16] + Jr[17]) / (Jr[16] + Jr[17]).sum(), atol=1e-12)
     np.testing.assert_allclose(W[names.index("mid_hip")], (Jr[1] + Jr[2]) / (Jr[1] + Jr[2]).sum(), atol=1e-12)
-    W24 = body64.keypoint_regressor("smpl24").numpy()
-    np.testing.assert_allclose(W24.sum(1), 1.0, atol=1e-12)
-    np.testing.assert_allclose(W24, Jr / Jr.sum(1, keepdims=True), atol=1e-12)
+    with pytest.raises(ValueError, match="own joints"):  # smpl24 = posed joints, no vertex map
+        body64.keypoint_regressor("smpl24")
     # keypoints = W @ vertices
     pose = 0.3 * torch.randn(2, 24, 3, dtype=torch.float64)
     out = body64(pose=pose, keypoint_set="kama26")
@@ -243,8 +245,8 @@ def test_smplh_smplx_variants(tmp_path, kind, joints):
     assert np.abs(out.joints[0].numpy() - jts * FLIP).max() < 1e-6
     fast = body(pose=smpl_to_kama(torch.from_numpy(pose))[None], shape=torch.from_numpy(betas)[None],
                 vertices=False, keypoint_set="smpl24")
-    full24 = body.keypoints_from_vertices(out.vertices, "smpl24")
-    assert (fast.keypoints - full24).abs().max() < 1e-6
+    rows = list(SMPL24_ROWS[kind])
+    assert (fast.keypoints - out.joints[:, rows]).abs().max() < 1e-9  # the posed joints exactly
     names = get_keypoint_set("kama26").names
     nose = body.keypoint_regressor("kama26")[names.index("nose")]
     assert nose[KAMA26_VERTEX_IDS[kind]["nose"]] == 1.0

@@ -85,8 +85,9 @@ class SkinnedBody(torch.nn.Module):
         pose_dirs: optional (P, V, 3) pose-corrective blend shapes driven by `pose_features`.
         shape_names, shape_bounds (S, 2) or None, shape_mean (S,): the shape space.
         regressors: keypoint set name -> (K, V) dense regressor, rows summing to 1.
-        joint_sets: keypoint set name -> the body joints it consists of (keypoints = posed
-            joints exactly, no vertex regressor), e.g. the SMPL joints or anny's main skeleton.
+        joint_sets: keypoint set name -> the body joint behind each of its keypoints, in the
+            set's order (keypoints = posed joints exactly, no vertex regressor), e.g. the SMPL
+            joints or anny's main skeleton.
     """
 
     def __init__(
@@ -158,8 +159,8 @@ class SkinnedBody(torch.nn.Module):
         self._joint_sets: dict[str, torch.Tensor] = {}
         for set_name, names in (joint_sets or {}).items():
             kp_names = get_keypoint_set(set_name).names
-            if list(kp_names) != list(names):
-                raise ValueError(f"joint set {set_name!r} must list the set's names in order")
+            if len(kp_names) != len(names) or not set(names) <= set(self.joint_names):
+                raise ValueError(f"joint set {set_name!r} must name one body joint per keypoint, in order")
             self._joint_sets[set_name] = torch.tensor([self.joint_names.index(n) for n in names])
         for set_name, W in regressors.items():
             self._add_regressor(set_name, torch.as_tensor(W, dtype=torch.float64), dense)
@@ -270,6 +271,21 @@ class SkinnedBody(torch.nn.Module):
         """(B, J, 3, 3) -> (B, P) features driving `pose_dirs` (only used when it exists)."""
         raise NotImplementedError
 
+    def shape_state(self, shape: torch.Tensor):
+        """(B, S) shape -> blend coefficients (B, C), rest joints h (B, J, 3), alignment A or None."""
+        coeffs = self.blend_coefficients(shape)
+        h = self.template_joints + torch.einsum("bc,cjd->bjd", coeffs, self.joint_dirs)
+        return coeffs, h, self.bone_alignment(coeffs)
+
+    def _mean_state(self):
+        key = (self.dtype, self.device)
+        cached = getattr(self, "_mean_state_cache", None)
+        if cached is None or cached[0] != key:
+            with torch.no_grad():
+                state = self.shape_state(self.mean_shape(1))
+            self._mean_state_cache = (key, state)
+        return self._mean_state_cache[1]
+
     def mean_shape(self, batch_size: int = 1) -> torch.Tensor:
         return self.shape_mean.expand(batch_size, -1).clone()
 
@@ -327,10 +343,10 @@ class SkinnedBody(torch.nn.Module):
                 raise ValueError(f"pose must be (B, {self.num_joints}, 3), got {tuple(pose.shape)}")
             R = roma.rotvec_to_rotmat(pose)
         R = R.expand(B, -1, -1, -1)
-        shape = self._shape_or_mean(shape, B).expand(B, -1)
-        coeffs = self.blend_coefficients(shape)
-        h = self.template_joints + torch.einsum("bc,cjd->bjd", coeffs, self.joint_dirs)
-        A = self.bone_alignment(coeffs)
+        if shape is None:  # the mean shape's rest state is computed once
+            coeffs, h, A = (None if x is None else x.expand(B, *x.shape[1:]) for x in self._mean_state())
+        else:
+            coeffs, h, A = self.shape_state(self._shape_or_mean(shape, B).expand(B, -1))
         G = self.global_rotations(R)
         GA = G if A is None else G @ A
         A_off = self.offset_alignment(A)

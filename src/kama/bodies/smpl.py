@@ -33,7 +33,7 @@ import torch
 from kama.bodies.base import SkinnedBody, _depth_levels
 from kama.bodies.safe_pickle import ChumpyObject, safe_load_npz, safe_load_pickle
 from kama.keypoints import smpl_joints  # noqa: F401  (registers the "smpl24" keypoint set)
-from kama.keypoints.smpl_joints import JOINT_NAMES, NUM_VERTICES, smpl_family_regressors
+from kama.keypoints.smpl_joints import JOINT_NAMES, NUM_VERTICES, SMPL24_ROWS, smpl_family_regressors
 
 log = logging.getLogger(__name__)
 
@@ -264,7 +264,9 @@ class SMPLBody(SkinnedBody):
             shape_names=[f"beta{i}" for i in range(S)],
             shape_mean=torch.zeros(S, dtype=torch.float64),
             shape_bounds=None,
-            regressors={k: t(W) for k, W in smpl_family_regressors(kind, d.J_regressor).items()},
+            # smpl24 is the posed joints themselves (exact), not J_regressor on posed vertices
+            regressors={"kama26": t(smpl_family_regressors(kind, d.J_regressor)["kama26"])},
+            joint_sets={"smpl24": [JOINT_NAMES[kind][r] for r in SMPL24_ROWS[kind]]},
             pose_dirs=pose_dirs,
             dtype=dtype,
             device=device,

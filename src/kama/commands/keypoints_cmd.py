@@ -1,6 +1,6 @@
 """`kama keypoints [SET]`: the keypoint conventions and their names."""
 
-from kama.keypoints import get_keypoint_set, keypoint_sets
+from kama.keypoints import get_keypoint_set, keypoint_sets, mapping_table
 
 
 def add_parser(sub):
@@ -18,6 +18,15 @@ def run(args) -> int:
             if kp.parents is not None and kp.parents[i] >= 0:
                 parent = f"  (parent: {kp.names[kp.parents[i]]})"
             print(f"  {i:3d} {n}{parent}")
+        if kp.name != "kama26":
+            try:
+                table = mapping_table(kp.name)
+            except (KeyError, ValueError):
+                table = None
+            if table:
+                print("mapping to kama26:")
+                for name, how in table:
+                    print(f"  {name:16s} {how}")
         return 0
     for name in keypoint_sets():
         kp = get_keypoint_set(name)

@@ -1,6 +1,19 @@
 """Files in and out: keypoint files, meshes, parameters (all written atomically)."""
 
 from kama.io.atomic import atomic_path
-from kama.io.mesh import MESH_FORMATS, save_mesh
+from kama.io.keypoint_file import CameraIntrinsics, KeypointData, load_keypoints, save_keypoints
+from kama.io.mesh import MESH_FORMATS, save_mesh, save_meshes
+from kama.io.params import load_params, save_params
 
-__all__ = ["atomic_path", "save_mesh", "MESH_FORMATS"]
+__all__ = [
+    "atomic_path",
+    "save_mesh",
+    "save_meshes",
+    "MESH_FORMATS",
+    "CameraIntrinsics",
+    "KeypointData",
+    "load_keypoints",
+    "save_keypoints",
+    "load_params",
+    "save_params",
+]

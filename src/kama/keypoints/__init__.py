@@ -2,9 +2,13 @@
 
 from kama.keypoints.base import KeypointSet, get_keypoint_set, keypoint_sets, register_keypoint_set
 from kama.keypoints import body_joints  # noqa: F401  (registers anny_joints)
+from kama.keypoints import conventions  # noqa: F401  (registers the common conventions)
+from kama.keypoints.conventions import convert, mapping_table
 from kama.keypoints.kama26 import EVAL14, EVAL14_INDICES, EVAL14_NAMES, KAMA26, KAMA26_NAMES
 
 __all__ = [
+    "convert",
+    "mapping_table",
     "KeypointSet",
     "get_keypoint_set",
     "keypoint_sets",

@@ -1,0 +1,55 @@
+"""Body forward: full mesh vs keypoints-only fast path (frames/s, peak memory).
+
+    .venv/bin/python benchmarks/bench_body.py
+"""
+
+from __future__ import annotations
+
+import sys
+import pathlib
+import tracemalloc
+
+import torch
+
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+from common import machine, timeit  # noqa: E402
+
+import kama  # noqa: E402
+
+
+def peak_alloc_mb(fn) -> float:
+    """Peak bytes allocated by torch tensors during one call (CPU), via the profiler."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
+        fn()
+    events = prof.key_averages()
+    return max(e.cpu_memory_usage for e in events) / 2**20
+
+
+def main() -> None:
+    print(f"machine: {machine()}")
+    body = kama.load_body("anny", dtype=torch.float32)
+    g = torch.Generator().manual_seed(0)
+    print("| B | path | ms / call | frames / s | peak tensor MB |")
+    print("|---|---|---|---|---|")
+    ratios = {}
+    for B in (1, 64, 1024):
+        pose = torch.randn(B, body.num_joints, 3, generator=g) * 0.3
+        shape = torch.rand(B, body.num_shape, generator=g)
+        res = {}
+        for label, verts in (("full mesh", True), ("keypoints only", False)):
+            def call():
+                with torch.no_grad():
+                    body(pose=pose, shape=shape, vertices=verts)
+            t = timeit(call, min_time=1.5 if B < 1024 else 3.0)
+            mem = peak_alloc_mb(call)
+            res[label] = t
+            print(f"| {B} | {label} | {t * 1000:.2f} | {B / t:,.0f} | {mem:.1f} |")
+        ratios[B] = res["full mesh"] / res["keypoints only"]
+    for B, r in ratios.items():
+        print(f"B={B}: keypoints-only path is {r:.1f}x cheaper than the full mesh")
+
+
+if __name__ == "__main__":
+    main()
