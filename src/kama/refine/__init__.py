@@ -1,5 +1,6 @@
 """Refinement pieces: the Gaussian-mixture pose prior and soft joint limits."""
 
+from kama.refine.limits import ANNY_LIMITS, BoneLimit, JointLimits, joint_limits_for, limit_penalty
 from kama.refine.prior import (
     ANNY_PRIOR_BONES,
     SMPL_BODY_JOINTS,
@@ -13,6 +14,11 @@ from kama.refine.prior import (
 )
 
 __all__ = [
+    "ANNY_LIMITS",
+    "BoneLimit",
+    "JointLimits",
+    "joint_limits_for",
+    "limit_penalty",
     "ANNY_PRIOR_BONES",
     "SMPL_BODY_JOINTS",
     "GMMPosePrior",
