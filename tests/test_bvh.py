@@ -166,3 +166,20 @@ def test_cmu_feet_stay_on_or_above_the_floor(clip01):
     p1, p5, p50 = np.percentile(lowest, [1, 5, 50])
     assert p1 > 0.04, p1  # toe joints are ~5-7 cm above the sole
     assert p50 - p5 < 0.015, (p5, p50)
+
+
+@needs_cmu
+def test_cmu_knees_bend_backward(clip01):
+    """Handedness check of frame + rotations: thigh x shin points along the pelvis' left axis
+    whenever the knee is visibly bent (shin swings backward, +z in kama, for a forward-facing leg)."""
+    m = clip01
+    P = m.joint_positions()[1:]
+    left = P[:, m.index("LeftUpLeg")] - P[:, m.index("RightUpLeg")]
+    left /= np.linalg.norm(left, axis=-1, keepdims=True)
+    for side in ("Left", "Right"):
+        hip, knee, ankle = (P[:, m.index(f"{side}{n}")] for n in ("UpLeg", "Leg", "Foot"))
+        thigh, shin = knee - hip, ankle - knee
+        cross = np.cross(thigh, shin) / (np.linalg.norm(thigh, axis=-1) * np.linalg.norm(shin, axis=-1))[:, None]
+        bent = np.linalg.norm(cross, axis=-1) > np.sin(np.deg2rad(20))
+        assert bent.mean() > 0.1  # the clip has plenty of bent-knee frames (jumps)
+        assert ((cross[bent] * left[bent]).sum(-1) > 0).mean() > 0.99
