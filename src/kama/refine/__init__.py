@@ -29,3 +29,13 @@ __all__ = [
     "mirror_pose_vector",
     "mirror_rotvecs",
 ]
+
+
+def __getattr__(name: str):
+    # The optimiser (kama.refine.optimize, the lead's) is imported on first use only, so the
+    # prior and limits stay importable on their own; `from kama.refine import refine` works.
+    if name in ("refine", "RefineWeights"):
+        from kama.refine import optimize
+
+        return getattr(optimize, name)
+    raise AttributeError(f"module 'kama.refine' has no attribute {name!r}")
