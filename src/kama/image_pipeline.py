@@ -1,0 +1,349 @@
+"""Photo -> body mesh in camera space: detection, placement, articulation, refinement.
+
+    result = fit_image("photo.jpg")            # ImageResult
+    result.fit.export_mesh("mesh.obj")         # camera-space mesh (metres, x right, y down, z fwd)
+
+Stages (each timed in `ImageResult.timings_ms`):
+1. load: the photo, upright (EXIF orientation), with clear errors for missing/corrupt/huge files.
+2. intrinsics: user values (fx, fy, cx, cy or one focal length), else the EXIF focal length,
+   else kama.camera.default_intrinsics (55 degree horizontal field of view, centred principal
+   point). The source is recorded: the absolute depth of the body scales with the focal length.
+3. detect: BlazePose GHUM 3D (kama.detect); no person -> ValueError "no person found in ...".
+4. keypoints: BlazePose's root-relative world landmarks -> kama26 with the learned correction
+   (kama.detect.correction), placed in camera space by a 2D-3D least-squares translation
+   (kama.camera.solve_translation) on all 33 landmarks weighted by visibility.
+5. articulate: kama.articulate on the camera-space kama26 points.
+6. refine (optional): kama.refine.optimize.refine with L2D against the 2D keypoints.
+
+Rendering and alignment metrics for the outputs live here too (`render_views`,
+`alignment_metrics`), so the CLI (kama.commands.image) only writes files.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from kama.camera import DEFAULT_FOV_DEG, Intrinsics, default_intrinsics, project, solve_translation
+from kama.fit import Fit
+
+log = logging.getLogger(__name__)
+
+_BODY_LANDMARK_NAMES = ("nose", "left_eye", "right_eye", "left_ear", "right_ear") + tuple(
+    f"{s}_{j}" for s in ("left", "right")
+    for j in ("shoulder", "elbow", "wrist", "hip", "knee", "ankle", "heel", "foot_index")
+)
+
+
+def _body_landmark_mask() -> np.ndarray:
+    from kama.detect import BLAZEPOSE33_NAMES
+
+    return np.array([n in _BODY_LANDMARK_NAMES for n in BLAZEPOSE33_NAMES], dtype=np.float64)
+
+
+_BODY_LANDMARKS = _body_landmark_mask()
+
+# Keypoints at or above this confidence count as "confident" in the alignment metrics.
+CONFIDENT = 0.5
+
+
+@dataclass
+class ImageResult:
+    """Everything `fit_image` found for one photo.
+
+    fit: the final Fit (refined unless refine=False), batch of one, camera space, metres.
+    articulated: the articulation's Fit before refinement.
+    intrinsics, intrinsics_source: the camera used and where it came from ("user", "exif" or
+        "default (55 degree horizontal field of view)").
+    detection: the raw BlazePose Detection (33 landmarks, mask).
+    keypoints3d: (26, 3) kama26 camera-space metres (the fit's 3D targets).
+    keypoints2d: (26, 2) pixels (the fit's 2D targets).
+    confidence: (26,) in [0, 1].
+    image: (H, W, 3) uint8 RGB photo as fitted (upright).
+    timings_ms: stage -> milliseconds. notes: human-readable caveats.
+    """
+
+    fit: Fit
+    articulated: Fit
+    intrinsics: Intrinsics
+    intrinsics_source: str
+    detection: object
+    keypoints3d: np.ndarray
+    keypoints2d: np.ndarray
+    confidence: np.ndarray
+    image: np.ndarray
+    path: str
+    corrected: bool
+    timings_ms: dict = field(default_factory=dict)
+    notes: list = field(default_factory=list)
+
+
+def resolve_intrinsics(width: int, height: int, path=None, focal=None, camera=None) -> tuple[Intrinsics, str]:
+    """The camera for a photo and where it came from.
+
+    Args:
+        width, height: image size in pixels.
+        path: the photo (for EXIF), or None.
+        focal: one focal length in pixels (fx = fy), or None.
+        camera: an Intrinsics, or a dict with any of fx, fy, cx, cy (pixels; missing focal
+            lengths come from `focal`/EXIF/default, a missing principal point is the centre).
+    Returns:
+        (Intrinsics, source) with source "user", "exif" or "default (...)".
+    """
+    if isinstance(camera, Intrinsics):
+        if (camera.width, camera.height) != (width, height):
+            raise ValueError(
+                f"camera intrinsics are for {camera.width}x{camera.height} but the image is {width}x{height}"
+            )
+        return camera, "user"
+    cam = dict(camera or {})
+    unknown = set(cam) - {"fx", "fy", "cx", "cy"}
+    if unknown:
+        raise ValueError(f"unknown camera keys {sorted(unknown)}: use fx, fy, cx, cy")
+    cam = {k: v for k, v in cam.items() if v is not None}
+    for k, v in cam.items():
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+            raise ValueError(f"camera {k} must be a finite number of pixels, got {v!r}")
+    if focal is not None:
+        if not (isinstance(focal, (int, float)) and math.isfinite(focal) and focal > 0):
+            raise ValueError(f"focal length must be a positive number of pixels, got {focal!r}")
+    source = "user" if (cam or focal is not None) else None
+    fx, fy = cam.get("fx"), cam.get("fy")
+    if fx is None and fy is None:
+        f = focal
+        if f is None and path is not None:
+            from kama.detect import exif_focal_px
+
+            f = exif_focal_px(path)
+            if f is not None:
+                source = "exif" if source is None else source + " + exif focal"
+        if f is None:
+            f = default_intrinsics(width, height).fx
+            tag = f"default ({DEFAULT_FOV_DEG:g} degree horizontal field of view)"
+            source = tag if source is None else source + " + " + tag
+        fx = fy = float(f)
+    elif fx is None or fy is None:
+        fx = fy = float(fx if fx is not None else fy)
+    K = Intrinsics(fx, fy, cam.get("cx", width / 2.0), cam.get("cy", height / 2.0), width, height)
+    return K, source
+
+
+def place_keypoints(landmarks3d, landmarks2d, visibility, intrinsics: Intrinsics, correction="default"):
+    """BlazePose landmarks -> camera-space kama26 keypoints.
+
+    The translation comes from the detector's own landmarks (3D root-relative + 2D, consistent
+    pairs); the correction then moves points in 3D and the 2D targets move by the projection of
+    that change, so the 2D detections stay the evidence and the corrected points stay consistent.
+
+    Args:
+        landmarks3d: (33, 3) BlazePose world landmarks (metres, root-relative, camera axes).
+        landmarks2d: (33, 2) pixels. visibility: (33,) in [0, 1].
+        intrinsics: the camera.
+        correction: "default" (the shipped one), a kama.detect.correction.Correction, or None
+            for the plain mapping (head top and small toes missing).
+    Returns:
+        points3d (26, 3) metres camera space (NaN = missing), points2d (26, 2) pixels,
+        confidence (26,), translation (3,) metres.
+    """
+    from kama.detect import correction as C
+
+    P3 = np.asarray(landmarks3d, dtype=np.float64)
+    P2 = np.asarray(landmarks2d, dtype=np.float64)
+    vis = np.asarray(visibility, dtype=np.float64)
+    if P3.shape != (33, 3) or P2.shape != (33, 2) or vis.shape != (33,):
+        raise ValueError(f"need BlazePose landmarks (33, 3), (33, 2), (33,), got {P3.shape}, {P2.shape}, {vis.shape}")
+    # only the body landmarks: hand and face points are many and close together, and would
+    # weigh the solve toward the hands and face
+    w = vis * _BODY_LANDMARKS
+    t = solve_translation(torch.as_tensor(P3), torch.as_tensor(P2), intrinsics, weights=torch.as_tensor(w))[0].numpy()
+    if correction is None:
+        p3 = C.plain_kama26(P3[None])[0]
+        conf = C.plain_confidence(vis[None])[0]
+        from kama.keypoints.conventions import convert
+
+        p2, _ = convert(P2, vis, source="blazepose33", target="kama26")
+        return p3 + t, p2, conf, t
+    corr = C.default_correction() if isinstance(correction, str) and correction == "default" else correction
+    ident = C.identity_correction()
+    stand3 = ident.apply(P3)  # the plain mapping with stand-ins for head top / small toes
+    # the same linear combinations of the 2D landmarks (the identity map's weights are scalars)
+    weights = ident.coef[:, 0:-1:3, 0]  # (26, M): row 3 j of each map is w_j * identity
+    stand2 = np.einsum("km,kmd->kd", np.where(ident.mask, weights, 0.0), P2[ident.inputs])
+    p3 = corr.apply(P3) + t
+    K = intrinsics
+    moved = project(torch.as_tensor(p3), K).numpy() - project(torch.as_tensor(stand3 + t), K).numpy()
+    p2 = stand2 + moved
+    conf = corr.confidence(vis)
+    return p3, p2, conf, t
+
+
+def _several_people(mask, points2d, conf) -> bool:
+    """Heuristic: much of the person mask lies far outside the detected person's box."""
+    if mask is None:
+        return False
+    m = mask > 0.5
+    if m.sum() < 50:
+        return False
+    ok = conf > 0.3
+    if ok.sum() < 3:
+        return False
+    lo, hi = points2d[ok].min(0), points2d[ok].max(0)
+    pad = 0.25 * (hi - lo) + 10
+    lo, hi = lo - pad, hi + pad
+    H, W = m.shape
+    ys, xs = np.nonzero(m)
+    outside = (xs + 0.5 < lo[0]) | (xs + 0.5 > hi[0]) | (ys + 0.5 < lo[1]) | (ys + 0.5 > hi[1])
+    return outside.mean() > 0.15
+
+
+def fit_image(
+    path,
+    focal: float | None = None,
+    camera=None,
+    refine: bool = True,
+    iterations: int = 100,
+    body="anny",
+    device: str = "cpu",
+    model_path: str | None = None,
+    correction="default",
+) -> ImageResult:
+    """Fit a body mesh to the most prominent person in a photo.
+
+    Args:
+        path: image file (JPEG, PNG, ... anything Pillow reads).
+        focal: focal length in pixels (fx = fy) or None.
+        camera: Intrinsics or a dict with fx, fy, cx, cy (pixels); overrides `focal`.
+        refine: run the Adam refinement with L2D after the articulation.
+        iterations: refinement steps.
+        body: body name ("anny", or "smpl"/"smplh"/"smplx" with model_path) or a loaded body.
+        device: torch device.
+        correction: "default", a Correction, or None (plain BlazePose -> kama26 mapping).
+    Returns:
+        ImageResult (see there).
+    Raises:
+        FileNotFoundError / ValueError with a one-line message for unreadable input, bad
+        intrinsics, or no person in the photo.
+    """
+    from kama.articulate import articulate
+    from kama.bodies import load_body
+    from kama.detect import detect, load_image
+
+    timings = {}
+    notes: list[str] = []
+    t0 = time.perf_counter()
+    image = load_image(path)
+    H, W = image.shape[:2]
+    timings["load"] = (time.perf_counter() - t0) * 1000
+    t0 = time.perf_counter()
+    K, source = resolve_intrinsics(W, H, path, focal, camera)
+    if source.startswith("default"):
+        notes.append(f"no focal length given or in EXIF: assumed a {DEFAULT_FOV_DEG:g} degree horizontal field "
+                     "of view; the body's absolute depth scales with this guess (pass --focal)")
+    timings["intrinsics"] = (time.perf_counter() - t0) * 1000
+
+    t0 = time.perf_counter()
+    det = detect(image)
+    timings["detect"] = (time.perf_counter() - t0) * 1000
+    if det is None:
+        raise ValueError(f"no person found in {path}")
+
+    t0 = time.perf_counter()
+    p3, p2, conf, _ = place_keypoints(det.landmarks3d, det.landmarks2d, det.visibility, K, correction)
+    timings["keypoints"] = (time.perf_counter() - t0) * 1000
+    low = [n for n, c in zip(_names(), conf) if c < CONFIDENT]
+    if low:
+        notes.append(f"{len(low)} keypoint(s) below confidence {CONFIDENT}: {', '.join(low)}")
+    if _several_people(det.mask, p2, conf):
+        notes.append("several people may be present: BlazePose follows the most prominent one "
+                     "(crop the photo to choose another)")
+    inside = (p2[:, 0] >= 0) & (p2[:, 0] <= W) & (p2[:, 1] >= 0) & (p2[:, 1] <= H)
+    if not inside[conf > 0].all():
+        notes.append("part of the body is outside the image: those keypoints are the detector's guesses")
+
+    t0 = time.perf_counter()
+    b = body if not isinstance(body, str) else load_body(body, path=model_path, device=device)
+    dtype = b.dtype
+    X = torch.as_tensor(np.nan_to_num(p3), dtype=dtype, device=b.device)
+    c = torch.as_tensor(np.where(np.isfinite(p3).all(-1), conf, 0.0), dtype=dtype, device=b.device)
+    fit = articulate(X, c, body=b)
+    timings["articulate"] = (time.perf_counter() - t0) * 1000
+
+    final = fit
+    t0 = time.perf_counter()
+    if refine and iterations > 0:
+        from kama.refine.optimize import refine as refine_fit
+
+        u = torch.as_tensor(np.nan_to_num(p2), dtype=dtype, device=b.device)
+        final = refine_fit(fit, X, c, keypoints2d=u, camera=K, iterations=iterations)
+    timings["refine"] = (time.perf_counter() - t0) * 1000
+    return ImageResult(
+        fit=final, articulated=fit, intrinsics=K, intrinsics_source=source, detection=det,
+        keypoints3d=p3, keypoints2d=p2, confidence=conf, image=image, path=str(path),
+        corrected=correction is not None, timings_ms=timings, notes=notes,
+    )
+
+
+def _names():
+    from kama.keypoints import get_keypoint_set
+
+    return get_keypoint_set("kama26").names
+
+
+def render_views(result: ImageResult, side_size: int = 512) -> dict[str, np.ndarray]:
+    """The pictures of a result: {"overlay", "side", "keypoints", "mask"} as uint8 arrays
+    ((H, W, 3) for the photo-sized ones, "mask" (H, W) bool); timed into result.timings_ms["render"]."""
+    from kama.keypoints import get_keypoint_set
+    from kama.render import draw_keypoints, edges_from_parents, render_mask, render_mesh, render_side_view
+
+    t0 = time.perf_counter()
+    verts = result.fit.vertices()[0].detach().cpu().numpy()
+    faces = result.fit.body.faces
+    K = result.intrinsics
+    views = {"overlay": render_mesh(verts, faces, K, result.image, alpha=0.6)}
+    views["mask"] = render_mask(verts, faces, K)
+    size = side_size or 512
+    views["side"] = render_side_view(verts, faces, size=size)
+    edges = edges_from_parents(get_keypoint_set("kama26").parents)
+    uv = project(result.fit.keypoints[0].detach().cpu().double(), K).numpy()
+    # detections in red with the skeleton; the fitted mesh's keypoints as smaller blue dots
+    img = draw_keypoints(result.image, result.keypoints2d, result.confidence, edges=edges, threshold=0.0)
+    views["keypoints"] = draw_keypoints(img, uv, result.confidence, threshold=0.0, color=(40, 90, 255),
+                                        radius=max(1, round(min(K.width, K.height) / 300)))
+    result.timings_ms["render"] = (time.perf_counter() - t0) * 1000
+    return views
+
+
+def alignment_metrics(result: ImageResult, mask: np.ndarray | None = None) -> dict:
+    """How well the mesh matches the photo.
+
+    Returns a dict: reprojection_px_mean / _median (the fitted mesh's kama26 keypoints projected
+    with the intrinsics vs the 2D keypoints, over keypoints with confidence >= CONFIDENT),
+    confident_keypoints (count), silhouette_iou (rendered mesh mask vs MediaPipe's segmentation
+    at 0.5; None without a segmentation), and the same reprojection for the articulation alone.
+    """
+    out = {}
+    ok = (result.confidence >= CONFIDENT) & np.isfinite(result.keypoints2d).all(-1)
+    for label, fit in (("", result.fit), ("articulated_", result.articulated)):
+        uv = project(fit.keypoints[0].detach().cpu().double(), result.intrinsics).numpy()
+        err = np.linalg.norm(uv - result.keypoints2d, axis=-1)[ok]
+        out[f"{label}reprojection_px_mean"] = float(err.mean()) if err.size else None
+        out[f"{label}reprojection_px_median"] = float(np.median(err)) if err.size else None
+    out["confident_keypoints"] = int(ok.sum())
+    seg = result.detection.mask
+    if seg is None:
+        out["silhouette_iou"] = None
+    else:
+        if mask is None:
+            from kama.render import render_mask
+
+            verts = result.fit.vertices()[0].detach().cpu().numpy()
+            mask = render_mask(verts, result.fit.body.faces, result.intrinsics)
+        s = seg > 0.5
+        union = (mask | s).sum()
+        out["silhouette_iou"] = float((mask & s).sum() / union) if union else None
+    return out
