@@ -192,3 +192,12 @@ def test_correction_helps_on_fresh_renders():
     # on 160 held-out renders: 121 -> 112 mm mean, head top 142 -> 90 mm
     assert np.nanmean(e_corr) < np.nanmean(e_plain)
     assert np.nanmean(e_corr[:, KP["head_top"]]) < np.nanmean(e_plain[:, KP["head_top"]]) - 20
+
+
+def test_second_person_is_noted(tmp_path, messi):
+    photo = np.asarray(Image.open(MESSI).convert("RGB"))
+    p = tmp_path / "two.png"
+    Image.fromarray(np.concatenate([photo, photo[:, ::-1]], axis=1)).save(p)
+    two = fit_image(p, refine=False)
+    assert any("several people" in n for n in two.notes), two.notes
+    assert not any("several people" in n for n in messi.notes), messi.notes

@@ -182,23 +182,34 @@ def place_keypoints(landmarks3d, landmarks2d, visibility, intrinsics: Intrinsics
     return p3, p2, conf, t
 
 
-def _several_people(mask, points2d, conf) -> bool:
-    """Heuristic: much of the person mask lies far outside the detected person's box."""
-    if mask is None:
-        return False
-    m = mask > 0.5
-    if m.sum() < 50:
-        return False
-    ok = conf > 0.3
+def _another_person(image: np.ndarray, points2d: np.ndarray, conf: np.ndarray) -> bool:
+    """Whether BlazePose finds a second person once the first one is painted over.
+
+    MediaPipe's graph tracks one person and segments only inside that person's crop, so other
+    people are invisible in its output; hiding the found person's box (grown by a quarter) and
+    detecting again is the cheap check (one more detection, ~40 ms)."""
+    from kama.detect import detect
+
+    ok = (conf > 0.3) & np.isfinite(points2d).all(-1)
     if ok.sum() < 3:
         return False
+    H, W = image.shape[:2]
     lo, hi = points2d[ok].min(0), points2d[ok].max(0)
-    pad = 0.25 * (hi - lo) + 10
-    lo, hi = lo - pad, hi + pad
-    H, W = m.shape
-    ys, xs = np.nonzero(m)
-    outside = (xs + 0.5 < lo[0]) | (xs + 0.5 > hi[0]) | (ys + 0.5 < lo[1]) | (ys + 0.5 > hi[1])
-    return outside.mean() > 0.15
+    pad = 0.25 * (hi - lo) + 0.05 * max(H, W)
+    x0, y0 = np.clip(np.floor(lo - pad), 0, [W, H]).astype(int)
+    x1, y1 = np.clip(np.ceil(hi + pad), 0, [W, H]).astype(int)
+    if (x1 - x0) * (y1 - y0) > 0.9 * W * H:
+        return False  # the person fills the photo: nothing left to look at
+    hidden = image.copy()
+    hidden[y0:y1, x0:x1] = image.reshape(-1, 3).mean(0).astype(np.uint8)
+    second = detect(hidden, segmentation=False)
+    if second is None:
+        return False
+    sv = second.visibility > 0.5
+    if sv.sum() < 8:
+        return False
+    centre = second.landmarks2d[sv].mean(0)
+    return not (x0 <= centre[0] <= x1 and y0 <= centre[1] <= y1)
 
 
 def fit_image(
@@ -211,6 +222,7 @@ def fit_image(
     device: str = "cpu",
     model_path: str | None = None,
     correction="default",
+    check_people: bool = True,
 ) -> ImageResult:
     """Fit a body mesh to the most prominent person in a photo.
 
@@ -223,6 +235,7 @@ def fit_image(
         body: body name ("anny", or "smpl"/"smplh"/"smplx" with model_path) or a loaded body.
         device: torch device.
         correction: "default", a Correction, or None (plain BlazePose -> kama26 mapping).
+        check_people: look for a second person (one more detection) and add a note if found.
     Returns:
         ImageResult (see there).
     Raises:
@@ -258,9 +271,12 @@ def fit_image(
     low = [n for n, c in zip(_names(), conf) if c < CONFIDENT]
     if low:
         notes.append(f"{len(low)} keypoint(s) below confidence {CONFIDENT}: {', '.join(low)}")
-    if _several_people(det.mask, p2, conf):
-        notes.append("several people may be present: BlazePose follows the most prominent one "
-                     "(crop the photo to choose another)")
+    if check_people:
+        t0 = time.perf_counter()
+        if _another_person(image, p2, conf):
+            notes.append("several people may be present: BlazePose follows the most prominent one "
+                         "(crop the photo to choose another)")
+        timings["people_check"] = (time.perf_counter() - t0) * 1000
     inside = (p2[:, 0] >= 0) & (p2[:, 0] <= W) & (p2[:, 1] >= 0) & (p2[:, 1] <= H)
     if not inside[conf > 0].all():
         notes.append("part of the body is outside the image: those keypoints are the detector's guesses")
