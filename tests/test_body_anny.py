@@ -115,3 +115,13 @@ def test_bad_inputs(anny64):
         kama.load_body("nobody")
     with pytest.raises(ValueError, match="needs the path"):
         kama.load_body("smpl")
+
+
+def test_fast_phenotype_coefficients_match_annys(anny64):
+    g = torch.Generator().manual_seed(9)
+    shape = torch.rand(64, 6, generator=g, dtype=torch.float64)
+    shape[:4] = torch.tensor([0.0, 1.0, 0.5, 1 / 3], dtype=torch.float64).unsqueeze(1)  # on anchors
+    shape[4] = torch.tensor([-0.2, 1.3, 0.0, 1.0, 0.5, 2.0])  # outside [0, 1]: clamped like anny
+    ours = anny64.blend_coefficients(shape)
+    ref = anny64.reference_blend_coefficients(shape)
+    assert (ours - ref).abs().max() < 1e-12

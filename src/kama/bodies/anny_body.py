@@ -32,12 +32,12 @@ ANNY_TO_KAMA = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]
 ANNY_VERSION = "0.6.2"
 PHENOTYPES = ("gender", "age", "muscle", "weight", "height", "proportions")
 PHENOTYPE_MEANING = {
-    "gender": "0 female .. 1 male",
-    "age": "0 newborn .. 1 old (about 0.5 = 25 years)",
+    "gender": "0 male .. 1 female",
+    "age": "0 baby, 1/3 child, 2/3 young adult, 1 old",
     "muscle": "0 minimum .. 1 maximum",
     "weight": "0 minimum .. 1 maximum",
     "height": "0 short .. 1 tall",
-    "proportions": "0 uncommon .. 1 ideal",
+    "proportions": "0 ideal .. 1 uncommon",
 }
 
 
@@ -113,15 +113,35 @@ class AnnyBody(SkinnedBody):
         )
         if list(m.phenotype_labels) != list(PHENOTYPES):
             raise RuntimeError(f"anny {ANNY_VERSION} phenotypes changed: {m.phenotype_labels}")
-        self._phenotype_weights = phenotype_blendshape_weights
-        self.register_buffer("_pheno_mask", m.stacked_phenotype_blend_shapes_mask.double(), persistent=False)
+        # Phenotype -> blend coefficients, as anny computes them: each of the 26 phenotype
+        # variations gets a piecewise-linear (hat) weight of its phenotype, and each of the 624
+        # phenotype blendshapes is the product of 3..6 of them. Storing each blendshape's factor
+        # indices avoids anny's dense (B, 624, 26) product, whose backward dominated refinement.
+        from anny.models.model_data import PHENOTYPE_VARIATIONS
+
+        self._pheno_groups = []
+        for label, variations in PHENOTYPE_VARIATIONS.items():
+            anchors = None if label == "race" else m.anchors[label].double()
+            self._pheno_groups.append((label, len(variations), anchors))
+        mask = m.stacked_phenotype_blend_shapes_mask.bool()
+        width = int(mask.sum(1).max())
+        factors = torch.full((mask.shape[0], width), mask.shape[1], dtype=torch.long)  # pad: a 1 column
+        for row in range(mask.shape[0]):
+            cols = torch.nonzero(mask[row]).squeeze(1)
+            factors[row, : len(cols)] = cols
+        # one-hot selection matrices (width, 27, 624): gathering factors by matrix products keeps
+        # the backward a product too (a gather's backward is a slow scatter-add here)
+        select = torch.zeros(width, mask.shape[1] + 1, mask.shape[0], dtype=torch.float64)
+        for i in range(width):
+            select[i, factors[:, i], torch.arange(mask.shape[0])] = 1.0
+        self.register_buffer("_pheno_select", select, persistent=False)
         self.register_buffer("_pheno_projection", m.phenotype_blendshape_projection.double(), persistent=False)
-        self._anchors = {k: v.double() for k, v in m.anchors.named_buffers()}
+        self._anchors = {k: v for k, _, v in self._pheno_groups if v is not None}
+        self._reference_coefficients = phenotype_blendshape_weights  # anny's own, for tests
+        self._reference_mask = m.stacked_phenotype_blend_shapes_mask.double()
         self.register_buffer("_U", C @ m.reference_bone_orientations.double() @ C.T, persistent=False)
-        self.register_buffer("_orient0", m.bone_template_orientation_matrices.double(), persistent=False)
-        self.register_buffer("_orient_dirs", m.bone_orientation_blendshapes.double(), persistent=False)
-        self.register_buffer("_C", C.clone(), persistent=False)
-        self.register_buffer("_root_offset_eye", torch.eye(3, dtype=torch.float64), persistent=False)
+        self.register_buffer("_orient0", C @ m.bone_template_orientation_matrices.double() @ C.T, persistent=False)
+        self.register_buffer("_orient_dirs", C @ m.bone_orientation_blendshapes.double() @ C.T, persistent=False)
         self.texture_coordinates = m.texture_coordinates
         self.face_texture_coordinate_indices = m.face_texture_coordinate_indices
         self.to(device=device, dtype=dtype)
@@ -130,27 +150,47 @@ class AnnyBody(SkinnedBody):
         super()._apply(fn, recurse)
         if getattr(self, "_anchors", None) is not None:
             self._anchors = {k: fn(v) for k, v in self._anchors.items()}
+            self._pheno_groups = [(k, n, self._anchors.get(k)) for k, n, _ in self._pheno_groups]
         return self
 
     def blend_coefficients(self, shape: torch.Tensor) -> torch.Tensor:
-        w = self._phenotype_weights(
-            shape, list(PHENOTYPES), self._anchors, self._pheno_mask, extrapolate=False
+        B = shape.shape[0]
+        cols = []
+        for label, n, _ in self._pheno_groups:
+            anchors = self._anchors.get(label)
+            if anchors is None:  # the three race weights at anny's default (equal)
+                cols.append(shape.new_full((B, n), 1.0 / n))
+                continue
+            if label in PHENOTYPES:
+                v = shape[:, PHENOTYPES.index(label)]
+            else:  # cupsize, firmness: fixed at anny's default 0.5
+                v = shape.new_full((B,), 0.5)
+            v = v.clamp(anchors[0], anchors[-1]).unsqueeze(1)
+            spacing = anchors[1] - anchors[0]
+            cols.append(torch.relu(1.0 - (v - anchors).abs() / spacing))
+        cols.append(shape.new_ones(B, 1))
+        phens = torch.cat(cols, 1)  # (B, 27)
+        w = phens @ self._pheno_select[0]
+        for i in range(1, self._pheno_select.shape[0]):
+            w = w * (phens @ self._pheno_select[i])
+        return w @ self._pheno_projection
+
+    def reference_blend_coefficients(self, shape: torch.Tensor) -> torch.Tensor:
+        """anny's own implementation of `blend_coefficients` (slower; kept to test ours)."""
+        w = self._reference_coefficients(
+            shape, list(PHENOTYPES), self._anchors, self._reference_mask, extrapolate=False
         )
         return w @ self._pheno_projection
 
+    root_offsets_unaligned = True
+
     def bone_alignment(self, coeffs: torch.Tensor) -> torch.Tensor:
         # anny's "cached" rest orientations: the rotation nearest to an affine function of the
-        # blend coefficients; A_c = U_c R_c^T takes rest bones to reference bones.
+        # blend coefficients (kept pre-rotated into the kama frame: the nearest rotation commutes
+        # with the frame change); A_c = U_c R_c^T takes rest bones to reference bones.
         M = self._orient0 + torch.einsum("bc,cjkl->bjkl", coeffs, self._orient_dirs)
         R = roma.special_procrustes(M)
-        R = self._C @ R @ self._C.T
         return self._U @ R.transpose(-1, -2)
-
-    def offset_alignment(self, A: torch.Tensor | None) -> torch.Tensor | None:
-        # anny moves the root's children by the root's posed rotation alone (its A_0 is I).
-        A_off = A.clone()
-        A_off[:, 0] = self._root_offset_eye
-        return A_off
 
 
 def _kama26_regressor(coco: dict[str, torch.Tensor], ref_vertices: torch.Tensor, m) -> torch.Tensor:

@@ -120,6 +120,16 @@ class SkinnedBody(torch.nn.Module):
         self.shape_names = list(shape_names)
         self.num_shape = len(self.shape_names)
         self._levels = _depth_levels(self.parents)
+        order = torch.cat(self._levels)
+        self._chain_slices, self._chain_parent_pos, start = [], [], 0
+        for d, level in enumerate(self._levels):
+            self._chain_slices.append((start, start + len(level)))
+            if d == 0:
+                self._chain_parent_pos.append(torch.zeros(0, dtype=torch.long))
+            else:
+                prev = self._levels[d - 1].tolist()
+                self._chain_parent_pos.append(torch.tensor([prev.index(self.parents[j]) for j in level.tolist()]))
+            start += len(level)
         V = template_vertices.shape[0]
         self.num_vertices = V
 
@@ -141,6 +151,8 @@ class SkinnedBody(torch.nn.Module):
         buf("shape_bounds", shape_bounds)
         parents_t = torch.tensor([max(p, 0) for p in self.parents], dtype=torch.long)
         buf("_parent_index", parents_t, float_=False)
+        buf("_chain_order", order, float_=False)
+        buf("_chain_inverse", torch.argsort(order), float_=False)
         # ancestor matrix: p = ancestors @ offsets sums each bone's chain of offsets
         anc = torch.zeros(self.num_joints, self.num_joints)
         for j in range(self.num_joints):
@@ -224,9 +236,12 @@ class SkinnedBody(torch.nn.Module):
         super()._apply(fn, recurse)
         self._regressors = {k: fn(v) for k, v in self._regressors.items()}
         self._joint_sets = {k: fn(v) for k, v in self._joint_sets.items()}
+        self._chain_parent_pos = [fn(v) for v in self._chain_parent_pos]
+        base_keys = ("k", "c", "a", "n0", "nS", "nP")  # derived entries are rebuilt on demand
         self._moments = {
-            s: {k: fn(v) for k, v in m.items()} for s, m in self._moments.items()
+            s: {k: fn(v) for k, v in m.items() if k in base_keys} for s, m in self._moments.items()
         }
+        self._mean_state_cache = None
         return self
 
     def keypoint_regressor(self, keypoint_set: str = "kama26") -> torch.Tensor:
@@ -263,19 +278,19 @@ class SkinnedBody(torch.nn.Module):
         """(B, C) -> (B, J, 3, 3) rotations A_c from rest to reference bones, or None for I."""
         return None
 
-    def offset_alignment(self, A: torch.Tensor | None) -> torch.Tensor | None:
-        """Rotations applied to each bone's child offsets; the skinning alignment by default."""
-        return A
+    # anny moves the root's children by the root's posed rotation alone (its A_0 is I for the
+    # offsets while the root's skin still uses A_0); SMPL has A = I anyway.
+    root_offsets_unaligned = False
 
     def pose_features(self, local_rotations: torch.Tensor) -> torch.Tensor:
         """(B, J, 3, 3) -> (B, P) features driving `pose_dirs` (only used when it exists)."""
         raise NotImplementedError
 
-    def shape_state(self, shape: torch.Tensor):
+    def shape_state(self, shape: torch.Tensor, alignment: bool = True):
         """(B, S) shape -> blend coefficients (B, C), rest joints h (B, J, 3), alignment A or None."""
         coeffs = self.blend_coefficients(shape)
         h = self.template_joints + torch.einsum("bc,cjd->bjd", coeffs, self.joint_dirs)
-        return coeffs, h, self.bone_alignment(coeffs)
+        return coeffs, h, self.bone_alignment(coeffs) if alignment else None
 
     def _mean_state(self):
         key = (self.dtype, self.device)
@@ -303,12 +318,16 @@ class SkinnedBody(torch.nn.Module):
 
     # ---------------------------------------------------------------- forward
     def global_rotations(self, local_rotations: torch.Tensor) -> torch.Tensor:
-        """(B, J, 3, 3) parent-relative -> (B, J, 3, 3) global rotations, one product per depth."""
-        G = local_rotations.clone()
-        for level in self._levels[1:]:
-            level = level.to(G.device)
-            G[:, level] = G[:, self._parent_index[level]] @ local_rotations[:, level]
-        return G
+        """(B, J, 3, 3) parent-relative -> (B, J, 3, 3) global rotations, one product per depth.
+
+        Bones are visited level by level (all bones of one depth at once); each level gathers its
+        parents from the level before, so neither pass writes into a tensor in place.
+        """
+        R = local_rotations[:, self._chain_order]
+        levels = [R[:, :1]]
+        for (first, last), parent_pos in zip(self._chain_slices[1:], self._chain_parent_pos[1:]):
+            levels.append(levels[-1][:, parent_pos] @ R[:, first:last])
+        return torch.cat(levels, 1)[:, self._chain_inverse]
 
     def forward(
         self,
@@ -319,6 +338,7 @@ class SkinnedBody(torch.nn.Module):
         vertices: bool = True,
         keypoint_set: str | None = "kama26",
         pose_is_rotmat: bool = False,
+        alignment: torch.Tensor | None = None,
     ) -> BodyOutput:
         """Pose the body.
 
@@ -330,6 +350,8 @@ class SkinnedBody(torch.nn.Module):
             translation: (B, 3) metres; None for 0.
             vertices: skin the full mesh (True) or take the keypoints-only fast path (False).
             keypoint_set: which keypoints to return (None: none).
+            alignment: (B or 1, J, 3, 3) precomputed `bone_alignment` to use instead of the
+                shape's own (the refinement refreshes it every few steps; see there).
         Returns:
             BodyOutput with positions scale * x + translation.
         """
@@ -346,11 +368,12 @@ class SkinnedBody(torch.nn.Module):
         if shape is None:  # the mean shape's rest state is computed once
             coeffs, h, A = (None if x is None else x.expand(B, *x.shape[1:]) for x in self._mean_state())
         else:
-            coeffs, h, A = self.shape_state(self._shape_or_mean(shape, B).expand(B, -1))
+            coeffs, h, A = self.shape_state(self._shape_or_mean(shape, B).expand(B, -1), alignment is None)
+        if alignment is not None:
+            A = alignment.expand(B, -1, -1, -1)
         G = self.global_rotations(R)
         GA = G if A is None else G @ A
-        A_off = self.offset_alignment(A)
-        GA_off = G if A_off is None else G @ A_off
+        GA_off = torch.cat([G[:, :1], GA[:, 1:]], 1) if self.root_offsets_unaligned and A is not None else GA
         offsets = h - h[:, self._parent_index]
         offsets = (GA_off[:, self._parent_index] @ offsets.unsqueeze(-1)).squeeze(-1)
         offsets[:, 0] = h[:, 0]
@@ -374,7 +397,7 @@ class SkinnedBody(torch.nn.Module):
             if keypoint_set is not None and kps is None:
                 kps = self.keypoints_from_vertices(verts, keypoint_set)
         elif keypoint_set is not None and kps is None:
-            kps = self._fast_keypoints(keypoint_set, coeffs, GA, joints, h, pose_feat)
+            kps = self._fast_keypoints(keypoint_set, coeffs, GA, joints, h, pose_feat, mean_shape=shape is None)
 
         s = None if scale is None else scale.reshape(B, 1, 1)
         t = None if translation is None else translation.reshape(B, 1, 3)
@@ -396,18 +419,44 @@ class SkinnedBody(torch.nn.Module):
             keypoint_names=[] if keypoint_set is None else self.keypoint_names(keypoint_set),
         )
 
-    def _fast_keypoints(self, keypoint_set, coeffs, GA, joints, h, pose_feat):
+    def _fast_keypoints(self, keypoint_set, coeffs, GA, joints, h, pose_feat, mean_shape=False):
+        """keypoint_k = sum_c a_kc p_c + G_c A_c m_kc with m_kc = n_kc - a_kc h_c.
+
+        Both sums run as dense products over (keypoint, bone) (a few hundred of the K x J pairs
+        are non-zero): matrix products forward and backward, no gathers of the (B, J, 3, 3)
+        rotations, which dominated the refinement's backward pass.
+        """
         self._check_set(keypoint_set)
-        m = self._moments[keypoint_set]
-        k, c, a = m["k"], m["c"], m["a"]
-        n = m["n0"] + torch.einsum("bc,cpd->bpd", coeffs, m["nS"])  # (B, P, 3)
+        mom = self._moments[keypoint_set]
+        K, J = len(get_keypoint_set(keypoint_set).names), self.num_joints
+        if "a_dense" not in mom:
+            a_dense = torch.zeros(K, J, dtype=self.dtype, device=self.device)
+            a_dense[mom["k"], mom["c"]] = mom["a"]
+            mom["a_dense"] = a_dense
+        a_dense = mom["a_dense"]
+        if mean_shape and pose_feat is None:
+            key = ("m_mean", self.dtype, str(self.device))
+            if key not in mom:
+                mom[key] = self._dense_m(mom, coeffs[:1], h[:1], K, J).detach()
+            m = mom[key]
+            rotated = torch.einsum("bjxy,kjy->bkx", GA, m[0])
+        else:
+            m = self._dense_m(mom, coeffs, h, K, J, pose_feat)
+            rotated = torch.einsum("bjxy,bkjy->bkx", GA, m.expand(GA.shape[0], -1, -1, -1))
+        return rotated + torch.einsum("kj,bjd->bkd", a_dense, joints)
+
+    @staticmethod
+    def _dense_m(mom, coeffs, h, K, J, pose_feat=None):
+        """(B, K, J, 3) m_kc = n_kc - a_kc h_c, zero off the moment pairs."""
+        k, c, a = mom["k"], mom["c"], mom["a"]
+        n = mom["n0"] + torch.einsum("bc,cpd->bpd", coeffs, mom["nS"])  # (B, P, 3)
         if pose_feat is not None:
-            n = n + torch.einsum("bq,qpd->bpd", pose_feat, m["nP"])
+            n = n + torch.einsum("bq,qpd->bpd", pose_feat, mom["nP"])
         local = n - a[:, None] * h[:, c]
-        contrib = (GA[:, c] @ local.unsqueeze(-1)).squeeze(-1) + a[:, None] * joints[:, c]
-        K = len(get_keypoint_set(keypoint_set).names)
-        out = torch.zeros(contrib.shape[0], K, 3, dtype=contrib.dtype, device=contrib.device)
-        return out.index_add_(1, k, contrib)
+        B = local.shape[0]
+        dense = local.new_zeros(B, K * J, 3)
+        dense = dense.index_copy(1, k * J + c, local)
+        return dense.view(B, K, J, 3)
 
     def _batch_size(self, *tensors) -> int:
         sizes = {t.shape[0] for t in tensors if t is not None}

@@ -152,6 +152,16 @@ def load_pose_prior(body: SkinnedBody, path: str | None = None):
     return None
 
 
+def prior_mean_pose(prior, body: SkinnedBody) -> torch.Tensor:
+    """(J, 3) the pose prior's mean (mixture-weighted mean of the component means)."""
+    w = prior.weights / prior.weights.sum()
+    mean = (w.unsqueeze(-1) * prior.means).sum(0).reshape(-1, 3)
+    pose = torch.zeros(body.num_joints, 3, dtype=body.dtype, device=body.device)
+    for i, name in enumerate(prior.bone_names):
+        pose[body.joint_names.index(name)] = mean[i].to(pose)
+    return pose
+
+
 def procrustes_init(body: SkinnedBody, keypoints, confidence, keypoint_set: str, mean_pose=None):
     """The baselines' start: zero (or mean) pose, root rotation + scale + translation from a
     similarity Procrustes of the rest keypoints onto the observed ones."""
@@ -183,6 +193,7 @@ def refine(
     pose_prior=None,
     lr: float = 0.02,
     optimise_shape: bool = True,
+    alignment_refresh: int = 10,
     return_history: bool = False,
 ) -> Fit:
     """Refine a fit (or start from scratch) against 3D and optionally 2D keypoints.
@@ -200,6 +211,8 @@ def refine(
             Procrustes of the rest keypoints), or "mean" (SMPLify-style: the prior's mean pose,
             then the same Procrustes).
         pose_prior: a GMMPosePrior, a path, or None for the body's shipped prior.
+        alignment_refresh: recompute the shape-dependent bone alignments every this many steps
+            (1 = every step, exact gradients; the final result is always exact).
     Returns:
         A new Fit (method "refined ...").
     """
@@ -252,7 +265,7 @@ def refine(
     elif init in ("none", "mean"):
         mean_pose = None
         if init == "mean" and prior is not None:
-            mean_pose = prior.mean_pose(body)
+            mean_pose = prior_mean_pose(prior, body)
         pose0, scale0, trans0 = procrustes_init(body, x, c, keypoint_set, mean_pose)
         shape0 = body.mean_shape(B)
     else:
@@ -260,7 +273,7 @@ def refine(
 
     bones = torch.tensor(optimised_bones(body), device=device)
     free = pose0[:, bones].clone().requires_grad_(True)
-    shape = shape0.clone().requires_grad_(optimise_shape and "shape" in losses or optimise_shape)
+    shape = shape0.clone().requires_grad_(optimise_shape)
     log_scale = scale0.clamp_min(1e-3).log().clone().requires_grad_(True)
     trans = trans0.clone().requires_grad_(True)
     groups = [
@@ -274,15 +287,17 @@ def refine(
     bounds = body.shape_bounds
     history = []
 
+    R0 = roma.rotvec_to_rotmat(pose0).detach()
+    alignment = None
+
     def full_pose():
-        p = pose0.clone()
-        p[:, bones] = free
-        return p
+        return pose0.index_copy(1, bones, free)
 
     def loss_terms():
         pose = full_pose()
-        out = body(pose=pose, shape=shape, scale=log_scale.exp(), translation=trans,
-                   vertices=False, keypoint_set=keypoint_set)
+        R = R0.index_copy(1, bones, roma.rotvec_to_rotmat(free))
+        out = body(pose=R, pose_is_rotmat=True, shape=shape, scale=log_scale.exp(), translation=trans,
+                   vertices=False, keypoint_set=keypoint_set, alignment=alignment)
         xh = out.keypoints
         terms = {}
         if "3d" in losses:
@@ -301,6 +316,12 @@ def refine(
         return terms
 
     for it in range(iterations):
+        if it % alignment_refresh == 0 and (it == 0 or shape.requires_grad):
+            # anny's bone alignments follow the shape through a nearest-rotation (SVD-like)
+            # solve per bone; they move by a fraction of a degree per step, so they are
+            # refreshed every few steps instead of differentiated every step (BENCHMARKS.md)
+            with torch.no_grad():
+                alignment = body.bone_alignment(body.blend_coefficients(shape))
         opt.zero_grad(set_to_none=True)
         terms = loss_terms()
         total = sum(t.sum() for t in terms.values())
