@@ -21,6 +21,7 @@ Rendering and alignment metrics for the outputs live here too (`render_views`,
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import time
@@ -212,6 +213,20 @@ def _another_person(image: np.ndarray, points2d: np.ndarray, conf: np.ndarray) -
     return not (x0 <= centre[0] <= x1 and y0 <= centre[1] <= y1)
 
 
+@contextlib.contextmanager
+def _torch_threads(n: int | None):
+    """Temporarily run torch on `n` CPU threads (None: leave as is)."""
+    if n is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(max(1, int(n)))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def fit_image(
     path,
     focal: float | None = None,
@@ -223,6 +238,7 @@ def fit_image(
     model_path: str | None = None,
     correction="default",
     check_people: bool = True,
+    threads: int | None = 1,
 ) -> ImageResult:
     """Fit a body mesh to the most prominent person in a photo.
 
@@ -236,14 +252,16 @@ def fit_image(
         device: torch device.
         correction: "default", a Correction, or None (plain BlazePose -> kama26 mapping).
         check_people: look for a second person (one more detection) and add a note if found.
+        threads: torch CPU threads for the articulation and refinement (restored afterwards).
+            One body means tiny tensors, where thread hand-offs cost more than they save:
+            measured 24 ms per refinement step on 1 thread vs 190 ms on 2 on this busy 2-core
+            machine (BENCHMARKS.md). None keeps torch's setting.
     Returns:
         ImageResult (see there).
     Raises:
         FileNotFoundError / ValueError with a one-line message for unreadable input, bad
         intrinsics, or no person in the photo.
     """
-    from kama.articulate import articulate
-    from kama.bodies import load_body
     from kama.detect import detect, load_image
 
     timings = {}
@@ -281,6 +299,19 @@ def fit_image(
     if not inside[conf > 0].all():
         notes.append("part of the body is outside the image: those keypoints are the detector's guesses")
 
+    with _torch_threads(threads if str(device) == "cpu" else None):
+        fit, final = _fit_body(body, model_path, device, p3, p2, conf, K, refine, iterations, timings)
+    return ImageResult(
+        fit=final, articulated=fit, intrinsics=K, intrinsics_source=source, detection=det,
+        keypoints3d=p3, keypoints2d=p2, confidence=conf, image=image, path=str(path),
+        corrected=correction is not None, timings_ms=timings, notes=notes,
+    )
+
+
+def _fit_body(body, model_path, device, p3, p2, conf, K, refine, iterations, timings):
+    from kama.articulate import articulate
+    from kama.bodies import load_body
+
     t0 = time.perf_counter()
     b = body if not isinstance(body, str) else load_body(body, path=model_path, device=device)
     dtype = b.dtype
@@ -297,11 +328,7 @@ def fit_image(
         u = torch.as_tensor(np.nan_to_num(p2), dtype=dtype, device=b.device)
         final = refine_fit(fit, X, c, keypoints2d=u, camera=K, iterations=iterations)
     timings["refine"] = (time.perf_counter() - t0) * 1000
-    return ImageResult(
-        fit=final, articulated=fit, intrinsics=K, intrinsics_source=source, detection=det,
-        keypoints3d=p3, keypoints2d=p2, confidence=conf, image=image, path=str(path),
-        corrected=correction is not None, timings_ms=timings, notes=notes,
-    )
+    return fit, final
 
 
 def _names():
