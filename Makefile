@@ -4,29 +4,40 @@ VENV := .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 STAMP := $(VENV)/.kama-installed
+# Debian packages: the test photo (opencv-doc), the CMU mocap clips (assimp-testmodels) and
+# Mesa's headless OpenGL (EGL) for the renderer.
+DEB_PACKAGES := opencv-doc assimp-testmodels libegl1 libegl-mesa0 libgl1-mesa-dri
+MESSI := /usr/share/doc/opencv-doc/examples/data/messi5.jpg
 
-.PHONY: setup demo test bench clean
+.PHONY: setup system demo test bench clean
 
-setup: $(STAMP)
+setup: system $(STAMP)
 
-# torch is pinned first so nothing pulls a multi-GB CUDA build; anny goes in without its
-# warp-lang dependency (392 MB) because kama skins with its own code (see BENCHMARKS.md).
+system:
+	@missing=""; for p in $(DEB_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing Debian packages:$$missing"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get install -y -q $$missing || { $$SUDO apt-get update -q && $$SUDO apt-get install -y -q $$missing; }; \
+	fi
+
+# torch is pinned first so nothing pulls a multi-GB CUDA build.
 $(STAMP): pyproject.toml Makefile
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PIP) install -q --upgrade pip
 	$(PIP) install -q torch==2.13.0
-	$(PIP) install -q --no-deps anny==0.6.2
-	$(PIP) install -q -e ".[dev]"
+	$(PIP) install -q -e ".[image,dev]" -c constraints.txt
 	@touch $(STAMP)
 
 demo: setup
-	$(VENV)/bin/kama pose-demo -o out/demo
+	$(VENV)/bin/kama fit src/kama/data/sample_keypoints.json -o out/demo
 
 test: setup
 	$(PY) -m pytest -q
 
 bench: setup
 	$(PY) benchmarks/bench_body.py
+	$(PY) benchmarks/bench_articulate.py
 
 clean:
 	rm -rf $(VENV) out
