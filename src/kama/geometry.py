@@ -68,8 +68,12 @@ def weighted_kabsch(
     s = source - s_bar
     t = target - t_bar
     H = torch.einsum("...n,...ni,...nj->...ij", w, t, s)  # cross-covariance (target x source)
-    R = roma.special_procrustes(H)
-    sv = torch.linalg.svdvals(H)
+    # one SVD gives both the rotation (with the determinant fix) and the rank test
+    U, sv, Vh = torch.linalg.svd(H)
+    d = torch.det(U @ Vh)
+    D = torch.ones_like(sv)
+    D[..., 2] = torch.where(d < 0, -1.0, 1.0)
+    R = (U * D.unsqueeze(-2)) @ Vh
     rank_ok = sv[..., 1] > 1e-6 * sv[..., 0].clamp_min(_EPS)
     rank_ok = rank_ok & (sv[..., 0] > 1e-12)
     return R, rank_ok

@@ -1,0 +1,109 @@
+"""Articulation: accuracy of the twist variants and throughput.
+
+    .venv/bin/python benchmarks/bench_articulate.py [--frames 100000]
+
+1. Accuracy on 500 random plausible anny bodies (kama.eval.poses: limb twist on, every main
+   bone posed, random adult shapes, random headings), ground-truth kama26 keypoints:
+   MPVE (root-aligned) and PA-MPJPE (14 joints) for each twist variant, and the same with the
+   body's own joints as keypoints.
+2. Throughput: articulations per second at B = 1 and B = 4096 (float32), keypoints-only and
+   with the full mesh skinned.
+3. `kama fit` on a file of --frames frames: wall time and peak memory (chunked).
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+from common import machine, timeit  # noqa: E402
+
+import kama  # noqa: E402
+from kama.eval.metrics import mpve, pa_mpjpe  # noqa: E402
+from kama.eval.poses import random_pose, random_shape  # noqa: E402
+from kama.keypoints import EVAL14_INDICES  # noqa: E402
+
+VARIANTS = (("top-down", dict(twist="top-down")), ("local (paper order)", dict(twist="local")), ("no twist removal", dict(remove_twist=False)))
+
+
+def accuracy(n: int = 500) -> None:
+    body = kama.load_body("anny", dtype=torch.float32)
+    gen = torch.Generator().manual_seed(0)
+    pose = random_pose(body, n, gen, twist=True, bones="all").float()
+    shape = random_shape(body, n, gen).float()
+    gt = body(pose=pose, shape=shape, keypoint_set="kama26")
+    gt_joints = body(pose=pose, shape=shape, vertices=False, keypoint_set="anny_joints").keypoints
+    ev = list(EVAL14_INDICES)
+    print(f"\n### Twist variants, {n} random plausible bodies with limb twist and random shapes (mm)\n")
+    print("| keypoints | variant | MPVE | PA-MPJPE (14) |")
+    print("|---|---|---|---|")
+    for kset, X in (("kama26 (vertex keypoints)", gt.keypoints), ("anny_joints (true joints)", gt_joints)):
+        for label, kw in VARIANTS:
+            fit = kama.articulate(X, body=body, keypoint_set=kset.split()[0], **kw)
+            v = fit.vertices()
+            root_fit = fit.joints()[:, 0]
+            e_v = mpve(v, gt.vertices, root_fit, gt.joints[:, 0]).mean()
+            kp = body(pose=fit.pose, scale=fit.scale, translation=fit.translation, vertices=False).keypoints
+            e_p = pa_mpjpe(kp[:, ev], gt.keypoints[:, ev]).mean()
+            print(f"| {kset} | {label} | {e_v:.1f} | {e_p:.1f} |")
+
+
+def throughput() -> None:
+    body = kama.load_body("anny", dtype=torch.float32)
+    gen = torch.Generator().manual_seed(1)
+    print("\n### Throughput (float32)\n")
+    print("| B | path | ms / call | articulations / s |")
+    print("|---|---|---|---|")
+    for B in (1, 4096):
+        pose = random_pose(body, B, gen, twist=True, bones="articulated").float()
+        X = body(pose=pose, vertices=False).keypoints + torch.tensor([0.0, 0.0, 4.0])
+        t = timeit(lambda: kama.articulate(X, body=body), min_time=2.0)
+        print(f"| {B} | keypoints only | {t * 1000:.2f} | {B / t:,.0f} |")
+        fit = kama.articulate(X, body=body)
+        t2 = timeit(lambda: (kama.articulate(X, body=body).vertices(chunk_size=512)), min_time=2.0, warmup=1)
+        print(f"| {B} | with full mesh | {t2 * 1000:.2f} | {B / t2:,.0f} |")
+
+
+def big_file(frames: int) -> None:
+    body = kama.load_body("anny", dtype=torch.float32)
+    gen = torch.Generator().manual_seed(2)
+    pose = random_pose(body, 2000, gen, twist=True, bones="articulated").float()
+    X = body(pose=pose, vertices=False).keypoints.numpy() + np.array([0.0, 0.0, 4.0])
+    X = np.concatenate([X] * (frames // 2000 + 1))[:frames]
+    from kama.io import KeypointData, save_keypoints
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = pathlib.Path(tmp) / "big.npz"
+        save_keypoints(path, KeypointData(keypoints=X, confidence=np.ones(X.shape[:2])))
+        kama_bin = pathlib.Path(sys.executable).parent / "kama"
+        cmd = ["/usr/bin/time", "-v", str(kama_bin), "fit", str(path), "-o", str(pathlib.Path(tmp) / "out"), "--meshes", "1"]
+        t0 = time.time()
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        dt = time.time() - t0
+        peak = next((line.split(":")[1].strip() for line in res.stderr.splitlines() if "Maximum resident" in line), "?")
+        print(f"\n### kama fit on {frames:,} frames: {dt:.1f} s wall ({frames / dt:,.0f} frames/s incl. start-up and writing), "
+              f"peak RSS {int(peak) / 1024:.0f} MB (exit {res.returncode})")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--frames", type=int, default=100_000)
+    ap.add_argument("--skip-accuracy", action="store_true")
+    args = ap.parse_args()
+    print(f"machine: {machine()}")
+    if not args.skip_accuracy:
+        accuracy()
+    throughput()
+    big_file(args.frames)
+
+
+if __name__ == "__main__":
+    main()
