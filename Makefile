@@ -9,7 +9,7 @@ STAMP := $(VENV)/.kama-installed
 DEB_PACKAGES := opencv-doc assimp-testmodels libegl1 libegl-mesa0 libgl1-mesa-dri
 MESSI := /usr/share/doc/opencv-doc/examples/data/messi5.jpg
 
-.PHONY: setup system demo test bench clean
+.PHONY: setup system demo sample test bench clean
 
 setup: system $(STAMP)
 
@@ -30,7 +30,11 @@ $(STAMP): pyproject.toml Makefile
 	@touch $(STAMP)
 
 demo: setup
-	$(VENV)/bin/kama fit src/kama/data/sample_keypoints.json -o out/demo
+	$(VENV)/bin/kama image $(MESSI) -o out/demo --report
+	@echo "look at out/demo/overlay.png (the mesh over the photo), side.png and keypoints.png"
+
+sample: setup
+	$(VENV)/bin/kama fit src/kama/data/sample_keypoints.json -o out/sample
 
 test: setup
 	$(PY) -m pytest -q
