@@ -8,7 +8,7 @@ import logging
 import sys
 
 # each command lives in kama.commands.<module> with add_parser(subparsers) and run(args) -> int
-COMMANDS = ["fit", "bodies", "keypoints_cmd", "pose_demo", "image", "eval"]
+COMMANDS = ["fit", "bodies", "keypoints_cmd", "pose_demo", "image", "eval", "prior"]
 
 
 class CLIError(Exception):
