@@ -53,7 +53,7 @@ class RefineWeights:
     w3d: float = 2.0e4
     w_pose: float = 0.5
     w_shape: float = 0.5
-    limit_weight: float = 20.0
+    limit_weight: float = 1000.0
 
     @classmethod
     def paper(cls) -> "RefineWeights":
