@@ -168,3 +168,21 @@ def test_fit_save_and_export(anny64, gt, tmp_path):
     v = fit.vertices([1])[0].numpy()
     mesh = trimesh.load(tmp_path / "m.ply", process=False)
     assert np.abs(mesh.vertices - v).max() < 1e-5
+
+
+def test_twist_removal_beats_keeping_it_on_random_plausible_bodies(anny32):
+    """200 random plausible poses with limb twist and random shapes, ground-truth kama26."""
+    from kama.eval.poses import random_pose, random_shape
+
+    body = anny32
+    gen = torch.Generator().manual_seed(0)
+    pose = random_pose(body, 200, gen, twist=True, bones="all").float()
+    shape = random_shape(body, 200, gen).float()
+    gt = body(pose=pose, shape=shape)
+    err = {}
+    for label, kw in (("removed", {}), ("kept", {"remove_twist": False}), ("local", {"twist": "local"})):
+        fit = kama.articulate(gt.keypoints, body=body, **kw)
+        v = fit.vertices()
+        root = fit.joints()[:, :1]
+        err[label] = ((v - root) - (gt.vertices - gt.joints[:, :1])).norm(dim=-1).mean().item()
+    assert err["removed"] < err["kept"] < err["local"], err
