@@ -19,6 +19,8 @@ from kama.eval.poses import (
     self_collisions,
     swing_twist,
 )
+from kama.eval.data import TEST_SETS, TestSet, make_test_set
+from kama.eval.table import METHODS, EvalConfig, Method, run_table, to_markdown
 from kama.eval.metrics import (
     mpjpe,
     mpve,
@@ -29,6 +31,14 @@ from kama.eval.metrics import (
 )
 
 __all__ = [
+    "TEST_SETS",
+    "TestSet",
+    "make_test_set",
+    "METHODS",
+    "EvalConfig",
+    "Method",
+    "run_table",
+    "to_markdown",
     "NOISE_LEVELS",
     "NoiseModel",
     "apply_noise",

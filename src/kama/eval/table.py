@@ -19,6 +19,7 @@ measured time is added to their refinement time.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -226,6 +227,22 @@ def run_methods(
     return results
 
 
+class NoPosePrior:
+    """A pose prior that contributes nothing, so that refine() (which loads the body's shipped
+    prior when given None) runs with the joint-limit penalty alone. Its "mean pose" is zero, so
+    the SMPLify rows then start from the zero pose."""
+
+    weights = torch.ones(1)
+    means = torch.zeros(1, 0)
+    bone_names: list = []
+
+    def to(self, *args, **kwargs) -> "NoPosePrior":
+        return self
+
+    def pose_nll(self, pose: torch.Tensor, joint_names=None) -> torch.Tensor:
+        return pose.new_zeros(pose.shape[0])
+
+
 def _warm_up(body: SkinnedBody, pose_prior) -> None:
     """One tiny call of each code path so that one-off setup (plans, caches) is not timed."""
     from kama.refine import refine
@@ -253,7 +270,7 @@ class EvalConfig:
         return ["gt"] + [n for n in self.noise if n != "gt"]
 
 
-def run_table(config: EvalConfig, body: SkinnedBody | str | None = None, pose_prior="shipped") -> dict:
+def run_table(config: EvalConfig, body: SkinnedBody | str | None = None, pose_prior="shipped", weights=None) -> dict:
     """Run the whole table.
 
     Args:
@@ -261,11 +278,12 @@ def run_table(config: EvalConfig, body: SkinnedBody | str | None = None, pose_pr
         body: the body (default anny).
         pose_prior: "shipped" (the body's shipped GMM prior if any), None (joint limits only),
             a path, or a GMMPosePrior.
+        weights: RefineWeights for every refine row (None: refine's defaults).
     Returns:
         JSON-ready dict: {"config", "prior", "machine", "methods", "results": [{set, noise,
         method, metrics...}], "inputs": [{set, noise, ...}]}.
     """
-    from kama.refine.optimize import DATA_DIR, load_pose_prior
+    from kama.refine.optimize import DATA_DIR, RefineWeights, load_pose_prior
 
     body = load_body() if body is None else load_body(body) if isinstance(body, str) else body
     methods = get_methods(config.methods)
@@ -283,14 +301,16 @@ def run_table(config: EvalConfig, body: SkinnedBody | str | None = None, pose_pr
         if prior is not None:
             prior_name = f"shipped: {(DATA_DIR / f'pose_prior_{body.name}.npz').name}"
     elif pose_prior is None:
-        prior = None
+        prior = NoPosePrior()
     elif isinstance(pose_prior, str):
         prior = load_pose_prior(body, pose_prior)
         prior_name = pose_prior
     else:
         prior = pose_prior
         prior_name = "given"
-    if prior is None and any(m.refine and m.refine["init"] == "mean" for m in methods):
+    if prior is None:
+        prior = NoPosePrior()
+    if isinstance(prior, NoPosePrior) and any(m.refine and m.refine["init"] == "mean" for m in methods):
         log.warning("no pose prior: the SMPLify rows start from the zero pose (same start as 'without initialisation')")
 
     t_start = time.perf_counter()
@@ -302,7 +322,7 @@ def run_table(config: EvalConfig, body: SkinnedBody | str | None = None, pose_pr
             inp = noisy_input(ts, level, config.seed)
             inputs.append({"set": set_name, "noise": level, **_input_summary(ts, inp)})
             log.info("eval: %s / %s: %d frames, %d methods", set_name, level, len(ts), len(methods))
-            rows = run_methods(body, ts, inp, methods, config.iterations, batch, prior)
+            rows = run_methods(body, ts, inp, methods, config.iterations, batch, prior, weights)
             for m in methods:
                 results.append({"set": set_name, "noise": level, "method": m.key, **rows[m.key]})
     return {
@@ -310,6 +330,7 @@ def run_table(config: EvalConfig, body: SkinnedBody | str | None = None, pose_pr
             "sets": list(config.sets), "noise": config.levels(), "size": config.size, "seed": config.seed,
             "iterations": config.iterations, "batch_size": batch, "body": body.name,
             "torch_threads": torch.get_num_threads(), **config.extra,
+            "refine_weights": dataclasses.asdict(weights or RefineWeights()),
         },
         "prior": prior_name,
         "machine": machine_description(),
