@@ -56,6 +56,7 @@ class _Plan:
     children: list[list[int]]
     rest: torch.Tensor  # (K, 3) rest keypoints, mean shape, zero pose
     drives: dict[int, list[tuple[int, float]]]  # keypoint -> [(bone index, fraction)]
+    active: list[int]  # the bones that rotate (root first)
 
 
 _PLANS: dict[tuple[int, str, torch.dtype, str], _Plan] = {}
@@ -89,7 +90,8 @@ def _plan(body: SkinnedBody, keypoint_set: str) -> _Plan:
     while i < len(order):
         order.extend(children[order[i]])
         i += 1
-    plan = _Plan(order=order, parents=list(kp.parents), children=children, rest=rest, drives=drives)
+    active = [0] + sorted({b for entries in drives.values() for b, _ in entries} - {0})
+    plan = _Plan(order=order, parents=list(kp.parents), children=children, rest=rest, drives=drives, active=active)
     _PLANS[key] = plan
     return plan
 
@@ -250,9 +252,11 @@ def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode):
         if k in plan.drives:
             local[k] = R_loc
 
-    # local rotations -> body bones
+    # local rotations -> body bones; only the driven bones rotate, so the body's keypoints come
+    # from its reduced model over those bones (exact, see SkinnedBody.reduced_keypoints)
     J = body.num_joints
-    R_body = torch.eye(3, dtype=dtype, device=device).repeat(B, J, 1, 1)
+    active = plan.active
+    R_act = torch.eye(3, dtype=dtype, device=device).repeat(B, len(active), 1, 1)
     pose = torch.zeros(B, J, 3, dtype=dtype, device=device)
     for k, entries in plan.drives.items():
         if k not in local:
@@ -260,10 +264,8 @@ def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode):
         rv = roma.rotmat_to_rotvec(local[k])
         for bone, fraction in entries:
             pose[:, bone] = fraction * rv
-            R_body[:, bone] = local[k] if fraction == 1.0 else roma.rotvec_to_rotmat(fraction * rv)
-
-    out = body(pose=R_body, pose_is_rotmat=True, vertices=False, keypoint_set=keypoint_set)
-    model_kp = out.keypoints
+            R_act[:, active.index(bone)] = local[k] if fraction == 1.0 else roma.rotvec_to_rotmat(fraction * rv)
+    model_kp = body.reduced_keypoints(active, R_act, keypoint_set)
     n_valid = valid.sum(1)
     scale, trans = similarity_fit(model_kp, x, c)
     # one valid point fixes the translation only: keep the body's own size there

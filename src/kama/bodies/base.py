@@ -242,6 +242,7 @@ class SkinnedBody(torch.nn.Module):
             s: {k: fn(v) for k, v in m.items() if k in base_keys} for s, m in self._moments.items()
         }
         self._mean_state_cache = None
+        self.__dict__.pop("_reduced_plans", None)
         return self
 
     def keypoint_regressor(self, keypoint_set: str = "kama26") -> torch.Tensor:
@@ -463,6 +464,100 @@ class SkinnedBody(torch.nn.Module):
         if len(sizes) > 1 and not (len(sizes) == 2 and 1 in sizes):
             raise ValueError(f"inconsistent batch sizes {sorted(sizes)} in pose/shape/scale/translation")
         return max(sizes) if sizes else 1
+
+    # ------------------------------------------------- reduced keypoint model
+    def reduced_keypoints(self, active: Sequence[int], rotations: torch.Tensor, keypoint_set: str = "kama26") -> torch.Tensor:
+        """Keypoints of the mean-shape body when only the `active` bones rotate (exact).
+
+        Every other bone keeps zero rotation, so it moves rigidly with its nearest active
+        ancestor; its skin moments fold into that ancestor's. What remains is forward
+        kinematics over the active bones alone (about 20 instead of anny's 104), which is what
+        the articulation needs at its throughput.
+
+        Args:
+            active: bone indices that rotate (the root is always included).
+            rotations: (B, len(active), 3, 3) their parent-relative rotations, in `active` order.
+        Returns:
+            (B, K, 3) keypoints (before scale and translation).
+        """
+        plan = self._reduced_plan(tuple(int(a) for a in active), keypoint_set)
+        order, qpos, e, alpha, beta, h0, pos_of = plan
+        B = rotations.shape[0]
+        R = rotations[:, pos_of]  # into the plan's topological order
+        G = [None] * len(order)
+        P = [None] * len(order)
+        for i in range(len(order)):
+            q = qpos[i]
+            if q < 0:
+                G[i] = R[:, i]
+                P[i] = h0.expand(B, 3)
+            else:
+                G[i] = G[q] @ R[:, i]
+                P[i] = P[q] + (G[q] @ e[i].unsqueeze(-1)).squeeze(-1)
+        Gs = torch.stack(G, 1)  # (B, A, 3, 3)
+        Ps = torch.stack(P, 1)  # (B, A, 3)
+        return torch.einsum("ka,bad->bkd", alpha, Ps) + torch.einsum("baxy,kay->bkx", Gs, beta)
+
+    def _reduced_plan(self, active: tuple, keypoint_set: str):
+        cache = self.__dict__.setdefault("_reduced_plans", {})
+        key = (active, keypoint_set, self.dtype, str(self.device))
+        if key in cache:
+            return cache[key]
+        J = self.num_joints
+        act = set(active) | {0}
+        order = [j for j in range(J) if j in act]  # parents precede children in bone order
+        pos = {j: i for i, j in enumerate(order)}
+        with torch.no_grad():
+            coeffs, h, A = self._mean_state()
+            h = h[0].double()
+            A = torch.eye(3, dtype=torch.float64).expand(J, 3, 3) if A is None else A[0].double()
+            A_off = A.clone()
+            if self.root_offsets_unaligned:
+                A_off[0] = torch.eye(3, dtype=torch.float64)
+            self._check_set(keypoint_set)
+            K = len(get_keypoint_set(keypoint_set).names)
+            a = torch.zeros(K, J, dtype=torch.float64)
+            if keypoint_set in self._joint_sets:  # keypoint k is joint idx[k]: a one-hot, no skin
+                a[torch.arange(K), self._joint_sets[keypoint_set].cpu()] = 1.0
+                m = torch.zeros(K, J, 3, dtype=torch.float64)
+            else:
+                mom = self._moments[keypoint_set]
+                m = self._dense_m(
+                    {k: v.double() if v.is_floating_point() else v for k, v in mom.items() if k in ("k", "c", "a", "n0", "nS")},
+                    coeffs[:1].double(), h[None], K, J,
+                )[0]  # (K, J, 3)
+                a[mom["k"].cpu(), mom["c"].cpu()] = mom["a"].double().cpu()
+            m, A, A_off, h = m.cpu(), A.cpu(), A_off.cpu(), h.cpu()
+            # nearest active strict ancestor q(c) and e_c = sum over the path q -> c of A_off d
+            q_of = [-1] * J
+            e = torch.zeros(J, 3, dtype=torch.float64)
+            for c in range(1, J):
+                p = self.parents[c]
+                d = A_off[p] @ (h[c] - h[p])
+                if p in act:
+                    q_of[c], e[c] = p, d
+                else:
+                    q_of[c], e[c] = q_of[p], e[p] + d
+            alpha = torch.zeros(K, len(order), dtype=torch.float64)
+            beta = torch.zeros(K, len(order), 3, dtype=torch.float64)
+            for c in range(J):
+                Am = (A[c] @ m[:, c].T).T  # (K, 3)
+                if c in act:
+                    alpha[:, pos[c]] += a[:, c]
+                    beta[:, pos[c]] += Am
+                else:
+                    i = pos[q_of[c]]
+                    alpha[:, i] += a[:, c]
+                    beta[:, i] += a[:, c : c + 1] * e[c] + Am
+            qpos = [-1 if j == 0 else pos[q_of[j]] for j in order]
+            e_act = e[order]
+            pos_of = torch.tensor([list(active).index(j) if j in active else -1 for j in order])
+            if (pos_of < 0).any():  # the root was not listed: it gets no rotation input
+                raise ValueError("reduced_keypoints needs the root (bone 0) among the active bones")
+        cast = dict(dtype=self.dtype, device=self.device)
+        plan = (order, qpos, e_act.to(**cast), alpha.to(**cast), beta.to(**cast), h[0].to(**cast), pos_of.to(self.device))
+        cache[key] = plan
+        return plan
 
     def rest_keypoints(self, keypoint_set: str = "kama26", shape: torch.Tensor | None = None) -> torch.Tensor:
         """(B, K, 3) keypoints of the zero-pose body (the reference pose), metres."""
