@@ -58,6 +58,15 @@ class _Plan:
     drives: dict[int, list[tuple[int, float]]]  # keypoint -> [(bone index, fraction)]
     active: list[int]  # the bones that rotate (root first)
 
+    def drive_index(self, device, dtype):
+        """(source keypoint, bone, fraction) of every driven bone, as tensors."""
+        rows = [(k, b, f) for k, entries in self.drives.items() for b, f in entries]
+        return (
+            torch.tensor([r[0] for r in rows], dtype=torch.long, device=device),
+            torch.tensor([r[1] for r in rows], dtype=torch.long, device=device),
+            torch.tensor([r[2] for r in rows], dtype=dtype, device=device),
+        )
+
 
 _PLANS: dict[tuple[int, str, torch.dtype, str], _Plan] = {}
 
@@ -207,65 +216,101 @@ def articulate(
     )
 
 
-@torch.no_grad()
-def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode):
-    B, K = c.shape
-    dtype, device = x.dtype, x.device
-    eye = torch.eye(3, dtype=dtype, device=device).expand(B, 3, 3)
-    rest = plan.rest.to(device=device, dtype=dtype)
-    G_final: list[torch.Tensor | None] = [None] * K  # twist-free global rotations
-    G_raw: list[torch.Tensor | None] = [None] * K  # raw estimates (for twist="local")
-    local: dict[int, torch.Tensor] = {}
+@dataclass
+class _Level:
+    """The keypoints of one tree depth that have children, split by rule, as index tensors."""
 
+    one_k: torch.Tensor  # (n1,) one-child keypoints
+    one_child: torch.Tensor  # (n1,)
+    one_parent: torch.Tensor  # (n1,) parent keypoint, or K (the identity slot) for a root
+    multi_k: torch.Tensor  # (n2,)
+    multi_nbr: torch.Tensor  # (n2, N) neighbourhood (parent, k, children), padded with K
+    multi_kids: torch.Tensor  # (n2, N) bool: which neighbourhood columns are children
+    multi_parent: torch.Tensor  # (n2,)
+
+
+def _levels(plan: _Plan, K: int) -> list[_Level]:
+    if getattr(plan, "_level_cache", None) is not None:
+        return plan._level_cache
+    depth = [0] * K
     for k in plan.order:
         p = plan.parents[k]
-        Gp = eye if p < 0 else G_final[p]
-        Gp_raw = eye if p < 0 else G_raw[p]
-        kids = plan.children[k]
-        if not kids:
-            G_final[k] = Gp
-            G_raw[k] = Gp_raw
-            continue
-        vk = valid[:, k]
-        if len(kids) == 1:
-            ch = kids[0]
-            ok = vk & valid[:, ch]
-            v_rest = (rest[ch] - rest[k]).expand(B, 3)
-            v_obs = x[:, ch] - x[:, k]
-            R_loc, G, G_r = _one_child(mode, v_rest, v_obs, ok, Gp, Gp_raw)
-        else:
-            nbr = ([p] if p >= 0 else []) + [k] + list(kids)
-            w = c[:, nbr]
-            theta, rank_ok = weighted_kabsch(rest[nbr].expand(B, -1, 3), x[:, nbr], w)
-            # fallback where the neighbourhood does not fix a rotation: mean child direction
-            wk = c[:, kids] * vk.unsqueeze(1).to(dtype)
-            wsum = wk.sum(1, keepdim=True)
-            v_obs = ((x[:, kids] - x[:, k : k + 1]) * wk.unsqueeze(-1)).sum(1) / wsum.clamp_min(1e-12)
-            v_rest = ((rest[kids] - rest[k]).unsqueeze(0) * wk.unsqueeze(-1)).sum(1) / wsum.clamp_min(1e-12)
-            ok_one = wsum.squeeze(1) > 0
-            R1, G1, G1r = _one_child(mode if mode != "local" else "top-down", v_rest, v_obs, ok_one, Gp, Gp_raw)
-            use_k = rank_ok.view(B, 1, 1)
+        depth[k] = 0 if p < 0 else depth[p] + 1
+    width = max((len(ch) + 2 for ch in plan.children if len(ch) > 1), default=1)
+    levels = []
+    for d in range(max(depth) + 1):
+        ks = [k for k in plan.order if depth[k] == d and plan.children[k]]
+        one = [k for k in ks if len(plan.children[k]) == 1]
+        multi = [k for k in ks if len(plan.children[k]) > 1]
+        nbr, kids = [], []
+        for k in multi:
+            p = plan.parents[k]
+            row = ([p] if p >= 0 else []) + [k] + plan.children[k]
+            nbr.append(row + [K] * (width - len(row)))
+            kids.append([i >= len(row) - len(plan.children[k]) and i < len(row) for i in range(width)])
+        par = lambda k: plan.parents[k] if plan.parents[k] >= 0 else K  # noqa: E731
+        levels.append(
+            _Level(
+                one_k=torch.tensor(one, dtype=torch.long),
+                one_child=torch.tensor([plan.children[k][0] for k in one], dtype=torch.long),
+                one_parent=torch.tensor([par(k) for k in one], dtype=torch.long),
+                multi_k=torch.tensor(multi, dtype=torch.long),
+                multi_nbr=torch.tensor(nbr, dtype=torch.long).reshape(len(multi), width),
+                multi_kids=torch.tensor(kids, dtype=torch.bool).reshape(len(multi), width),
+                multi_parent=torch.tensor([par(k) for k in multi], dtype=torch.long),
+            )
+        )
+    plan._level_cache = levels
+    return levels
+
+
+@torch.no_grad()
+def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode):
+    """One batch of frames. The tree is walked depth by depth; all keypoints of a depth that
+    follow the same rule are computed together (a handful of batched operations per depth)."""
+    B, K = c.shape
+    dtype, device = x.dtype, x.device
+    # a padding slot K: the identity rotation for roots' parents, a weightless dummy point
+    pad = lambda t, v: torch.cat([t, torch.full_like(t[:, :1], v)], 1)  # noqa: E731
+    xp, cp, vp = pad(x, 0.0), pad(c, 0.0), pad(valid, False)
+    rest = plan.rest.to(device=device, dtype=dtype)
+    rest = torch.cat([rest, torch.zeros_like(rest[:1])])
+    eye = torch.eye(3, dtype=dtype, device=device)
+    G_final = eye.repeat(B, K + 1, 1, 1)  # twist-free global rotations
+    G_raw = G_final.clone()  # raw estimates (twist="local")
+    L = eye.repeat(B, K + 1, 1, 1)  # local rotations
+
+    for lev in _levels(plan, K):
+        if len(lev.one_k):
+            k, ch, p = lev.one_k.to(device), lev.one_child.to(device), lev.one_parent.to(device)
+            ok = vp[:, k] & vp[:, ch]
+            v_rest = (rest[ch] - rest[k]).expand(B, -1, 3)
+            R_loc, G, G_r = _one_child(mode, v_rest, xp[:, ch] - xp[:, k], ok, G_final[:, p], G_raw[:, p])
+            G_final[:, k], G_raw[:, k], L[:, k] = G, G_r, R_loc
+        if len(lev.multi_k):
+            k, nbr, p = lev.multi_k.to(device), lev.multi_nbr.to(device), lev.multi_parent.to(device)
+            kids = lev.multi_kids.to(device)
+            Gp, Gp_raw = G_final[:, p], G_raw[:, p]
+            theta, rank_ok = weighted_kabsch(rest[nbr].expand(B, -1, -1, 3), xp[:, nbr], cp[:, nbr])
+            # where the neighbourhood does not fix a rotation: one-child rule on the mean child
+            wk = cp[:, nbr] * kids * vp[:, k].unsqueeze(-1)
+            wsum = wk.sum(-1, keepdim=True)
+            v_obs = ((xp[:, nbr] - xp[:, k].unsqueeze(2)) * wk.unsqueeze(-1)).sum(2) / wsum.clamp_min(1e-12)
+            v_rest = ((rest[nbr] - rest[k].unsqueeze(1)).unsqueeze(0) * wk.unsqueeze(-1)).sum(2) / wsum.clamp_min(1e-12)
+            _, G1, G1r = _one_child(mode if mode != "local" else "top-down", v_rest, v_obs, wsum.squeeze(-1) > 0, Gp, Gp_raw)
+            use_k = rank_ok[..., None, None]
             G = torch.where(use_k, theta, G1)
-            G_r = torch.where(use_k, theta, G1r)
-            R_loc = Gp.transpose(-1, -2) @ G
-        G_final[k], G_raw[k] = G, G_r
-        if k in plan.drives:
-            local[k] = R_loc
+            G_final[:, k], G_raw[:, k] = G, torch.where(use_k, theta, G1r)
+            L[:, k] = Gp.transpose(-1, -2) @ G
 
     # local rotations -> body bones; only the driven bones rotate, so the body's keypoints come
     # from its reduced model over those bones (exact, see SkinnedBody.reduced_keypoints)
-    J = body.num_joints
-    active = plan.active
-    R_act = torch.eye(3, dtype=dtype, device=device).repeat(B, len(active), 1, 1)
-    pose = torch.zeros(B, J, 3, dtype=dtype, device=device)
-    for k, entries in plan.drives.items():
-        if k not in local:
-            continue
-        rv = roma.rotmat_to_rotvec(local[k])
-        for bone, fraction in entries:
-            pose[:, bone] = fraction * rv
-            R_act[:, active.index(bone)] = local[k] if fraction == 1.0 else roma.rotvec_to_rotmat(fraction * rv)
-    model_kp = body.reduced_keypoints(active, R_act, keypoint_set)
+    src, bones, frac = plan.drive_index(device, dtype)
+    rv = roma.rotmat_to_rotvec(L[:, src])  # (B, n, 3)
+    pose = torch.zeros(B, body.num_joints, 3, dtype=dtype, device=device)
+    pose[:, bones] = frac.unsqueeze(-1) * rv
+    R_act = roma.rotvec_to_rotmat(pose[:, plan.active])
+    model_kp = body.reduced_keypoints(plan.active, R_act, keypoint_set)
     n_valid = valid.sum(1)
     scale, trans = similarity_fit(model_kp, x, c)
     # one valid point fixes the translation only: keep the body's own size there
@@ -281,10 +326,9 @@ def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode):
 
 
 def _one_child(mode, v_rest, v_obs, ok, Gp, Gp_raw):
-    """Local rotation, final global and raw global rotation for a one-child keypoint."""
-    B = v_rest.shape[0]
-    eye = torch.eye(3, dtype=v_rest.dtype, device=v_rest.device).expand(B, 3, 3)
-    okm = ok.view(B, 1, 1)
+    """Local, final global and raw global rotation for one-child keypoints (any leading dims)."""
+    eye = torch.eye(3, dtype=v_rest.dtype, device=v_rest.device).expand(*v_rest.shape[:-1], 3, 3)
+    okm = ok[..., None, None]
     if mode == "top-down":
         R_loc = minimal_rotation(v_rest, (Gp.transpose(-1, -2) @ v_obs.unsqueeze(-1)).squeeze(-1))
         R_loc = torch.where(okm, R_loc, eye)

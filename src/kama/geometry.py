@@ -31,22 +31,32 @@ def minimal_rotation(v_from: torch.Tensor, v_to: torch.Tensor) -> torch.Tensor:
     """(..., 3, 3) the rotation of smallest angle taking direction v_from onto v_to.
 
     Zero-length inputs give the identity; anti-parallel ones a half turn about an axis
-    perpendicular to v_from.
+    perpendicular to v_from. Written as R = I + [v]x + [v]x^2 / (1 + c) with v = a x b,
+    c = a . b (unit a, b): a few elementwise operations, no trigonometry.
     """
-    a = v_from / v_from.norm(dim=-1, keepdim=True).clamp_min(_EPS)
-    b = v_to / v_to.norm(dim=-1, keepdim=True).clamp_min(_EPS)
-    valid = (v_from.norm(dim=-1) > _EPS) & (v_to.norm(dim=-1) > _EPS)
-    cross = torch.linalg.cross(a, b)
-    dot = (a * b).sum(-1, keepdim=True)
-    q = torch.cat([cross, 1.0 + dot], dim=-1)  # unnormalised half-angle quaternion
-    opposite = (1.0 + dot).squeeze(-1) < 1e-7
-    q_opposite = torch.cat([_any_perpendicular(a), torch.zeros_like(dot)], dim=-1)
-    q = torch.where(opposite.unsqueeze(-1), q_opposite, q)
-    identity = torch.zeros_like(q)
-    identity[..., 3] = 1.0
-    q = torch.where(valid.unsqueeze(-1), q, identity)
-    q = q / q.norm(dim=-1, keepdim=True).clamp_min(_EPS)
-    return roma.unitquat_to_rotmat(q)
+    na = v_from.norm(dim=-1, keepdim=True)
+    nb = v_to.norm(dim=-1, keepdim=True)
+    a = v_from / na.clamp_min(_EPS)
+    b = v_to / nb.clamp_min(_EPS)
+    v = torch.linalg.cross(a, b)
+    c = (a * b).sum(-1, keepdim=True)
+    zero = torch.zeros_like(c)
+    vx = torch.stack(
+        [
+            torch.cat([zero, -v[..., 2:3], v[..., 1:2]], -1),
+            torch.cat([v[..., 2:3], zero, -v[..., 0:1]], -1),
+            torch.cat([-v[..., 1:2], v[..., 0:1], zero], -1),
+        ],
+        -2,
+    )
+    eye = torch.eye(3, dtype=a.dtype, device=a.device).expand_as(vx)
+    opposite = c < -1.0 + 1e-7
+    R = eye + vx + (vx @ vx) / torch.where(opposite, torch.ones_like(c), 1.0 + c).unsqueeze(-1)
+    n = _any_perpendicular(a)
+    half_turn = 2.0 * n.unsqueeze(-1) * n.unsqueeze(-2) - eye
+    R = torch.where(opposite.unsqueeze(-1), half_turn, R)
+    valid = ((na > _EPS) & (nb > _EPS)).unsqueeze(-1)
+    return torch.where(valid, R, eye)
 
 
 def weighted_kabsch(
@@ -67,7 +77,7 @@ def weighted_kabsch(
     t_bar = (w.unsqueeze(-1) * target).sum(-2, keepdim=True) / wsum.unsqueeze(-1)
     s = source - s_bar
     t = target - t_bar
-    H = torch.einsum("...n,...ni,...nj->...ij", w, t, s)  # cross-covariance (target x source)
+    H = (w.unsqueeze(-1) * t).transpose(-1, -2) @ s  # cross-covariance (target x source)
     # one SVD gives both the rotation (with the determinant fix) and the rank test
     U, sv, Vh = torch.linalg.svd(H)
     d = torch.det(U @ Vh)

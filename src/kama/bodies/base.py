@@ -496,7 +496,9 @@ class SkinnedBody(torch.nn.Module):
                 P[i] = P[q] + (G[q] @ e[i].unsqueeze(-1)).squeeze(-1)
         Gs = torch.stack(G, 1)  # (B, A, 3, 3)
         Ps = torch.stack(P, 1)  # (B, A, 3)
-        return torch.einsum("ka,bad->bkd", alpha, Ps) + torch.einsum("baxy,kay->bkx", Gs, beta)
+        # sum_a alpha_ka P_a + G_a beta_ka, as two matrix products
+        rotated = Gs.permute(0, 2, 1, 3).reshape(B, 3, -1) @ beta.permute(1, 2, 0).reshape(-1, beta.shape[0])
+        return alpha @ Ps + rotated.transpose(1, 2)
 
     def _reduced_plan(self, active: tuple, keypoint_set: str):
         cache = self.__dict__.setdefault("_reduced_plans", {})
