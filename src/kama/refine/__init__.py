@@ -39,3 +39,15 @@ def __getattr__(name: str):
 
         return getattr(optimize, name)
     raise AttributeError(f"module 'kama.refine' has no attribute {name!r}")
+
+
+class _CallableModule(__import__("types").ModuleType):
+    """`kama.refine(...)` runs the refinement while `kama.refine.prior` etc. stay submodules."""
+
+    def __call__(self, *args, **kwargs):
+        from kama.refine.optimize import refine as _refine
+
+        return _refine(*args, **kwargs)
+
+
+__import__("sys").modules[__name__].__class__ = _CallableModule
