@@ -1,6 +1,5 @@
 """CMU mocap -> anny poses: the time-block split, the keypoint mapping and the conversion."""
 
-import pathlib
 
 import numpy as np
 import pytest

@@ -3,8 +3,9 @@
     kama prior build --out src/kama/data/pose_prior_anny.npz \\
                      --shape-out src/kama/data/shape_prior_anny.npz
 
-reproduces the shipped files (same arrays for the same arguments; the defaults are the shipped
-settings). `kama prior eval` prints the held-out figures of BENCHMARKS.md ("Pose prior").
+reproduces the shipped files (bit-identical arrays for the same arguments, code and thread
+count; the defaults are the shipped settings). `kama prior eval` prints the held-out figures
+of BENCHMARKS.md ("Pose prior").
 """
 
 from __future__ import annotations
@@ -142,6 +143,8 @@ def add_parser(sub):
     b.add_argument("--reg-covar", type=float, default=mocap.PRIOR_REG_COVAR, help="covariance floor, radians^2")
     b.add_argument("--shape-out", default=None, help="also write the anny shape prior (.npz) here")
     b.add_argument("--shape-samples", type=int, default=SHAPE_SAMPLES, help="shape distribution samples")
+    b.add_argument("--threads", type=int, default=1,
+                   help="torch CPU threads (default 1: the arrays are reproducible at a fixed thread count)")
     b.set_defaults(func=run_build)
 
     e = actions.add_parser("eval", help="held-out nll figures of a pose prior")
@@ -149,6 +152,7 @@ def add_parser(sub):
     e.add_argument("--clips", nargs="+", default=None, metavar="PATH", help="BVH clips (default: the CMU clips)")
     e.add_argument("--step", type=int, default=mocap.PRIOR_STEP, help="use every STEP-th mocap frame")
     e.add_argument("--json", action="store_true", help="print the figures as JSON")
+    e.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     e.set_defaults(func=run_eval)
     p.set_defaults(func=lambda args: (p.print_help(), 0)[1])
 
@@ -162,7 +166,30 @@ def _check_out(path: str) -> pathlib.Path:
     return out
 
 
+class _Threads:
+    """Run with a fixed torch thread count, restored afterwards. Floating-point reductions
+    depend on the thread count (1e-8 differences in the fitted prior between 1 and 2 threads),
+    and on a busy 2-core machine one thread is also about 8x faster."""
+
+    def __init__(self, n: int) -> None:
+        if not isinstance(n, int) or n < 1:
+            raise ValueError(f"--threads must be >= 1, got {n!r}")
+        self.n = n
+
+    def __enter__(self):
+        self.old = torch.get_num_threads()
+        torch.set_num_threads(self.n)
+
+    def __exit__(self, *exc):
+        torch.set_num_threads(self.old)
+
+
 def run_build(args) -> int:
+    with _Threads(args.threads):
+        return _build(args)
+
+
+def _build(args) -> int:
     out = _check_out(args.out)
     shape_out = _check_out(args.shape_out) if args.shape_out else None
     if args.components < 1:
@@ -190,6 +217,11 @@ def run_build(args) -> int:
 
 
 def run_eval(args) -> int:
+    with _Threads(args.threads):
+        return _eval(args)
+
+
+def _eval(args) -> int:
     from kama.bodies import load_body
     from kama.refine.prior import GMMPosePrior
 

@@ -9,11 +9,17 @@ Pipeline, per clip (all batched over frames):
    joint's global rotation. Both CMU and anny have the head upright and facing -z at zero pose,
    so this carries the head's nod and turn into the articulation (the eyes get confidence 1).
 3. `kama.articulate(..., keypoint_set="anny_joints")`: closed form, per-frame scale.
-4. A short refinement on the 3D keypoints plus anny's soft joint limits (no pose prior, so the
-   data never depends on the prior being built from it), which lets the clavicles, spine and
-   pelvis bones move off the articulation's even split. Run by `refine_to_keypoints` here,
-   not by kama.refine.optimize.refine, so that the shipped prior's data depends only on this
-   module and the joint limits.
+4. A short refinement (`refine_to_keypoints`, 60 Adam steps) on the keypoint tree's bone
+   *directions* plus anny's soft joint limits and no pose prior (the data must not depend on the
+   prior built from it). It lets the clavicles, spine and pelvis bones move off the
+   articulation's rigid neck / root frames: the neck -> shoulder directions go from 26 to
+   1.3 degrees mean error (BENCHMARKS.md, "Pose prior"). It runs here, not through
+   kama.refine.optimize.refine, so that the shipped prior depends only on this module, the
+   articulation and the joint limits.
+
+Timing: with one torch thread, ~0.5 s (articulation) / ~11 s (with the refinement) for the 715
+train frames at step 4; torch's default threads on a busy 2-core machine are several times
+slower (see `kama prior build --threads`).
 
 Split (`frame_split`): each clip's frames are cut into consecutive time blocks of BLOCK_S
 seconds; even blocks are "train", odd blocks "eval", and GAP_S / 2 seconds at both ends of
@@ -26,7 +32,6 @@ Nothing is cached on disk; clips are parsed once per process (about 0.3 s each).
 from __future__ import annotations
 
 import logging
-import math
 import pathlib
 from typing import Sequence
 
