@@ -12,9 +12,10 @@
 
 The paper's weights are w1 = 500 (L3D), w2 = 4.78 (L_beta), w3 = 5 (L_theta) with L2D at weight
 1. Its units are not stated; taken literally with the units above, 500 m^-2 makes a 1 cm 3D error
-cost as much as a 0.22 px reprojection error, and the prior would dominate. The defaults here are
-the paper's *ratios* of the data terms rescaled by the measured noise levels of this project's
-test data (see BENCHMARKS.md); `RefineWeights.paper()` gives the literal numbers.
+cost as much as a 0.22 px reprojection error, and the prior would outweigh both data terms. The
+defaults here (w2d 1, w3d 2e4, w_pose 0.5 with joint limits at 1000, w_shape 0.5) were chosen by a
+sweep on synthetic anny bodies with ground-truth and "medium"-noise keypoints (BENCHMARKS.md,
+"Refinement"); `RefineWeights.paper()` gives the literal numbers for the ablation.
 
 Only the keypoints-only body path runs inside the loop; the mesh is skinned once at the end if
 asked for. Batched over frames, on any device.
