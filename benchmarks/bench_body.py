@@ -49,6 +49,43 @@ def main() -> None:
         ratios[B] = res["full mesh"] / res["keypoints only"]
     for B, r in ratios.items():
         print(f"B={B}: keypoints-only path is {r:.1f}x cheaper than the full mesh")
+    warp_comparison()
+
+
+def warp_comparison() -> None:
+    """anny's own forward with its warp-lang skinning vs its dense torch skinning vs kama's."""
+    import anny
+
+    from kama.bodies.anny_body import load_anny_model
+
+    print("\n| B | anny + warp_lbs ms | anny + lbs (torch) ms | kama full mesh ms |")
+    print("|---|---|---|---|")
+    body = kama.load_body("anny", dtype=torch.float32)
+    load_anny_model()  # make sure the cache exists
+    models = {}
+    for method in ("warp_lbs", "lbs"):
+        try:
+            models[method] = anny.Anny(rig="anny", topology="anny", skinning_method=method).to(torch.float32)
+        except ImportError as exc:  # warp-lang not installed
+            print(f"({method} unavailable: {exc})")
+    for B in (1, 64):
+        deltas = torch.eye(4).repeat(B, body.num_joints, 1, 1)
+        times = []
+        for method in ("warp_lbs", "lbs"):
+            if method not in models:
+                times.append(float("nan"))
+                continue
+            m = models[method]
+            def call(m=m):
+                with torch.no_grad():
+                    m(pose_parameters=deltas)
+            times.append(timeit(call, min_time=1.5))
+        pose = torch.zeros(B, body.num_joints, 3)
+        def ours():
+            with torch.no_grad():
+                body(pose=pose)
+        times.append(timeit(ours, min_time=1.5))
+        print(f"| {B} | " + " | ".join(f"{t * 1000:.1f}" for t in times) + " |")
 
 
 if __name__ == "__main__":

@@ -292,15 +292,18 @@ def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode):
             kids = lev.multi_kids.to(device)
             Gp, Gp_raw = G_final[:, p], G_raw[:, p]
             theta, rank_ok = weighted_kabsch(rest[nbr].expand(B, -1, -1, 3), xp[:, nbr], cp[:, nbr])
-            # where the neighbourhood does not fix a rotation: one-child rule on the mean child
-            wk = cp[:, nbr] * kids * vp[:, k].unsqueeze(-1)
-            wsum = wk.sum(-1, keepdim=True)
-            v_obs = ((xp[:, nbr] - xp[:, k].unsqueeze(2)) * wk.unsqueeze(-1)).sum(2) / wsum.clamp_min(1e-12)
-            v_rest = ((rest[nbr] - rest[k].unsqueeze(1)).unsqueeze(0) * wk.unsqueeze(-1)).sum(2) / wsum.clamp_min(1e-12)
-            _, G1, G1r = _one_child(mode if mode != "local" else "top-down", v_rest, v_obs, wsum.squeeze(-1) > 0, Gp, Gp_raw)
-            use_k = rank_ok[..., None, None]
-            G = torch.where(use_k, theta, G1)
-            G_final[:, k], G_raw[:, k] = G, torch.where(use_k, theta, G1r)
+            G, G_r = theta, theta
+            if not rank_ok.all():
+                # where the neighbourhood does not fix a rotation: one-child rule on the mean child
+                wk = cp[:, nbr] * kids * vp[:, k].unsqueeze(-1)
+                wsum = wk.sum(-1, keepdim=True)
+                v_obs = ((xp[:, nbr] - xp[:, k].unsqueeze(2)) * wk.unsqueeze(-1)).sum(2) / wsum.clamp_min(1e-12)
+                v_rest = ((rest[nbr] - rest[k].unsqueeze(1)).unsqueeze(0) * wk.unsqueeze(-1)).sum(2) / wsum.clamp_min(1e-12)
+                one_mode = mode if mode != "local" else "top-down"
+                _, G1, G1r = _one_child(one_mode, v_rest, v_obs, wsum.squeeze(-1) > 0, Gp, Gp_raw)
+                use_k = rank_ok[..., None, None]
+                G, G_r = torch.where(use_k, theta, G1), torch.where(use_k, theta, G1r)
+            G_final[:, k], G_raw[:, k] = G, G_r
             L[:, k] = Gp.transpose(-1, -2) @ G
 
     # local rotations -> body bones; only the driven bones rotate, so the body's keypoints come

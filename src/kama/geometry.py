@@ -52,9 +52,10 @@ def minimal_rotation(v_from: torch.Tensor, v_to: torch.Tensor) -> torch.Tensor:
     eye = torch.eye(3, dtype=a.dtype, device=a.device).expand_as(vx)
     opposite = c < -1.0 + 1e-7
     R = eye + vx + (vx @ vx) / torch.where(opposite, torch.ones_like(c), 1.0 + c).unsqueeze(-1)
-    n = _any_perpendicular(a)
-    half_turn = 2.0 * n.unsqueeze(-1) * n.unsqueeze(-2) - eye
-    R = torch.where(opposite.unsqueeze(-1), half_turn, R)
+    if opposite.any():  # rare: skip the work (and the small-batch latency) otherwise
+        n = _any_perpendicular(a)
+        half_turn = 2.0 * n.unsqueeze(-1) * n.unsqueeze(-2) - eye
+        R = torch.where(opposite.unsqueeze(-1), half_turn, R)
     valid = ((na > _EPS) & (nb > _EPS)).unsqueeze(-1)
     return torch.where(valid, R, eye)
 
