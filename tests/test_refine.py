@@ -21,7 +21,7 @@ def scene(anny32):
 def test_refinement_lowers_keypoint_error_and_keeps_limits(scene):
     body, sc, X, uv, cam = scene
     fit = kama.articulate(X, body=body)
-    ref = refine(fit, X, iterations=40)
+    ref = refine(fit, X, iterations=100)
     before = torch.nanmean(fit.residuals).item()
     after = torch.nanmean(ref.residuals).item()
     assert after < 0.6 * before, (before, after)

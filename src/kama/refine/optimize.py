@@ -24,6 +24,7 @@ asked for. Batched over frames, on any device.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
 import pathlib
@@ -118,6 +119,7 @@ class ShapePrior:
         self.std = std
 
     @classmethod
+    @functools.lru_cache(maxsize=8)
     def for_body(cls, body: SkinnedBody) -> "ShapePrior":
         if body.name == "anny":
             path = DATA_DIR / "shape_prior_anny.npz"
@@ -147,7 +149,14 @@ def load_pose_prior(body: SkinnedBody, path: str | None = None):
         if p.suffix == ".pkl":
             return GMMPosePrior.from_smplify_pkl(p)
         return GMMPosePrior.load(p)
-    shipped = DATA_DIR / f"pose_prior_{body.name}.npz"
+    return _shipped_pose_prior(body.name)
+
+
+@functools.lru_cache(maxsize=8)
+def _shipped_pose_prior(body_name: str):
+    from kama.refine.prior import GMMPosePrior
+
+    shipped = DATA_DIR / f"pose_prior_{body_name}.npz"
     if shipped.exists():
         return GMMPosePrior.load(shipped)
     return None
@@ -211,7 +220,8 @@ def refine(
         init: "fit" (start from `fit`), "none" (zero pose; root, scale, translation from a
             Procrustes of the rest keypoints), or "mean" (SMPLify-style: the prior's mean pose,
             then the same Procrustes).
-        pose_prior: a GMMPosePrior, a path, or None for the body's shipped prior.
+        pose_prior: a GMMPosePrior, a path (.npz of ours or SMPLify's gmm_08.pkl), None for
+            the body's shipped prior, or False for none (the joint limits stay).
         alignment_refresh: recompute the shape-dependent bone alignments every this many steps
             (1 = every step, exact gradients; the final result is always exact).
     Returns:
@@ -251,7 +261,12 @@ def refine(
 
     prior = None
     if "pose" in losses:
-        prior = pose_prior if (pose_prior is not None and not isinstance(pose_prior, (str, pathlib.Path))) else load_pose_prior(body, pose_prior)
+        if pose_prior is False:
+            prior = None  # joint limits only
+        elif pose_prior is None or isinstance(pose_prior, (str, pathlib.Path)):
+            prior = load_pose_prior(body, pose_prior)
+        else:
+            prior = pose_prior
         if prior is not None:
             prior = prior.to(device=device, dtype=dtype)
     shape_prior = ShapePrior.for_body(body)
