@@ -28,7 +28,7 @@ from common import machine, timeit  # noqa: E402
 
 import kama  # noqa: E402
 from kama.eval.metrics import mpve, pa_mpjpe  # noqa: E402
-from kama.eval.poses import random_pose, random_shape  # noqa: E402
+from kama.eval.poses import random_global, random_pose, random_shape  # noqa: E402
 from kama.keypoints import EVAL14_INDICES  # noqa: E402
 
 VARIANTS = (("top-down", dict(twist="top-down")), ("local (paper order)", dict(twist="local")), ("no twist removal", dict(remove_twist=False)))
@@ -39,8 +39,11 @@ def accuracy(n: int = 500) -> None:
     gen = torch.Generator().manual_seed(0)
     pose = random_pose(body, n, gen, twist=True, bones="all").float()
     shape = random_shape(body, n, gen).float()
-    gt = body(pose=pose, shape=shape, keypoint_set="kama26")
-    gt_joints = body(pose=pose, shape=shape, vertices=False, keypoint_set="anny_joints").keypoints
+    root, trans = random_global(n, gen)  # any heading, tilt up to 10 degrees, 2-8 m away
+    pose[:, 0] = root.float()
+    trans = trans.float()
+    gt = body(pose=pose, shape=shape, translation=trans, keypoint_set="kama26")
+    gt_joints = body(pose=pose, shape=shape, translation=trans, vertices=False, keypoint_set="anny_joints").keypoints
     ev = list(EVAL14_INDICES)
     print(f"\n### Twist variants, {n} random plausible bodies with limb twist and random shapes (mm)\n")
     print("| keypoints | variant | MPVE | PA-MPJPE (14) |")
@@ -51,7 +54,7 @@ def accuracy(n: int = 500) -> None:
             v = fit.vertices()
             root_fit = fit.joints()[:, 0]
             e_v = mpve(v, gt.vertices, root_fit, gt.joints[:, 0]).mean()
-            kp = body(pose=fit.pose, scale=fit.scale, translation=fit.translation, vertices=False).keypoints
+            kp = fit.keypoints
             e_p = pa_mpjpe(kp[:, ev], gt.keypoints[:, ev]).mean()
             print(f"| {kset} | {label} | {e_v:.1f} | {e_p:.1f} |")
 

@@ -172,13 +172,15 @@ def test_fit_save_and_export(anny64, gt, tmp_path):
 
 def test_twist_removal_beats_keeping_it_on_random_plausible_bodies(anny32):
     """200 random plausible poses with limb twist and random shapes, ground-truth kama26."""
-    from kama.eval.poses import random_pose, random_shape
+    from kama.eval.poses import random_global, random_pose, random_shape
 
     body = anny32
     gen = torch.Generator().manual_seed(0)
     pose = random_pose(body, 200, gen, twist=True, bones="all").float()
     shape = random_shape(body, 200, gen).float()
-    gt = body(pose=pose, shape=shape)
+    root, trans = random_global(200, gen)  # any heading, some tilt, 2-8 m away
+    pose[:, 0] = root.float()
+    gt = body(pose=pose, shape=shape, translation=trans.float())
     err = {}
     for label, kw in (("removed", {}), ("kept", {"remove_twist": False}), ("local", {"twist": "local"})):
         fit = kama.articulate(gt.keypoints, body=body, **kw)
