@@ -43,7 +43,9 @@ def gt(anny64):
 def test_exact_with_the_bodys_own_joints(anny64, gt):
     pose, ref = gt
     joints = anny64(pose=pose, vertices=False, keypoint_set="anny_joints").keypoints
-    fit = kama.articulate(joints, body=anny64, keypoint_set="anny_joints")
+    # twist-free test poses: the twist-free variant recovers them (the default "hinge" variant
+    # would give the limbs the twist that makes these random elbow bends hinge-like)
+    fit = kama.articulate(joints, body=anny64, keypoint_set="anny_joints", twist="top-down")
     assert (fit.joints() - ref.joints).norm(dim=-1).max() < 1e-3  # < 1 mm, every joint
     assert (fit.vertices() - ref.vertices).norm(dim=-1).mean() < 2e-3
     assert torch.allclose(fit.scale, torch.ones_like(fit.scale), atol=1e-9)
@@ -51,7 +53,7 @@ def test_exact_with_the_bodys_own_joints(anny64, gt):
 
 def test_kama26_vertex_keypoints_within_15mm(anny64, gt):
     pose, ref = gt
-    fit = kama.articulate(ref.keypoints, body=anny64)
+    fit = kama.articulate(ref.keypoints, body=anny64, twist="top-down")
     mpve = (fit.vertices() - ref.vertices).norm(dim=-1).mean()
     assert mpve < 0.015, f"mean vertex error {mpve * 1000:.1f} mm"
 
@@ -60,7 +62,7 @@ def test_twist_variants_order_on_joint_input(anny64, gt):
     pose, ref = gt
     joints = anny64(pose=pose, vertices=False, keypoint_set="anny_joints").keypoints
     err = {}
-    for kw in ({"twist": "top-down"}, {"twist": "local"}, {"remove_twist": False}):
+    for kw in ({"twist": "top-down"}, {"twist": "local"}, {"remove_twist": False}):  # twist-free poses
         fit = kama.articulate(joints, body=anny64, keypoint_set="anny_joints", **kw)
         err[fit.method] = (fit.vertices() - ref.vertices).norm(dim=-1).mean().item()
     # top-down keeps the observed bones and drops twist: best; the literal local order is worst
@@ -182,9 +184,35 @@ def test_twist_removal_beats_keeping_it_on_random_plausible_bodies(anny32):
     pose[:, 0] = root.float()
     gt = body(pose=pose, shape=shape, translation=trans.float())
     err = {}
-    for label, kw in (("removed", {}), ("kept", {"remove_twist": False}), ("local", {"twist": "local"})):
+    for label, kw in (("hinge", {}), ("removed", {"twist": "top-down"}), ("kept", {"remove_twist": False}), ("local", {"twist": "local"})):
         fit = kama.articulate(gt.keypoints, body=body, **kw)
         v = fit.vertices()
         root = fit.joints()[:, :1]
         err[label] = ((v - root) - (gt.vertices - gt.joints[:, :1])).norm(dim=-1).mean().item()
-    assert err["removed"] < err["kept"] < err["local"], err
+    assert err["hinge"] < err["removed"] < err["kept"] < err["local"], err
+
+
+def test_hinge_twist_recovers_upper_arm_twist(anny32):
+    """On anatomical poses the elbow/wrist keypoints fix the upper arm's twist."""
+    import roma
+
+    from kama.eval.poses import random_pose
+    from kama.geometry import twist_angle
+
+    body = anny32
+    pose = random_pose(body, 200, torch.Generator().manual_seed(1), twist=True, bones="articulated").float()
+    joints = body(pose=pose, vertices=False, keypoint_set="anny_joints").keypoints
+    names = body.joint_names
+    rest = body(vertices=False, keypoint_set=None).joints[0]
+    errors = {}
+    for twist in ("hinge", "top-down"):
+        fit = kama.articulate(joints, body=body, keypoint_set="anny_joints", twist=twist)
+        errs = []
+        for side in "LR":
+            ua, ua2, la = (names.index(f"{b}.{side}") for b in ("upperarm01", "upperarm02", "lowerarm01"))
+            axis = (rest[la] - rest[ua]).expand(200, 3)
+            truth = twist_angle(roma.rotvec_to_rotmat(pose[:, ua]) @ roma.rotvec_to_rotmat(pose[:, ua2]), axis)
+            est = twist_angle(roma.rotvec_to_rotmat(fit.pose[:, ua]), axis)
+            errs.append((torch.remainder(est - truth + torch.pi, 2 * torch.pi) - torch.pi).abs())
+        errors[twist] = torch.cat(errs).median().item() * 180 / torch.pi
+    assert errors["hinge"] < 8.0 and errors["top-down"] > 2 * errors["hinge"], errors

@@ -39,7 +39,7 @@ def test_smpl24_joints_recover_the_body_exactly(smpl):
         pose[:, b] = roma.rotmat_to_rotvec(minimal_rotation(d.expand(B, 3), d + 0.6 * d.norm() * torch.randn(B, 3, generator=g, dtype=torch.float64)))
     trans = torch.tensor([0.1, -0.2, 3.0], dtype=torch.float64).expand(B, 3)
     gt = smpl(pose=pose, translation=trans, keypoint_set="smpl24")
-    fit = kama.articulate(gt.keypoints, body=smpl, keypoint_set="smpl24")
+    fit = kama.articulate(gt.keypoints, body=smpl, keypoint_set="smpl24", twist="top-down")  # twist-free poses
     assert (fit.joints() - gt.joints).norm(dim=-1).max() < 1e-6
     assert (fit.vertices() - gt.vertices).norm(dim=-1).max() < 1e-6  # pose correctives included
 

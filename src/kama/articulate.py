@@ -10,8 +10,12 @@ rotation of the body part that k heads:
   one-child rule on the mean child direction;
 - no child: nothing (its bone stays at zero).
 
-Twist about one-child bones is undetermined by the keypoints. Three variants:
-- twist="top-down" (default): each child's local rotation is the minimal rotation from its rest
+Twist about one-child bones is undetermined by the keypoints. Four variants:
+- twist="hinge" (default): "top-down", except that the upper arms and thighs get the twist that
+  makes the elbow and knee bend about their hinge axes (elbows forward, knees backward), which
+  the wrist and ankle keypoints determine; limbs nearly straight keep no twist. On random
+  plausible bodies it recovers the upper-arm twist to a median 3.6 degrees (top-down: 20).
+- twist="top-down": each child's local rotation is the minimal rotation from its rest
   bone vector to the observed one seen in its parent's *final* frame. This is the swing of the
   local rotation with the twist removed, and keeps every observed bone direction exactly.
 - twist="local": the paper's literal order: local = theta_parent^-1 theta_k with the raw
@@ -37,11 +41,11 @@ from kama.bodies import SkinnedBody, load_body
 from kama.fit import Fit
 from kama.geometry import minimal_rotation, similarity_fit, swing_twist, weighted_kabsch
 from kama.keypoints import get_keypoint_set
-from kama.rigmaps import rig_map
+from kama.rigmaps import HINGES, rig_map
 
 log = logging.getLogger(__name__)
 
-TwistMode = Literal["top-down", "local", "keep"]
+TwistMode = Literal["hinge", "top-down", "local", "keep"]
 
 # A body whose valid keypoints span more than this (metres) is not a human in metres.
 MAX_SPAN_M = 4.0
@@ -57,6 +61,7 @@ class _Plan:
     rest: torch.Tensor  # (K, 3) rest keypoints, mean shape, zero pose
     drives: dict[int, list[tuple[int, float]]]  # keypoint -> [(bone index, fraction)]
     active: list[int]  # the bones that rotate (root first)
+    hinges: dict  # keypoint -> (hinge keypoint, bend direction) for twist="hinge"
 
     def drive_index(self, device, dtype):
         """(source keypoint, bone, fraction) of every driven bone, as tensors."""
@@ -100,7 +105,9 @@ def _plan(body: SkinnedBody, keypoint_set: str) -> _Plan:
         order.extend(children[order[i]])
         i += 1
     active = [0] + sorted({b for entries in drives.values() for b, _ in entries} - {0})
-    plan = _Plan(order=order, parents=list(kp.parents), children=children, rest=rest, drives=drives, active=active)
+    hinges = {kp.index(a): (kp.index(b), bend) for a, (b, bend) in HINGES.get(keypoint_set, {}).items()}
+    plan = _Plan(order=order, parents=list(kp.parents), children=children, rest=rest, drives=drives,
+                 active=active, hinges=hinges)
     _PLANS[key] = plan
     return plan
 
@@ -164,7 +171,7 @@ def articulate(
     body: SkinnedBody | str | None = None,
     keypoint_set: str = "kama26",
     remove_twist: bool = True,
-    twist: TwistMode = "top-down",
+    twist: TwistMode = "hinge",
     chunk_size: int = 16384,
 ) -> Fit:
     """Closed-form fit of a body to 3D keypoints (KAMA section 2).
@@ -177,7 +184,10 @@ def articulate(
         keypoint_set: the convention of `keypoints` ("kama26", or a body's own joint set
             such as "anny_joints" / "smpl24").
         remove_twist: False keeps the twist implied by the minimal global rotations.
-        twist: with remove_twist, "top-down" (default) or "local" (the paper's literal order).
+        twist: with remove_twist: "hinge" (default: top-down, plus the upper arms' and thighs'
+            twist chosen so elbows and knees bend about their hinge axes), "top-down" (no
+            twist about any limb: the paper's removal, recomputed against final parents) or
+            "local" (the paper's literal order). BENCHMARKS.md compares them.
         chunk_size: frames per batch; longer inputs are processed chunk by chunk.
     Returns:
         Fit with pose (B, J, 3), shape (B, S) (the mean), scale (B,), translation (B, 3),
@@ -185,8 +195,8 @@ def articulate(
     """
     body = load_body() if body is None else load_body(body) if isinstance(body, str) else body
     mode: TwistMode = twist if remove_twist else "keep"
-    if mode not in ("top-down", "local", "keep"):
-        raise ValueError(f"twist must be 'top-down' or 'local', got {twist!r}")
+    if mode not in ("hinge", "top-down", "local", "keep"):
+        raise ValueError(f"twist must be 'hinge', 'top-down' or 'local', got {twist!r}")
     kp = get_keypoint_set(keypoint_set)
     x, c, valid = _prepare(keypoints, confidence, kp.num_keypoints, body)
     plan = _plan(body, keypoint_set)
@@ -227,6 +237,9 @@ class _Level:
     multi_nbr: torch.Tensor  # (n2, N) neighbourhood (parent, k, children), padded with K
     multi_kids: torch.Tensor  # (n2, N) bool: which neighbourhood columns are children
     multi_parent: torch.Tensor  # (n2,)
+    hinge_pos: torch.Tensor  # (nh,) positions in one_k of keypoints heading a hinge limb
+    hinge_grandchild: torch.Tensor  # (nh,) the keypoint past the hinge (wrist, ankle)
+    hinge_axis: torch.Tensor  # (nh, 3) the hinge axis at rest (zero pose), unit
 
 
 def _levels(plan: _Plan, K: int) -> list[_Level]:
@@ -249,6 +262,19 @@ def _levels(plan: _Plan, K: int) -> list[_Level]:
             nbr.append(row + [K] * (width - len(row)))
             kids.append([i >= len(row) - len(plan.children[k]) and i < len(row) for i in range(width)])
         par = lambda k: plan.parents[k] if plan.parents[k] >= 0 else K  # noqa: E731
+        hpos, hgc, haxis = [], [], []
+        for i, k in enumerate(one):
+            if k in plan.hinges:
+                child, bend = plan.hinges[k]
+                grandchildren = plan.children[child]
+                if len(grandchildren) != 1:
+                    continue
+                bone = plan.rest[child] - plan.rest[k]
+                bend = torch.as_tensor(bend, dtype=bone.dtype)
+                axis = torch.linalg.cross(bone, bend)  # flexion turns the next bone toward `bend`
+                hpos.append(i)
+                hgc.append(grandchildren[0])
+                haxis.append(axis / axis.norm())
         levels.append(
             _Level(
                 one_k=torch.tensor(one, dtype=torch.long),
@@ -258,6 +284,9 @@ def _levels(plan: _Plan, K: int) -> list[_Level]:
                 multi_nbr=torch.tensor(nbr, dtype=torch.long).reshape(len(multi), width),
                 multi_kids=torch.tensor(kids, dtype=torch.bool).reshape(len(multi), width),
                 multi_parent=torch.tensor([par(k) for k in multi], dtype=torch.long),
+                hinge_pos=torch.tensor(hpos, dtype=torch.long),
+                hinge_grandchild=torch.tensor(hgc, dtype=torch.long),
+                hinge_axis=torch.stack(haxis) if haxis else torch.zeros(0, 3),
             )
         )
     plan._level_cache = levels
@@ -285,7 +314,11 @@ def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode):
             k, ch, p = lev.one_k.to(device), lev.one_child.to(device), lev.one_parent.to(device)
             ok = vp[:, k] & vp[:, ch]
             v_rest = (rest[ch] - rest[k]).expand(B, -1, 3)
-            R_loc, G, G_r = _one_child(mode, v_rest, xp[:, ch] - xp[:, k], ok, G_final[:, p], G_raw[:, p])
+            one_mode = "top-down" if mode == "hinge" else mode
+            R_loc, G, G_r = _one_child(one_mode, v_rest, xp[:, ch] - xp[:, k], ok, G_final[:, p], G_raw[:, p])
+            if mode == "hinge" and len(lev.hinge_pos):
+                R_loc, G = _hinge_twist(lev, R_loc, G, G_final[:, p], v_rest, xp, vp, k, ch, device, dtype)
+                G_r = G
             G_final[:, k], G_raw[:, k], L[:, k] = G, G_r, R_loc
         if len(lev.multi_k):
             k, nbr, p = lev.multi_k.to(device), lev.multi_nbr.to(device), lev.multi_parent.to(device)
@@ -326,6 +359,47 @@ def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode):
         trans = torch.where(single.unsqueeze(-1), t1, trans)
     fitted = scale.view(B, 1, 1) * model_kp + trans.unsqueeze(1)
     return pose, scale, trans, fitted
+
+
+def _hinge_twist(lev, R_loc, G, Gp, v_rest, xp, vp, k, ch, device, dtype, min_bend_deg=15.0, max_twist_deg=120.0):
+    """Twist the limbs that head a hinge (upper arm, thigh) so the hinge (elbow, knee) bends
+    about its own axis.
+
+    After the swing, the hinge axis a (rest axis carried by G) and the observed next bone u
+    (wrist - elbow) should be perpendicular. A twist t about the limb direction b turns a into
+    cos t a + sin t (b x a); the condition gives tan t = -(a.u) / ((b x a).u), and of the two
+    solutions the one that flexes the hinge the way it bends (positive about the axis) is kept.
+    Nearly straight limbs do not fix the twist: it fades to zero below `min_bend_deg`, and twists
+    beyond `max_twist_deg` (not anatomical) are dropped.
+    """
+    pos = lev.hinge_pos.to(device)
+    kk, cc, gg = k[pos], ch[pos], lev.hinge_grandchild.to(device)
+    axis_rest = lev.hinge_axis.to(device=device, dtype=dtype)
+    Gh = G[:, pos]
+    a = (Gh @ axis_rest.unsqueeze(-1)).squeeze(-1)  # hinge axis after the swing (world)
+    b = (Gh @ v_rest[:, pos].unsqueeze(-1)).squeeze(-1)
+    b = b / b.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    u = xp[:, gg] - xp[:, cc]
+    ok = vp[:, kk] & vp[:, cc] & vp[:, gg]
+    bxa = torch.linalg.cross(b, a)
+    t = torch.atan2(-(a * u).sum(-1), (bxa * u).sum(-1))
+    a_new = torch.cos(t).unsqueeze(-1) * a + torch.sin(t).unsqueeze(-1) * bxa
+    flex = (torch.linalg.cross(b, u) * a_new).sum(-1)
+    t = torch.where(flex < 0, t - torch.sign(t) * math.pi + (t == 0) * math.pi, t)  # the other root
+    t = torch.remainder(t + math.pi, 2 * math.pi) - math.pi
+    u_n = u / u.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    sin_bend = torch.linalg.cross(b, u_n).norm(dim=-1)
+    lo, hi = math.sin(math.radians(min_bend_deg)), math.sin(math.radians(2 * min_bend_deg))
+    fade = ((sin_bend - lo) / (hi - lo)).clamp(0, 1)
+    keep = ok & (t.abs() <= math.radians(max_twist_deg))
+    t = torch.where(keep, t * fade, torch.zeros_like(t))
+    # R_loc' = R_loc Rot(v_rest, t): twist about the rest bone axis, then the swing
+    n = v_rest[:, pos] / v_rest[:, pos].norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    twist = roma.rotvec_to_rotmat(t.unsqueeze(-1) * n)
+    R_loc, G = R_loc.clone(), G.clone()
+    R_loc[:, pos] = R_loc[:, pos] @ twist
+    G[:, pos] = Gp[:, pos] @ R_loc[:, pos]
+    return R_loc, G
 
 
 def _one_child(mode, v_rest, v_obs, ok, Gp, Gp_raw):

@@ -68,6 +68,30 @@ for _family in ("smpl", "smplh", "smplx"):
     RIG_MAPS[(_family, "smpl24")] = _SMPL24
 
 
+# Hinge joints, for twist="hinge": keypoint k (shoulder, hip) -> (its child, the hinge: elbow,
+# knee; the direction the hinge bends its bone toward, kama body frame at zero pose). The
+# upper limb's twist, which the keypoints leave free, is then chosen so that the hinge bends
+# about its own axis: elbows flex forward, knees backward.
+_FORWARD, _BACKWARD = (0.0, 0.0, -1.0), (0.0, 0.0, 1.0)
+HINGES: dict[str, dict[str, tuple[str, tuple[float, float, float]]]] = {
+    "kama26": {
+        f"{side}_{parent}": (f"{side}_{child}", bend)
+        for side in ("left", "right")
+        for parent, child, bend in (("shoulder", "elbow", _FORWARD), ("hip", "knee", _BACKWARD))
+    },
+    "anny_joints": {
+        f"{parent}.{s}": (f"{child}.{s}", bend)
+        for s in ("L", "R")
+        for parent, child, bend in (("upperarm01", "lowerarm01", _FORWARD), ("upperleg01", "lowerleg01", _BACKWARD))
+    },
+    "smpl24": {
+        f"{side}_{parent}": (f"{side}_{child}", bend)
+        for side in ("left", "right")
+        for parent, child, bend in (("shoulder", "elbow", _FORWARD), ("hip", "knee", _BACKWARD))
+    },
+}
+
+
 def rig_map(body_name: str, keypoint_set: str) -> dict[str, dict[str, float]]:
     try:
         return RIG_MAPS[(body_name, keypoint_set)]

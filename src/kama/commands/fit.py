@@ -23,7 +23,8 @@ def add_parser(sub):
     p.add_argument("--model-path", default=None, help="model file for SMPL-family bodies")
     p.add_argument("--keypoint-set", default=None, help="override the file's keypoint set")
     p.add_argument("--no-twist-removal", action="store_true", help="keep the twist of the minimal rotations")
-    p.add_argument("--twist", default="top-down", choices=["top-down", "local"], help="twist removal variant")
+    p.add_argument("--twist", default="hinge", choices=["hinge", "top-down", "local"],
+                   help="twist variant: hinge (default: elbows/knees bend about their axes), top-down, local")
     p.add_argument("--refine", action="store_true", help="refine with Adam and pose/shape priors")
     p.add_argument("--iterations", type=int, default=100, help="refinement iterations")
     p.add_argument("--device", default="cpu", help="torch device, e.g. cuda")

@@ -301,7 +301,8 @@ def convert_motion(
     body = _anny(body)
     kp, conf = cmu_keypoints(motion, body, frames, neck=neck, root=root)
     x = torch.as_tensor(kp, dtype=body.dtype, device=body.device)
-    fit = articulate(x, torch.as_tensor(conf), body=body, keypoint_set="anny_joints")
+    # top-down: the variant the shipped prior was built with (the refinement below sets the twist)
+    fit = articulate(x, torch.as_tensor(conf), body=body, keypoint_set="anny_joints", twist="top-down")
     if refine_iterations > 0:
         pose, scale, trans, fitted = refine_to_keypoints(fit, x, iterations=refine_iterations)
     else:

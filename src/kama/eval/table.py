@@ -44,21 +44,22 @@ class Method:
     """One row of the table.
 
     key: short id; label: the row's text; paper: (MPVE, PA-MPJPE) mm of the paper's 3DPW row;
-    twist: articulation variant ("top-down", "local" or "keep" = no removal);
+    twist: articulation variant ("hinge" = the default, "top-down", "local" or "keep" = no removal);
     refine: None (articulation only) or the refine() keyword arguments (losses, init).
     """
 
     key: str
     label: str
     paper: tuple[float, float] | None
-    twist: str = "top-down"
+    twist: str = "hinge"
     refine: dict | None = None
 
 
 FULL = ("2d", "3d", "pose", "shape")
 METHODS: tuple[Method, ...] = (
     Method("art_keep", "articulation without twist removal", (124.8, 64.0), twist="keep"),
-    Method("art_topdown", "articulation with twist removal (top-down)", (107.7, 54.5)),
+    Method("art_topdown", "articulation with twist removal (top-down)", (107.7, 54.5), twist="top-down"),
+    Method("art_hinge", "articulation, twist removal + hinge twist (kama default)", None),
     Method("art_local", "articulation with twist removal (paper's literal local-frame order)", None, twist="local"),
     Method("ref_2d", "refine: L2D only", (152.5, 87.8), refine={"losses": ("2d",), "init": "fit"}),
     Method("ref_2d3d", "refine: L2D + L3D", (115.8, 63.5), refine={"losses": ("2d", "3d"), "init": "fit"}),
