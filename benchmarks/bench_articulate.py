@@ -31,7 +31,7 @@ from kama.eval.metrics import mpve, pa_mpjpe  # noqa: E402
 from kama.eval.poses import random_global, random_pose, random_shape  # noqa: E402
 from kama.keypoints import EVAL14_INDICES  # noqa: E402
 
-VARIANTS = (("top-down", dict(twist="top-down")), ("local (paper order)", dict(twist="local")), ("no twist removal", dict(remove_twist=False)))
+VARIANTS = (("hinge (default)", dict(twist="hinge")), ("top-down", dict(twist="top-down")), ("local (paper order)", dict(twist="local")), ("no twist removal", dict(remove_twist=False)))
 
 
 def accuracy(n: int = 500) -> None:
@@ -54,7 +54,7 @@ def accuracy(n: int = 500) -> None:
             v = fit.vertices()
             root_fit = fit.joints()[:, 0]
             e_v = mpve(v, gt.vertices, root_fit, gt.joints[:, 0]).mean()
-            kp = fit.keypoints
+            kp = body(pose=fit.pose, scale=fit.scale, translation=fit.translation, vertices=False).keypoints
             e_p = pa_mpjpe(kp[:, ev], gt.keypoints[:, ev]).mean()
             print(f"| {kset} | {label} | {e_v:.1f} | {e_p:.1f} |")
 

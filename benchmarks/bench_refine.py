@@ -55,8 +55,11 @@ def main() -> None:
 
     pose = fit.pose.clone().requires_grad_(True)
     shape = body.mean_shape(256).requires_grad_(True)
+    with torch.no_grad():  # as in the loop: the bone alignments are refreshed, not differentiated
+        alignment = body.bone_alignment(body.blend_coefficients(shape))
+
     def step(vertices):
-        out = body(pose=pose, shape=shape, vertices=vertices)
+        out = body(pose=pose, shape=shape, vertices=vertices, alignment=alignment)
         out.keypoints.square().sum().backward()
     t_fast = timeit(lambda: step(False), min_time=2.0)
     t_full = timeit(lambda: step(True), min_time=2.0, warmup=1)
@@ -69,7 +72,7 @@ def main() -> None:
     print("|---|---|---|---|")
     t0 = time.perf_counter()
     fit = kama.articulate(X, body=body)
-    runs = [("articulation (top-down twist removal)", fit, time.perf_counter() - t0)]
+    runs = [("articulation (hinge twist, default)", fit, time.perf_counter() - t0)]
     for label, kw in (("articulation + refinement (100 it)", dict(init="fit")), ("SMPLify3D baseline: mean-pose init (100 it)", dict(init="mean"))):
         t0 = time.perf_counter()
         r = refine(fit if kw["init"] == "fit" else None, X, keypoints2d=uv, camera=cam, body=body, iterations=100, **kw)
