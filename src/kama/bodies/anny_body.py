@@ -148,6 +148,7 @@ class AnnyBody(SkinnedBody):
 
     def _apply(self, fn, recurse=True):
         super()._apply(fn, recurse)
+        self.__dict__.pop("_polar_bones", None)  # recomputed on the new device / dtype
         if getattr(self, "_anchors", None) is not None:
             self._anchors = {k: fn(v) for k, v in self._anchors.items()}
             self._pheno_groups = [(k, n, self._anchors.get(k)) for k, n, _ in self._pheno_groups]
@@ -189,8 +190,44 @@ class AnnyBody(SkinnedBody):
         # blend coefficients (kept pre-rotated into the kama frame: the nearest rotation commutes
         # with the frame change); A_c = U_c R_c^T takes rest bones to reference bones.
         M = self._orient0 + torch.einsum("bc,cjkl->bjkl", coeffs, self._orient_dirs)
-        R = roma.special_procrustes(M)
+        if not hasattr(self, "_polar_bones"):
+            self._split_polar_bones()
+        R = torch.empty_like(M)
+        R[:, self._polar_bones] = _polar_rotation(M[:, self._polar_bones])
+        if len(self._procrustes_bones):
+            R[:, self._procrustes_bones] = roma.special_procrustes(M[:, self._procrustes_bones])
         return self._U @ R.transpose(-1, -2)
+
+    def _split_polar_bones(self, samples: int = 4096) -> None:
+        """Bones whose matrix M keeps a clearly positive determinant over the whole shape space
+        get the polar decomposition by Newton's iteration (its orthogonal factor is then the
+        nearest rotation, and it is ~5x cheaper than roma's eigen-solver); the others (anny's
+        neck03, whose M changes sign) keep roma.special_procrustes."""
+        g = torch.Generator().manual_seed(0)
+        shapes = torch.rand(samples, self.num_shape, generator=g, dtype=torch.float64)
+        corners = torch.cartesian_prod(*[torch.tensor([0.0, 1.0], dtype=torch.float64)] * self.num_shape)
+        with torch.no_grad():
+            c = self.blend_coefficients(torch.cat([shapes, corners]).to(self.dtype))
+            M = self._orient0 + torch.einsum("bc,cjkl->bjkl", c, self._orient_dirs)
+            d = torch.linalg.det(M.double())
+            scale = M.double().flatten(-2).norm(dim=-1) ** 3
+            ok = ((d / scale).amin(0) > 1e-3).cpu()
+        self._polar_bones = torch.nonzero(ok).squeeze(1).to(self.device)
+        self._procrustes_bones = torch.nonzero(~ok).squeeze(1).to(self.device)
+
+
+def _polar_rotation(M: torch.Tensor, iterations: int = 10) -> torch.Tensor:
+    """(..., 3, 3) orthogonal polar factor of M (det M > 0: the nearest rotation) by Newton's
+    iteration X <- (g X + X^-T / g) / 2, scaled by g = |det X|^(-1/3); converges quadratically
+    (to round-off in 6-8 steps for anny's bones) and is differentiable by autograd."""
+    X = M
+    for _ in range(iterations):
+        r0, r1, r2 = X[..., 0, :], X[..., 1, :], X[..., 2, :]
+        cof = torch.stack([torch.linalg.cross(r1, r2), torch.linalg.cross(r2, r0), torch.linalg.cross(r0, r1)], -2)
+        det = (r0 * cof[..., 0, :]).sum(-1)[..., None, None]
+        g = det.abs().clamp_min(1e-30).pow(-1.0 / 3.0)
+        X = 0.5 * (g * X + cof / (g * det))
+    return X
 
 
 def _kama26_regressor(coco: dict[str, torch.Tensor], ref_vertices: torch.Tensor, m) -> torch.Tensor:
