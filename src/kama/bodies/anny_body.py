@@ -216,7 +216,7 @@ class AnnyBody(SkinnedBody):
         self._procrustes_bones = torch.nonzero(~ok).squeeze(1).to(self.device)
 
 
-def _polar_rotation(M: torch.Tensor, iterations: int = 10) -> torch.Tensor:
+def _polar_rotation(M: torch.Tensor, iterations: int = 7) -> torch.Tensor:
     """(..., 3, 3) orthogonal polar factor of M (det M > 0: the nearest rotation) by Newton's
     iteration X <- (g X + X^-T / g) / 2, scaled by g = |det X|^(-1/3); converges quadratically
     (to round-off in 6-8 steps for anny's bones) and is differentiable by autograd."""
