@@ -1,5 +1,8 @@
 """Body forward: full mesh vs keypoints-only fast path (frames/s, peak memory).
 
+Random pose and a random shape per body (the shape's rest state, bone alignments included, is
+recomputed every call), and the same with the shape left at the mean (computed once).
+
     .venv/bin/python benchmarks/bench_body.py
 """
 
@@ -38,17 +41,19 @@ def main() -> None:
         pose = torch.randn(B, body.num_joints, 3, generator=g) * 0.3
         shape = torch.rand(B, body.num_shape, generator=g)
         res = {}
-        for label, verts in (("full mesh", True), ("keypoints only", False)):
+        for label, verts, sh in (("full mesh", True, shape), ("keypoints only", False, shape),
+                                 ("keypoints only, mean shape", False, None)):
             def call():
                 with torch.no_grad():
-                    body(pose=pose, shape=shape, vertices=verts)
+                    body(pose=pose, shape=sh, vertices=verts)
             t = timeit(call, min_time=1.5 if B < 1024 else 3.0)
             mem = peak_alloc_mb(call)
             res[label] = t
             print(f"| {B} | {label} | {t * 1000:.2f} | {B / t:,.0f} | {mem:.1f} |")
-        ratios[B] = res["full mesh"] / res["keypoints only"]
-    for B, r in ratios.items():
-        print(f"B={B}: keypoints-only path is {r:.1f}x cheaper than the full mesh")
+        ratios[B] = (res["full mesh"] / res["keypoints only"], res["full mesh"] / res["keypoints only, mean shape"])
+    for B, (r, r_mean) in ratios.items():
+        print(f"B={B}: keypoints-only path is {r:.1f}x cheaper than the full mesh "
+              f"({r_mean:.1f}x with the shape fixed at the mean, as in the articulation)")
     warp_comparison()
 
 
