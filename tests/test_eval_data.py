@@ -22,10 +22,16 @@ def random_set(body):
 
 
 def test_same_seed_same_data_other_seed_differs(body, random_set):
-    again = make_test_set("random", 5, seed=3, body=body, chunk_size=4)  # chunking must not matter
-    for name in ("pose", "shape", "translation", "keypoints3d", "keypoints2d", "root", "camera"):
+    same = make_test_set("random", 5, seed=3, body=body, chunk_size=2)  # bit-identical for the same seed
+    for name in ("pose", "shape", "translation", "keypoints3d", "keypoints2d", "root", "camera", "vertices"):
+        assert torch.equal(getattr(random_set, name), getattr(same, name)), name
+    # chunking must not matter beyond float32 round-off (matrix products block differently)
+    again = make_test_set("random", 5, seed=3, body=body, chunk_size=4)
+    for name in ("pose", "shape", "translation", "camera"):
         assert torch.equal(getattr(random_set, name), getattr(again, name)), name
-    assert torch.allclose(random_set.vertices, again.vertices, atol=1e-6)
+    for name in ("keypoints3d", "root", "vertices"):
+        assert torch.allclose(getattr(random_set, name), getattr(again, name), atol=1e-6), name
+    assert torch.allclose(random_set.keypoints2d, again.keypoints2d, atol=1e-3)  # pixels
     other = make_test_set("random", 5, seed=4, body=body)
     assert (other.pose - random_set.pose).abs().max() > 0.1
 
