@@ -307,8 +307,7 @@ class SkinnedBody(torch.nn.Module):
 
     def rest_joints(self, shape: torch.Tensor | None = None) -> torch.Tensor:
         """(B, J, 3) rest joints h of the shaped body."""
-        coeffs = self.blend_coefficients(self._shape_or_mean(shape, 1))
-        return self.template_joints + torch.einsum("bc,cjd->bjd", coeffs, self.joint_dirs)
+        return self.shape_state(self._shape_or_mean(shape, 1), alignment=False)[1]
 
     def _shape_or_mean(self, shape: torch.Tensor | None, batch_size: int) -> torch.Tensor:
         if shape is None:
