@@ -130,6 +130,22 @@ def project(points: torch.Tensor, intrinsics: Intrinsics, min_depth: float = 1e-
     return torch.stack([u, v], dim=-1)
 
 
+def project_per_frame(points: torch.Tensor, cam: torch.Tensor, min_depth: float = 1e-6) -> torch.Tensor:
+    """Perspective projection with one camera per frame.
+
+    Args:
+        points: (B, K, 3) camera-space points, metres.
+        cam: (B, 4) fx, fy, cx, cy in pixels.
+        min_depth: depths below this are clamped to it (finite pixels behind the camera).
+    Returns:
+        (B, K, 2) pixels, differentiable in `points` and `cam`.
+    """
+    z = points[..., 2].clamp_min(min_depth)
+    u = cam[:, None, 0] * points[..., 0] / z + cam[:, None, 2]
+    v = cam[:, None, 1] * points[..., 1] / z + cam[:, None, 3]
+    return torch.stack([u, v], -1)
+
+
 def unproject(pixels: torch.Tensor, depth: torch.Tensor, intrinsics: Intrinsics) -> torch.Tensor:
     """Inverse of `project`: pixels (..., 2) at camera depth `depth` (...,) metres -> (..., 3)."""
     pixels = torch.as_tensor(pixels)

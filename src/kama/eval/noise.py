@@ -221,10 +221,10 @@ def intrinsics_matrices(intrinsics, batch: int, dtype: torch.dtype = torch.float
 def project_points(points: torch.Tensor, K: torch.Tensor, min_depth: float = 1e-6) -> torch.Tensor:
     """Pinhole projection of camera-space points (B, N, 3) metres with (B, 3, 3) K -> (B, N, 2) px
     (same convention as kama.camera.project, but one camera per frame)."""
-    z = points[..., 2].clamp(min=min_depth)
-    u = K[:, None, 0, 0] * points[..., 0] / z + K[:, None, 0, 2]
-    v = K[:, None, 1, 1] * points[..., 1] / z + K[:, None, 1, 2]
-    return torch.stack([u, v], dim=-1)
+    from kama.camera import project_per_frame
+
+    cam = torch.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]], -1)
+    return project_per_frame(points, cam, min_depth)
 
 
 def apply_noise(

@@ -35,6 +35,7 @@ import roma
 import torch
 
 from kama.bodies import SkinnedBody, load_body
+from kama.camera import project_per_frame
 from kama.fit import Fit
 from kama.geometry import similarity_fit, weighted_kabsch
 
@@ -104,11 +105,9 @@ def camera_tensor(camera, batch: int, dtype=torch.float64, device=None) -> torch
 
 
 def perspective(points: torch.Tensor, cam: torch.Tensor, min_depth: float = 1e-3) -> torch.Tensor:
-    """(B, K, 3) camera-space points -> (B, K, 2) pixels with (B, 4) intrinsics."""
-    z = points[..., 2].clamp_min(min_depth)
-    u = cam[:, None, 0] * points[..., 0] / z + cam[:, None, 2]
-    v = cam[:, None, 1] * points[..., 1] / z + cam[:, None, 3]
-    return torch.stack([u, v], -1)
+    """(B, K, 3) camera-space points -> (B, K, 2) pixels with (B, 4) intrinsics (see
+    kama.camera.project_per_frame; a body that drifts behind the camera stays finite)."""
+    return project_per_frame(points, cam, min_depth)
 
 
 class ShapePrior:
