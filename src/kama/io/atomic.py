@@ -1,4 +1,4 @@
-"""Atomic file writes: a file appears complete or not at all."""
+"""Atomic file writes (a file appears complete or not at all) and the safe NPZ reader."""
 
 from __future__ import annotations
 
@@ -29,3 +29,21 @@ def atomic_path(path: str | os.PathLike):
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def read_npz(path) -> dict:
+    """All arrays of an .npz file, read without pickles (a data file must never run code).
+
+    Raises ValueError naming the file when it is not a readable NPZ archive.
+    """
+    import zipfile
+
+    import numpy as np
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, OSError, EOFError) as e:
+        raise ValueError(f"{path}: not a valid NPZ file ({e})") from None
+    except ValueError as e:
+        raise ValueError(f"{path}: unreadable NPZ file ({e})") from None

@@ -18,11 +18,10 @@ import logging
 import math
 import os
 import pathlib
-import zipfile
 
 import numpy as np
 
-from kama.io.atomic import atomic_path
+from kama.io.atomic import atomic_path, read_npz
 import kama.keypoints.conventions  # noqa: F401  (registers coco17, h36m17, ... so files in them load)
 from kama.keypoints.base import get_keypoint_set, keypoint_sets
 
@@ -219,14 +218,7 @@ def _read_json(path: pathlib.Path) -> dict:
 
 
 def _read_npz(path: pathlib.Path) -> dict:
-    try:
-        # allow_pickle=False: a keypoint file must never be able to run code.
-        with np.load(path, allow_pickle=False) as z:
-            raw = {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, OSError, EOFError) as e:
-        raise ValueError(f"{path}: not a valid NPZ file ({e})") from None
-    except ValueError as e:
-        raise ValueError(f"{path}: unreadable NPZ file ({e})") from None
+    raw = read_npz(path)
     for key in ("format", "keypoint_set", "units", "camera", "metadata"):
         if key in raw:
             raw[key] = _npz_string(raw[key], path, key)

@@ -13,11 +13,10 @@ import json
 import math
 import os
 import pathlib
-import zipfile
 
 import numpy as np
 
-from kama.io.atomic import atomic_path
+from kama.io.atomic import atomic_path, read_npz
 
 PARAMS_FORMAT = "kama-params"
 PARAMS_VERSION = 1
@@ -68,13 +67,7 @@ def load_params(path: str | os.PathLike) -> dict:
         if doc.get("version") != PARAMS_VERSION:
             raise ValueError(f"{path}: parameter file version {doc.get('version')!r} is not supported")
         return _from_json(doc["params"], "", str(path))
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            flat = {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, OSError, EOFError) as e:
-        raise ValueError(f"{path}: not a valid NPZ file ({e})") from None
-    except ValueError as e:
-        raise ValueError(f"{path}: unreadable NPZ file ({e})") from None
+    flat = read_npz(path)
     if _NPZ_VERSION_KEY not in flat:
         raise ValueError(f"{path}: not a kama parameter file (no {_NPZ_VERSION_KEY!r} entry)")
     flat.pop(_NPZ_VERSION_KEY)
