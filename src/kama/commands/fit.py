@@ -10,7 +10,7 @@ import torch
 
 from kama.articulate import articulate
 from kama.bodies import load_body
-from kama.io import atomic_path
+from kama.io import atomic_path, save_meshes
 from kama.io.keypoint_file import load_keypoints
 from kama.rigmaps import RIG_MAPS
 
@@ -88,12 +88,11 @@ def run(args) -> int:
     if F <= 1000:
         fit.save(out / "params.json")
     n_mesh = F if args.meshes == "all" else 0 if args.meshes == "none" else min(F, int(args.meshes))
-    for i in range(n_mesh):
-        verts = fit.vertices([i])[0]
+    for start in range(0, n_mesh, 256):  # skinned in chunks; each chunk written whole or not at all
+        frames = list(range(start, min(n_mesh, start + 256)))
+        verts = fit.vertices(frames)
         for fmt in formats:
-            from kama.io import save_mesh
-
-            save_mesh(out / f"mesh_{i:05d}.{fmt}", verts, body.faces)
+            save_meshes(out, verts, body.faces, fmt=fmt, stem="mesh", names=[f"mesh_{i:05d}" for i in frames])
 
     names = body.keypoint_names(kset)
     per_kp = torch.nanmean(fit.residuals, dim=0) * 1000

@@ -23,12 +23,7 @@ def save_mesh(path: str | os.PathLike, vertices, faces) -> pathlib.Path:
     ext = path.suffix.lower()
     if ext not in MESH_FORMATS:
         raise ValueError(f"unsupported mesh format {ext!r} for {path}; use one of {', '.join(MESH_FORMATS)}")
-    v = np.asarray(_to_numpy(vertices), dtype=np.float64)
-    f = np.asarray(_to_numpy(faces), dtype=np.int64)
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise ValueError(f"vertices must be (V, 3), got {v.shape}")
-    if f.ndim != 2 or f.shape[1] != 3:
-        raise ValueError(f"faces must be (F, 3), got {f.shape}")
+    v, f = _checked(vertices, faces, batched=False)
     if not np.isfinite(v).all():
         raise ValueError(f"refusing to write {path}: vertices contain NaN or inf")
     mesh = trimesh.Trimesh(vertices=v, faces=f, process=False)
@@ -56,14 +51,7 @@ def save_meshes(
     fmt = fmt if fmt.startswith(".") else "." + fmt
     if fmt.lower() not in MESH_FORMATS:
         raise ValueError(f"unsupported mesh format {fmt!r}; use one of {', '.join(MESH_FORMATS)}")
-    v = np.asarray(_to_numpy(vertices), dtype=np.float64)
-    f = np.asarray(_to_numpy(faces), dtype=np.int64)
-    if v.ndim != 3 or v.shape[2] != 3:
-        raise ValueError(f"vertices must be (B, V, 3), got {v.shape}")
-    if f.ndim != 2 or f.shape[1] != 3:
-        raise ValueError(f"faces must be (F, 3), got {f.shape}")
-    if f.size and (f.min() < 0 or f.max() >= v.shape[1]):
-        raise ValueError(f"faces index vertices 0..{v.shape[1] - 1}, got indices {f.min()}..{f.max()}")
+    v, f = _checked(vertices, faces, batched=True)
     bad = np.flatnonzero(~np.isfinite(v).all(axis=(1, 2)))
     if bad.size:
         raise ValueError(f"refusing to write meshes to {directory}: frame(s) {bad[:10].tolist()} contain NaN or inf")
@@ -87,6 +75,20 @@ def save_meshes(
             p.unlink(missing_ok=True)
         raise
     return paths
+
+
+def _checked(vertices, faces, batched: bool):
+    """vertices ((B,) V, 3) float64 and faces (F, 3) int64 as arrays, shapes and face indices checked."""
+    v = np.asarray(_to_numpy(vertices), dtype=np.float64)
+    f = np.asarray(_to_numpy(faces), dtype=np.int64)
+    if v.ndim != (3 if batched else 2) or v.shape[-1] != 3:
+        raise ValueError(f"vertices must be ({'B, ' if batched else ''}V, 3), got {v.shape}")
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"faces must be (F, 3), got {f.shape}")
+    n = v.shape[-2]
+    if f.size and (f.min() < 0 or f.max() >= n):
+        raise ValueError(f"faces index vertices 0..{n - 1}, got indices {f.min()}..{f.max()}")
+    return v, f
 
 
 def _to_numpy(x):
