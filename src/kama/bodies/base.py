@@ -35,7 +35,7 @@ from typing import Sequence
 import roma
 import torch
 
-from kama.keypoints import KeypointSet, get_keypoint_set
+from kama.keypoints import get_keypoint_set
 
 
 @dataclass

@@ -1,6 +1,5 @@
 """`kama pose-demo -o DIR`: pose the default body and write the mesh (a smoke test of the body layer)."""
 
-import math
 import pathlib
 
 import torch

@@ -23,13 +23,11 @@ asked for. Batched over frames, on any device.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import logging
-import math
 import pathlib
 from dataclasses import dataclass
-from typing import Iterable, Sequence
+from typing import Sequence
 
 import roma
 import torch
