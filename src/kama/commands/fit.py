@@ -3,7 +3,8 @@
 Writes into the output folder: params.npz (format "kama-fit", docs/params-format.md; also
 params.json for fits of up to 1000 frames), mesh_NNNNN.<fmt> for the first --meshes frames
 (camera space, metres), with --animated animation.glb (one rigged body animated over the fitted
-frames, kama.io.gltf.save_skinned_glb), summary.json and manifest.json. The whole set is staged beside the folder
+frames, kama.io.gltf.save_skinned_glb) and animation.bvh (the same skeleton and motion as
+Biovision hierarchy, kama.io.bvh.save_bvh), summary.json and manifest.json. The whole set is staged beside the folder
 and moved in at the end (kama.io.staging): an error or Ctrl-C leaves the previous output as it
 was, and files of a previous kama run that this run does not write are removed.
 
@@ -29,6 +30,7 @@ from kama.commands import args as A
 from kama.errors import InputError
 from kama.fit import load_fit
 from kama.io import load_keypoints, save_meshes
+from kama.io.bvh import save_bvh
 from kama.io.gltf import save_skinned_glb
 from kama.io.keypoint_chunks import open_keypoints
 from kama.io.params import FitWriter, load_params, write_json
@@ -64,8 +66,9 @@ def add_parser(sub):
                    help="write meshes for the first N frames, 'all' or 'none' (default 100)")
     p.add_argument("--chunk-size", type=A.positive_int, default=4096, help="frames per batch (default 4096)")
     p.add_argument("--animated", action="store_true",
-                   help="also write animation.glb: the rigged body (first frame's shape) animated over the fitted frames")
-    p.add_argument("--fps", type=float, default=30.0, help="frame rate of animation.glb (default 30)")
+                   help="also write animation.glb (the rigged body, first frame's shape, animated over the fitted "
+                        "frames) and animation.bvh (its skeleton and motion, metres, Y up)")
+    p.add_argument("--fps", type=float, default=30.0, help="frame rate of animation.glb and animation.bvh (default 30)")
     p.set_defaults(func=run)
 
 
@@ -171,9 +174,12 @@ def _fit_all(args, source, body, kset, n_mesh, tmp: pathlib.Path) -> dict:
 
 
 def _write_animation(folder: pathlib.Path, body, fps: float) -> None:
-    """animation.glb of the fitted frames (failed frames left out: their keys are missing)."""
+    """animation.glb and animation.bvh of the fitted frames (failed frames left out: the GLB misses
+    their keys, the BVH interpolates them; both animate over the same interpolation)."""
     fit = load_fit(folder / "params.npz", body=body)
-    save_skinned_glb(folder / "animation.glb", fit, frames=np.flatnonzero(_ok_mask(fit)), fps=fps)
+    ok = np.flatnonzero(_ok_mask(fit))
+    save_skinned_glb(folder / "animation.glb", fit, frames=ok, fps=fps)
+    save_bvh(folder / "animation.bvh", fit, frames=ok, fps=fps)
 
 
 def _ok_mask(fit) -> np.ndarray:
