@@ -125,12 +125,22 @@ def main():
         zs = [p.z for p in points]
         common = [k for k in heads if k in gl_heads]
         d = [(heads[k] - gl_heads[k]).length for k in common]
-        up = Vector((0, 0, 1))
-        head_top = max(heads.values(), key=lambda p: p.dot(up))
+        top = max(heads, key=lambda k: heads[k].z)
+        bottom = min(heads, key=lambda k: heads[k].z)
+        # the subject's left: left-minus-right of the hips and shoulders (anny's and SMPL's names),
+        # facing = left x up
+        pairs = [(a, b) for a, b in (("upperleg01.L", "upperleg01.R"), ("shoulder01.L", "shoulder01.R"),
+                                      ("left_hip", "right_hip"), ("left_shoulder", "right_shoulder"))
+                 if a in heads and b in heads]
+        facing = None
+        if pairs:
+            left = sum((heads[a] - heads[b] for a, b in pairs), Vector((0, 0, 0)))
+            f = left.cross(Vector((0, 0, 1)))
+            facing = list(f.normalized()) if f.length > 1e-9 else None
         return {"gl_frame": gl_frame, "bvh_frame": bvh_frame,
                 "mesh_vertices": n, "mesh_height_m": zmax - zmin, "mesh_z": [zmin, zmax],
                 "bvh_armature_height_m": max(zs) - min(zs), "bvh_z": [min(zs), max(zs)],
-                "bvh_highest_joint_z": head_top.z,
+                "bvh_highest_joint": top, "bvh_lowest_joint": bottom, "bvh_facing": facing,
                 "joints_compared": len(common),
                 "bvh_vs_glb_joint_mm": {"mean": 1000 * sum(d) / len(d), "max": 1000 * max(d)}}
 
@@ -150,6 +160,9 @@ def main():
                   f"{r['bvh_armature_height_m']:.3f} m (z {r['bvh_z'][0]:.3f} .. {r['bvh_z'][1]:.3f}); "
                   f"BVH joints vs glTF joints over {r['joints_compared']} bones: mean "
                   f"{r['bvh_vs_glb_joint_mm']['mean']:.2f} mm, max {r['bvh_vs_glb_joint_mm']['max']:.2f} mm")
+            facing = "?" if r["bvh_facing"] is None else "(" + ", ".join(f"{c:+.2f}" for c in r["bvh_facing"]) + ")"
+            print(f"upright ({key}): highest joint {r['bvh_highest_joint']}, lowest {r['bvh_lowest_joint']}, "
+                  f"the subject faces {facing} (Blender axes; the camera at the origin looks along +Y)")
     print(f"Blender {report['blender']}")
     if out:
         with open(out, "w") as f:
