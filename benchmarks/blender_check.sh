@@ -14,7 +14,6 @@ out=${1:-$root/out/blender_check}
 PY=${PYTHON:-$root/.venv/bin/python}
 BLENDER=${BLENDER:-blender}
 "$PY" -m kama.cli fit "$root/src/kama/data/sample_keypoints.json" -o "$out" --animated --meshes none "$@"
-"$BLENDER" --version | head -n 1
 "$BLENDER" -b --factory-startup --python-exit-code 1 --python "$root/scripts/blender_check.py" -- \
     "$out/animation.glb" "$out/animation.bvh" --json "$out/blender_check.json" 2>&1 \
-    | grep -E '^(glb|bvh|first_frame|last_frame|upright|Blender [0-9])'
+    | grep -E '^(glb|bvh|first_frame|last_frame|upright|Blender [0-9.]+$)'
