@@ -49,7 +49,8 @@ def _args():
         out = argv[i + 1]
         argv = argv[:i] + argv[i + 2:]
     if len(argv) != 2:
-        raise SystemExit("usage: blender -b --python scripts/blender_check.py -- animation.glb animation.bvh [--json out.json]")
+        raise SystemExit("usage: blender -b --python scripts/blender_check.py -- "
+                         "animation.glb animation.bvh [--json out.json]")
     return argv[0], argv[1], out
 
 

@@ -16,9 +16,10 @@ import kama
 from kama.cli import main
 from kama.errors import InputError
 from kama.fit import Fit, load_fit
-from kama.io.bvh import JOINT_ORDER, ROOT_ORDER, bvh_motion, bvh_text, continuous_euler, euler_angles, euler_matrix, save_bvh
+from kama.io.bvh import (JOINT_ORDER, ROOT_ORDER, bvh_motion, bvh_text, continuous_euler, euler_angles,
+                         euler_matrix, save_bvh)
 from kama.io.keypoint_file import load_keypoints
-from kama.mocap.bvh import load_bvh
+from kama.mocap.bvh import axis_rotations, load_bvh
 
 SAMPLE = pathlib.Path(kama.__file__).parent / "data" / "sample_keypoints.json"
 FLIP = np.array([1.0, -1.0, -1.0])  # OpenCV camera space -> the file's gl axes
@@ -145,11 +146,11 @@ def test_euler_angles_round_trip_and_stay_continuous():
     R = euler_matrix(np.stack([0 * yaw, 0 * yaw, yaw], -1), ROOT_ORDER)
     cont = continuous_euler(euler_angles(R, ROOT_ORDER))
     np.testing.assert_allclose(cont[:, 2], yaw, atol=1e-9)
-    # euler_matrix composes in the written order, as BVH readers do
-    a = np.radians([30.0, -20.0, 50.0])
-    Rz, Rx, Ry = (roma.rotvec_to_rotmat(torch.tensor(v)).numpy() for v in
-                  ([0, 0, a[0]], [a[1], 0, 0], [0, a[2], 0]))
-    np.testing.assert_allclose(euler_matrix(a, "ZXY"), Rz @ Rx @ Ry, atol=1e-12)
+    # euler_matrix composes in the written order, as BVH readers do (kama's reader among them)
+    deg = np.array([30.0, -20.0, 50.0])
+    for order in (ROOT_ORDER, JOINT_ORDER):
+        R = [axis_rotations("XYZ".index(axis), d) for axis, d in zip(order, deg)]
+        np.testing.assert_allclose(euler_matrix(np.radians(deg), order), R[0] @ R[1] @ R[2], atol=1e-12)
 
 
 def test_bad_input_is_refused_and_nothing_written(sample_fit, tmp_path):
@@ -197,8 +198,9 @@ def test_smpl_family_skeleton(tmp_path):
     shape = torch.randn(1, body.num_shape, generator=gen, dtype=torch.float64).expand(B, -1).clone()
     trans = torch.tensor([[0.1, -0.2, 3.0], [0.0, 0.1, 3.5], [-0.3, 0.0, 2.5], [0.2, 0.3, 4.0]], dtype=torch.float64)
     nan = torch.full((B, 1, 3), float("nan"))
-    fit = Fit(body=body, keypoint_set="kama26", pose=pose, shape=shape, scale=torch.full((B,), 0.93, dtype=torch.float64),
-              translation=trans, keypoints=nan, residuals=nan[..., 0], target=nan, confidence=torch.ones(B, 1))
+    scale = torch.full((B,), 0.93, dtype=torch.float64)
+    fit = Fit(body=body, keypoint_set="kama26", pose=pose, shape=shape, scale=scale, translation=trans,
+              keypoints=nan, residuals=nan[..., 0], target=nan, confidence=torch.ones(B, 1))
     path = save_bvh(tmp_path / "smpl.bvh", fit)
     err = np.abs(_bvhio_joints(path, body.joint_names) - fit.joints().numpy()).max()
     assert err < 2e-5
@@ -210,7 +212,8 @@ def test_smpl_family_skeleton(tmp_path):
 
 def test_kama_fit_animated_writes_glb_and_bvh(sample_fit, tmp_path):
     out = tmp_path / "o"
-    assert main(["fit", str(SAMPLE), "-o", str(out), "--no-refine", "--meshes", "none", "--animated", "--fps", "24"]) == 0
+    argv = ["fit", str(SAMPLE), "-o", str(out), "--no-refine", "--meshes", "none", "--animated", "--fps", "24"]
+    assert main(argv) == 0
     names = sorted(p.name for p in out.iterdir())
     assert names == ["animation.bvh", "animation.glb", "manifest.json", "params.json", "params.npz", "summary.json"]
     fit = load_fit(out / "params.npz", body=sample_fit.body)

@@ -92,26 +92,11 @@ def continuous_euler(angles: np.ndarray) -> np.ndarray:
     return out
 
 
-def _axis_matrix(axis: str, a: np.ndarray) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    R = np.zeros(a.shape + (3, 3))
-    i = "XYZ".index(axis)
-    j, k = (i + 1) % 3, (i + 2) % 3
-    R[..., i, i] = 1.0
-    R[..., j, j] = c
-    R[..., k, k] = c
-    R[..., j, k] = -s
-    R[..., k, j] = s
-    return R
-
-
 def euler_matrix(angles: np.ndarray, order: str) -> np.ndarray:
-    """(..., 3) angles (radians) -> (..., 3, 3) R_order[0](a) R_order[1](b) R_order[2](c)."""
+    """(..., 3) angles (radians) -> (..., 3, 3) R_order[0](a) R_order[1](b) R_order[2](c), the
+    inverse of `euler_angles`."""
     angles = np.asarray(angles, dtype=np.float64)
-    R = _axis_matrix(order[0], angles[..., 0])
-    for n in (1, 2):
-        R = R @ _axis_matrix(order[n], angles[..., n])
-    return R
+    return Rotation.from_euler(order.upper(), angles.reshape(-1, 3)).as_matrix().reshape(angles.shape + (3,))
 
 
 def _selected_frames(fit, frames) -> list[int]:
@@ -244,7 +229,8 @@ def bvh_text(fit, frames=None, fps: float = 30.0, unit: str = "m") -> str:
         lines.append(f"{pad}{{")
         lines.append(f"{pad}  OFFSET {vec(m['offsets'][j])}")
         if j == 0:
-            lines.append(f"{pad}  CHANNELS 6 Xposition Yposition Zposition " + " ".join(f"{a}rotation" for a in ROOT_ORDER))
+            rotations = " ".join(f"{a}rotation" for a in ROOT_ORDER)
+            lines.append(f"{pad}  CHANNELS 6 Xposition Yposition Zposition {rotations}")
         else:
             lines.append(f"{pad}  CHANNELS 3 " + " ".join(f"{a}rotation" for a in JOINT_ORDER))
         for c in children[j]:
