@@ -21,6 +21,7 @@ Rendering and alignment metrics for the outputs live here too (`render_views`,
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -34,10 +35,12 @@ from kama.articulate import articulate
 from kama.bodies import load_body
 from kama.detect import BLAZEPOSE33_NAMES, detect, exif_focal_px, load_image
 from kama.detect import correction as C
+from kama.detect.people import detect_people, separate
 from kama.keypoints import get_keypoint_set
 from kama.keypoints.conventions import convert
 from kama.refine import refine as refine_fit
 from kama.render import draw_keypoints, edges_from_parents, render_mask, render_mesh, render_side_view
+from kama.errors import InputError
 from kama.fit import Fit
 from kama.runtime import torch_threads
 
@@ -74,6 +77,8 @@ class ImageResult:
     confidence: (26,) in [0, 1].
     image: (H, W, 3) uint8 RGB photo as fitted (upright).
     timings_ms: stage -> milliseconds. notes: human-readable caveats.
+    unseen: (fit_people) kama26 keypoint name -> why it was not seen ("outside the photo",
+        "another person's", "low visibility").
     """
 
     fit: Fit
@@ -89,6 +94,7 @@ class ImageResult:
     corrected: bool
     timings_ms: dict = field(default_factory=dict)
     notes: list = field(default_factory=list)
+    unseen: dict = field(default_factory=dict)  # kama26 name -> why it was not seen (fit_people)
 
 
 def resolve_intrinsics(width: int, height: int, path=None, focal=None, camera=None) -> tuple[Intrinsics, str]:
@@ -367,3 +373,234 @@ def alignment_metrics(result: ImageResult, mask: np.ndarray | None = None) -> di
         union = (mask | s).sum()
         out["silhouette_iou"] = float((mask & s).sum() / union) if union else None
     return out
+
+
+
+# ------------------------------------------------------------------------------ every person
+# Keypoints not seen in the photo (outside it, or another person's limb) get this confidence:
+# the refinement then keeps them where the pose prior and joint limits put them, not where
+# BlazePose guessed.
+UNSEEN_CONFIDENCE = 0.0
+PERSON_COLOURS = ((0.55, 0.75, 1.0), (1.0, 0.62, 0.35), (0.5, 0.9, 0.5), (0.95, 0.5, 0.8), (0.95, 0.9, 0.4),
+                  (0.55, 0.9, 0.95))
+UNSEEN_COLOUR = (0.55, 0.55, 0.55)
+
+
+@dataclass
+class SceneResult:
+    """Every person `fit_people` fitted in one photo, in one camera space.
+
+    people: one ImageResult per person (batch-of-one fits sliced from the joint fit), person 0
+        the largest (kama.detect.people's order), each with its own `notes` and `unseen`.
+    refused: (box (x0, y0, x1, y1) pixels, reason) per body found but not fitted (fused).
+    found: how many people the detector found before --max-people / --person and refusals.
+    fit, articulated: the joint Fit of all people (batch = people), refined and not.
+    """
+
+    people: list
+    refused: list
+    found: int
+    fit: Fit
+    articulated: Fit
+    intrinsics: Intrinsics
+    intrinsics_source: str
+    image: np.ndarray
+    path: str
+    timings_ms: dict = field(default_factory=dict)
+    notes: list = field(default_factory=list)
+
+    def depth_order(self) -> list[int]:
+        """Person indices far to near (by the body's translation depth): the drawing order."""
+        z = [float(p.fit.translation[0, 2]) for p in self.people]
+        return sorted(range(len(self.people)), key=lambda i: -z[i])
+
+
+def unseen_keypoints(points2d: np.ndarray, confidence: np.ndarray, width: int, height: int,
+                     foreign: np.ndarray | None = None) -> dict[int, str]:
+    """kama26 keypoint index -> why it was not seen: "outside the photo", "another person's"
+    (a fused limb) or "low visibility" (confidence below CONFIDENT)."""
+    out = {}
+    for k, (uv, c) in enumerate(zip(points2d, confidence)):
+        if not np.isfinite(uv).all():
+            continue
+        if foreign is not None and foreign[k]:
+            out[k] = "another person's"
+        elif not (0 <= uv[0] <= width and 0 <= uv[1] <= height):
+            out[k] = "outside the photo"
+        elif c < CONFIDENT:
+            out[k] = "low visibility"
+    return out
+
+
+def _foreign_kama26(foreign33: np.ndarray) -> np.ndarray:
+    """kama26 keypoints built from a foreign BlazePose landmark (any input of its map)."""
+    ident = C.identity_correction()
+    idx = np.where(ident.mask, ident.inputs, -1)
+    return np.array([bool(foreign33[row[row >= 0]].any()) for row in idx])
+
+
+def fit_people(
+    path,
+    focal: float | None = None,
+    camera=None,
+    refine: bool = True,
+    iterations: int = 100,
+    body="anny",
+    device: str = "cpu",
+    model_path: str | None = None,
+    correction="default",
+    max_people: int | None = None,
+    person: int | None = None,
+    threads: int | None = 1,
+) -> SceneResult:
+    """Fit a body mesh to every person in a photo, all in the photo's camera space.
+
+    Detection: kama.detect.people (BlazePose's person detector on the photo and its tiles, the
+    landmark model on each person's own crop), people numbered largest first. Bodies whose
+    landmarks straddle two people are refused (kama.detect.people.separate; the reason is in
+    `refused`); a fused limb's landmarks are dropped. Each person's keypoints are placed like
+    fit_image's (place_keypoints); keypoints outside the photo or on another person get
+    confidence UNSEEN_CONFIDENCE, so the refinement keeps them at the priors' values. The
+    articulation and the refinement run once, batched over the people.
+
+    Args: as fit_image, plus
+        max_people: fit at most this many (the largest), None for all.
+        person: fit only this one (index in the largest-first order of everyone found).
+    Raises:
+        ValueError (InputError) for bad input, nobody in the photo, or a `person` index
+        beyond the people found; also when every body found was refused.
+    """
+    timings: dict = {}
+    notes: list[str] = []
+    if person is not None and (isinstance(person, bool) or not isinstance(person, int) or person < 0):
+        raise InputError(f"person must be an index >= 0, got {person!r}")
+    t0 = time.perf_counter()
+    image = load_image(path)
+    H, W = image.shape[:2]
+    timings["load"] = (time.perf_counter() - t0) * 1000
+    K, source = resolve_intrinsics(W, H, path, focal, camera)
+    if source.startswith("default"):
+        notes.append(f"no focal length given or in EXIF: assumed a {DEFAULT_FOV_DEG:g} degree horizontal field "
+                     "of view; the bodies' absolute depths scale with this guess (pass --focal)")
+    t0 = time.perf_counter()
+    found = detect_people(image)
+    kept, refused = separate(found)
+    timings["detect"] = (time.perf_counter() - t0) * 1000
+    if not found:
+        raise InputError(f"no person found in {path}")
+    order = [p for p in found if any(p is k for k in kept)]  # largest first, fused ones out
+    if person is not None:
+        if person >= len(found):
+            raise InputError(f"--person {person}: only {len(found)} person(s) found in {path} (0..{len(found) - 1})")
+        chosen = found[person]
+        why = next((r for p, r in refused if p is chosen), None)
+        if why is not None:
+            raise InputError(f"person {person} in {path} is not fitted: {why}")
+        order = [chosen]
+    elif max_people is not None:
+        order = order[:max_people]
+    if not order:
+        raise InputError(f"no body fitted in {path}: " + "; ".join(r for _, r in refused))
+    for p, why in refused:
+        notes.append(f"a body at {tuple(round(v) for v in p.box)} was not fitted: {why}")
+    if len(order) < len(kept) and person is None:
+        notes.append(f"{len(kept)} people found, fitted the {len(order)} largest (--max-people)")
+
+    t0 = time.perf_counter()
+    P3, P2, CONF, extras = [], [], [], []
+    names = _names()
+    for det in order:
+        p3, p2, conf, _ = place_keypoints(det.landmarks3d, det.landmarks2d, det.visibility, K, correction)
+        foreign = _foreign_kama26(det.foreign) if det.foreign is not None and det.foreign.any() else None
+        unseen = unseen_keypoints(p2, conf, W, H, foreign)
+        conf = conf.copy()
+        for k, why in unseen.items():
+            if why != "low visibility":
+                conf[k] = min(conf[k], UNSEEN_CONFIDENCE)
+        P3.append(p3)
+        P2.append(p2)
+        CONF.append(conf)
+        extras.append(unseen)
+    timings["keypoints"] = (time.perf_counter() - t0) * 1000
+    P3, P2, CONF = np.stack(P3), np.stack(P2), np.stack(CONF)
+    with torch_threads(threads if str(device) == "cpu" else None):
+        fit, final = _fit_body(body, model_path, device, P3, P2, CONF, K, refine, iterations, timings)
+    results = []
+    for i, det in enumerate(order):
+        unseen = extras[i]
+        pnotes = []
+        groups: dict[str, list[str]] = {}
+        for k, why in unseen.items():
+            groups.setdefault(why, []).append(names[k])
+        for why, ks in groups.items():
+            pnotes.append(f"not seen ({why}): {', '.join(ks)}")
+        r = ImageResult(
+            fit=slice_fit(final, i), articulated=slice_fit(fit, i), intrinsics=K, intrinsics_source=source,
+            detection=det, keypoints3d=P3[i], keypoints2d=P2[i], confidence=CONF[i], image=image, path=str(path),
+            corrected=correction is not None, timings_ms=timings, notes=pnotes,
+            unseen={names[k]: why for k, why in unseen.items()},
+        )
+        results.append(r)
+    return SceneResult(people=results, refused=[(p.box, why) for p, why in refused], found=len(found), fit=final,
+                       articulated=fit, intrinsics=K, intrinsics_source=source, image=image, path=str(path),
+                       timings_ms=timings, notes=notes)
+
+
+def slice_fit(fit: Fit, i: int) -> Fit:
+    """Frame (here: person) i of a batched Fit as a Fit of one."""
+    sel = slice(i, i + 1)
+    return dataclasses.replace(
+        fit, pose=fit.pose[sel], shape=fit.shape[sel], scale=fit.scale[sel], translation=fit.translation[sel],
+        keypoints=fit.keypoints[sel], residuals=fit.residuals[sel], target=fit.target[sel],
+        confidence=fit.confidence[sel], status=None if fit.status is None else [fit.status[i]],
+        frame_ids=None if fit.frame_ids is None else [fit.frame_ids[i]], extras=dict(fit.extras))
+
+
+def _part_faces(result: ImageResult) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh's faces split into (seen, unseen): a face is unseen when each of its vertices is
+    nearest (in 3D) to a fitted keypoint that was not seen in the photo."""
+    faces = np.asarray(result.fit.body.faces.cpu() if hasattr(result.fit.body.faces, "cpu") else result.fit.body.faces)
+    bad = np.array([n in result.unseen for n in _names()])
+    if not bad.any():
+        return faces, faces[:0]
+    verts = result.fit.vertices()[0].detach().cpu().double()
+    kp = result.fit.keypoints[0].detach().cpu().double()
+    nearest = torch.cdist(verts, kp).argmin(1).numpy()
+    unseen_face = bad[nearest][faces].all(1)
+    return faces[~unseen_face], faces[unseen_face]
+
+
+def render_scene(scene: SceneResult, alpha: float = 0.6) -> dict[str, np.ndarray]:
+    """{"overlay": everyone over the photo, far to near (nearer people drawn over farther ones),
+    person i in PERSON_COLOURS[i] with the parts not seen in grey; "masks": (N, H, W) bool
+    each person's own silhouette (for the IoU), "keypoints": everyone's 2D keypoints}."""
+    t0 = time.perf_counter()
+    K = scene.intrinsics
+    canvas = scene.image.copy()
+    masks = []
+    for r in scene.people:
+        verts = r.fit.vertices()[0].detach().cpu().numpy()
+        masks.append(render_mask(verts, r.fit.body.faces, K))
+    for i in scene.depth_order():
+        r = scene.people[i]
+        verts = r.fit.vertices()[0].detach().cpu().numpy()
+        seen, unseen = _part_faces(r)
+        colour = PERSON_COLOURS[i % len(PERSON_COLOURS)]
+        layer = canvas
+        if len(unseen):
+            grey = render_mesh(verts, unseen, K, canvas, color=UNSEEN_COLOUR, alpha=alpha)
+            m = render_mask(verts, unseen, K)
+            layer = np.where(m[..., None], grey, canvas)
+        if len(seen):
+            col = render_mesh(verts, seen, K, canvas, color=colour, alpha=alpha)
+            m = render_mask(verts, seen, K)
+            layer = np.where(m[..., None], col, layer)
+        canvas = layer
+    edges = edges_from_parents(get_keypoint_set("kama26").parents)
+    kimg = scene.image
+    for i, r in enumerate(scene.people):
+        shown = np.where([n in r.unseen for n in _names()], 0.0, r.confidence)
+        kimg = draw_keypoints(kimg, r.keypoints2d, shown, edges=edges, threshold=0.0,
+                              color=tuple(int(255 * c) for c in PERSON_COLOURS[i % len(PERSON_COLOURS)]))
+    scene.timings_ms["render"] = (time.perf_counter() - t0) * 1000
+    return {"overlay": canvas, "masks": np.stack(masks), "keypoints": kimg}

@@ -119,6 +119,51 @@ def glb_bytes(vertices, faces, normals, camera: dict | None = None, camera_rotat
     return _pack_glb(doc, binary)
 
 
+
+def scene_glb_bytes(meshes, camera: dict | None = None, camera_rotation=None) -> bytes:
+    """The GLB file of several meshes in one scene (one node each, no transforms: they share
+    the file's axes), e.g. every person of a photo in its camera's space.
+
+    meshes: (name, vertices (V, 3), faces (F, 3), normals (V, 3), colour RGBA or None) per mesh,
+    already in the file's axes. camera / camera_rotation: as in `glb_bytes`.
+    """
+    if not meshes:
+        raise ValueError("a scene needs at least one mesh")
+    ch = _Chunks()
+    nodes, gl_meshes, materials = [], [], []
+    for k, (name, vertices, faces, normals, colour) in enumerate(meshes):
+        v = np.ascontiguousarray(vertices, dtype="<f4")
+        f = np.asarray(faces).reshape(-1)
+        wide = len(v) > 65535
+        pos = ch.add(v, _FLOAT, "VEC3", _ARRAY_BUFFER, bounds=True)
+        nrm = ch.add(np.ascontiguousarray(normals, dtype="<f4"), _FLOAT, "VEC3", _ARRAY_BUFFER)
+        ind = ch.add(f.astype("<u4" if wide else "<u2"), _UINT32 if wide else _UINT16, "SCALAR", _ELEMENT_ARRAY_BUFFER)
+        materials.append({"name": f"{name} skin", "pbrMetallicRoughness": {
+            "baseColorFactor": [float(c) for c in (colour if colour is not None else (0.8, 0.72, 0.66, 1.0))],
+            "metallicFactor": 0.0, "roughnessFactor": 0.7}})
+        gl_meshes.append({"name": name, "primitives": [{
+            "attributes": {"POSITION": pos, "NORMAL": nrm}, "indices": ind, "material": k, "mode": _TRIANGLES}]})
+        nodes.append({"name": name, "mesh": k})
+    doc = {
+        "asset": {"version": "2.0", "generator": "kama"},
+        "scene": 0,
+        "scenes": [{"nodes": list(range(len(nodes)))}],
+        "nodes": nodes,
+        "meshes": gl_meshes,
+        "materials": materials,
+        "accessors": ch.accessors,
+        "bufferViews": ch.views,
+    }
+    if camera is not None:
+        node = {"name": "camera", "camera": 0}
+        if camera_rotation is not None:
+            node["rotation"] = [float(c) for c in camera_rotation]
+        nodes.append(node)
+        doc["scenes"][0]["nodes"].append(len(nodes) - 1)
+        doc["cameras"] = [camera]
+    return _pack_glb(doc, ch.binary())
+
+
 # ---------------------------------------------------------------------------------- skinned
 # A skinned GLB reproduces kama's linear blend skinning with glTF's own: per joint,
 # jointMatrix = global(node) @ inverseBindMatrix applied to the shaped rest mesh.
