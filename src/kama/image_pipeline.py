@@ -324,23 +324,29 @@ def _names():
     return get_keypoint_set("kama26").names
 
 
-def render_views(result: ImageResult, side_size: int = 512) -> dict[str, np.ndarray]:
-    """The pictures of a result: {"overlay", "side", "keypoints", "mask"} as uint8 arrays
-    ((H, W, 3) for the photo-sized ones, "mask" (H, W) bool); timed into result.timings_ms["render"]."""
+def render_views(result: ImageResult, side_size: int = 512,
+                 parts=("overlay", "mask", "side", "keypoints")) -> dict[str, np.ndarray]:
+    """The pictures of a result: {"overlay", "side", "keypoints", "mask"} (or the `parts` asked
+    for) as uint8 arrays ((H, W, 3) for the photo-sized ones, "mask" (H, W) bool); timed into
+    result.timings_ms["render"]."""
     t0 = time.perf_counter()
     verts = result.fit.vertices()[0].detach().cpu().numpy()
     faces = result.fit.body.faces
     K = result.intrinsics
-    views = {"overlay": render_mesh(verts, faces, K, result.image, alpha=0.6)}
-    views["mask"] = render_mask(verts, faces, K)
-    size = side_size or 512
-    views["side"] = render_side_view(verts, faces, size=size)
-    edges = edges_from_parents(get_keypoint_set("kama26").parents)
-    uv = project(result.fit.keypoints[0].detach().cpu().double(), K).numpy()
-    # detections in red with the skeleton; the fitted mesh's keypoints as smaller blue dots
-    img = draw_keypoints(result.image, result.keypoints2d, result.confidence, edges=edges, threshold=0.0)
-    views["keypoints"] = draw_keypoints(img, uv, result.confidence, threshold=0.0, color=(40, 90, 255),
-                                        radius=max(1, round(min(K.width, K.height) / 300)))
+    views = {}
+    if "overlay" in parts:
+        views["overlay"] = render_mesh(verts, faces, K, result.image, alpha=0.6)
+    if "mask" in parts:
+        views["mask"] = render_mask(verts, faces, K)
+    if "side" in parts:
+        views["side"] = render_side_view(verts, faces, size=side_size or 512)
+    if "keypoints" in parts:
+        edges = edges_from_parents(get_keypoint_set("kama26").parents)
+        uv = project(result.fit.keypoints[0].detach().cpu().double(), K).numpy()
+        # detections in red with the skeleton; the fitted mesh's keypoints as smaller blue dots
+        img = draw_keypoints(result.image, result.keypoints2d, result.confidence, edges=edges, threshold=0.0)
+        views["keypoints"] = draw_keypoints(img, uv, result.confidence, threshold=0.0, color=(40, 90, 255),
+                                            radius=max(1, round(min(K.width, K.height) / 300)))
     result.timings_ms["render"] = (time.perf_counter() - t0) * 1000
     return views
 
@@ -377,9 +383,10 @@ def alignment_metrics(result: ImageResult, mask: np.ndarray | None = None) -> di
 
 
 # ------------------------------------------------------------------------------ every person
-# Keypoints not seen in the photo (outside it, or another person's limb) get this confidence:
-# the refinement then keeps them where the pose prior and joint limits put them, not where
-# BlazePose guessed.
+# Keypoints not seen in the photo (outside it, another person's limb, or below CONFIDENT) get
+# this confidence: the articulation leaves their bones at rest and the refinement keeps them
+# where the pose prior and joint limits put them, not where BlazePose guessed (on truncated
+# photos it guesses bent legs inside the frame).
 UNSEEN_CONFIDENCE = 0.0
 PERSON_COLOURS = ((0.55, 0.75, 1.0), (1.0, 0.62, 0.35), (0.5, 0.9, 0.5), (0.95, 0.5, 0.8), (0.95, 0.9, 0.4),
                   (0.55, 0.9, 0.95))
@@ -514,9 +521,8 @@ def fit_people(
         foreign = _foreign_kama26(det.foreign) if det.foreign is not None and det.foreign.any() else None
         unseen = unseen_keypoints(p2, conf, W, H, foreign)
         conf = conf.copy()
-        for k, why in unseen.items():
-            if why != "low visibility":
-                conf[k] = min(conf[k], UNSEEN_CONFIDENCE)
+        for k in unseen:
+            conf[k] = min(conf[k], UNSEEN_CONFIDENCE)
         P3.append(p3)
         P2.append(p2)
         CONF.append(conf)
