@@ -12,7 +12,7 @@ from PIL import Image
 
 from kama.camera import Intrinsics, project
 from kama.cli import main
-from kama.commands.image import OUTPUT_FILES
+from kama.commands.image import output_files
 from kama.io import load_keypoints
 
 MESSI = Path("/usr/share/doc/opencv-doc/examples/data/messi5.jpg")
@@ -38,14 +38,14 @@ def test_outputs_exist_and_parse(run_messi):
 
     code, out, _ = run_messi
     assert code == 0
-    assert sorted(p.name for p in out.iterdir()) == sorted(OUTPUT_FILES)
-    params = json.loads((out / "params.json").read_text())
+    assert sorted(p.name for p in out.iterdir()) == sorted(output_files(1))
+    params = json.loads((out / "person0_params.json").read_text())
     cam = params["camera"]
     assert params["meta"]["intrinsics_source"].startswith("default") and (cam["width"], cam["height"]) == (W, H)
     (fx, _, cx), (_, fy, cy), _ = cam["K"]
     K = Intrinsics(fx, fy, cx, cy, W, H)
-    obj = trimesh.load(out / "mesh.obj", process=False, force="mesh")
-    glb = trimesh.load(out / "mesh.glb", process=False, force="mesh")
+    obj = trimesh.load(out / "person0_mesh.obj", process=False, force="mesh")
+    glb = trimesh.load(out / "person0_mesh.glb", process=False, force="mesh")
     assert obj.vertices.shape == (13718, 3) and len(obj.faces) == 27420
     assert len(glb.vertices) == 13718
     # camera coordinates (the mesh files' OpenGL/glTF frame: OpenCV's with y and z negated): in
@@ -56,10 +56,10 @@ def test_outputs_exist_and_parse(run_messi):
     inside = (uv[:, 0] > 0) & (uv[:, 0] < W) & (uv[:, 1] > 0) & (uv[:, 1] < H)
     assert inside.mean() > 0.9
     assert np.allclose(np.asarray(params["translation"])[0], cv.mean(0), atol=0.5)
-    kp = load_keypoints(out / "keypoints.json")
+    kp = load_keypoints(out / "person0_keypoints.json")
     assert kp.keypoint_set == "kama26" and kp.keypoints.shape == (1, 26, 3)
     assert kp.keypoints2d.shape == (1, 26, 2) and kp.camera.fx == pytest.approx(K.fx)
-    for name, size in (("overlay.png", (W, H)), ("keypoints.png", (W, H)), ("side.png", (512, 512))):
+    for name, size in (("overlay.png", (W, H)), ("keypoints.png", (W, H)), ("person0_side.png", (512, 512))):
         with Image.open(out / name) as im:
             assert im.size == size and im.mode == "RGB"
     overlay = np.asarray(Image.open(out / "overlay.png"), dtype=np.float64)
@@ -74,13 +74,13 @@ def test_params_load_back_to_the_written_mesh(run_messi):
     from kama import load_fit
 
     _, out, _ = run_messi
-    fit = load_fit(out / "params.json")
+    fit = load_fit(out / "person0_params.json")
     assert len(fit) == 1 and fit.method.startswith("refined") and fit.twist == "hinge"
     assert fit.camera.width == W and fit.frame_ids == [MESSI.name] and fit.status is None
     assert fit.extras["image"] == str(MESSI) and fit.extras["keypoint_correction"].startswith("learned")
     assert set(fit.extras["timings_ms"]) >= {"detect", "articulate", "refine"}
     assert fit.extras["alignment"]["reprojection_px_mean"] > 0
-    obj = trimesh.load(out / "mesh.obj", process=False, force="mesh")
+    obj = trimesh.load(out / "person0_mesh.obj", process=False, force="mesh")
     np.testing.assert_allclose(np.asarray(obj.vertices), fit.vertices()[0].numpy() * [1, -1, -1], atol=1e-6)  # mesh files: OpenGL/glTF camera frame (y, z negated)
 
 
@@ -97,7 +97,7 @@ def test_report_numbers(run_messi):
 def test_user_focal_goes_into_params(tmp_path):
     out = tmp_path / "f"
     assert main(["image", str(MESSI), "-o", str(out), "--no-refine", "--fx", "700", "--fy", "720"]) == 0
-    params = json.loads((out / "params.json").read_text())
+    params = json.loads((out / "person0_params.json").read_text())
     assert params["camera"]["K"] == [[700, 0, W / 2], [0, 720, H / 2], [0, 0, 1]]
     assert params["meta"]["intrinsics_source"] == "user" and params["method"].startswith("articulation")
 
