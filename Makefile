@@ -31,7 +31,7 @@ $(STAMP): pyproject.toml Makefile
 
 demo: setup
 	$(VENV)/bin/kama image $(MESSI) -o out/demo --report
-	@echo "look at out/demo/overlay.png (the mesh over the photo), side.png and keypoints.png"
+	@echo "look at out/demo/overlay.png (the meshes over the photo), person0_side.png and keypoints.png"
 
 sample: setup
 	$(VENV)/bin/kama fit src/kama/data/sample_keypoints.json -o out/sample

@@ -15,8 +15,15 @@ Stages (each timed in `ImageResult.timings_ms`):
 5. articulate: kama.articulate on the camera-space kama26 points.
 6. refine (optional): kama.refine.refine with L2D against the 2D keypoints.
 
+Every person (`fit_people`, what `kama image` runs): kama.detect.people finds everyone
+(BlazePose's detector on the photo and its tiles, the landmark model on each person's crop),
+kama.detect.people.separate refuses fused bodies and drops landmarks off a person's silhouette,
+each person is placed like above, keypoints not seen (outside the photo, another person's, low
+visibility) get confidence 0 so the priors hold them, and the articulation and refinement run
+once, batched over the people, in one camera space. `render_scene` draws everyone far to near.
+
 Rendering and alignment metrics for the outputs live here too (`render_views`,
-`alignment_metrics`), so the CLI (kama.commands.image) only writes files.
+`alignment_metrics`, `render_scene`), so the CLI (kama.commands.image) only writes files.
 """
 
 from __future__ import annotations
@@ -233,7 +240,8 @@ def fit_image(
     check_people: bool = True,
     threads: int | None = 1,
 ) -> ImageResult:
-    """Fit a body mesh to the most prominent person in a photo.
+    """Fit a body mesh to the most prominent person in a photo (MediaPipe's single-person
+    graph; `fit_people` fits everyone).
 
     Args:
         path: image file (JPEG, PNG, ... anything Pillow reads).
@@ -543,7 +551,7 @@ def fit_people(
         r = ImageResult(
             fit=slice_fit(final, i), articulated=slice_fit(fit, i), intrinsics=K, intrinsics_source=source,
             detection=det, keypoints3d=P3[i], keypoints2d=P2[i], confidence=CONF[i], image=image, path=str(path),
-            corrected=correction is not None, timings_ms=timings, notes=pnotes,
+            corrected=correction is not None, timings_ms=dict(timings), notes=pnotes,
             unseen={names[k]: why for k, why in unseen.items()},
         )
         results.append(r)
