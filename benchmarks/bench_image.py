@@ -248,22 +248,24 @@ def people_throughput(repeats, overlays=None):
     with tempfile.TemporaryDirectory() as d:
         photos = _people_photos(d)
         fit_people(photos["messi5.jpg"], iterations=5)  # warm-up: graphs, body cache, OpenGL
-        print("\n| photo | people | ms per photo | ms per person | detect ms | reprojection median px | IoU |")
-        print("|---|---|---|---|---|---|---|")
+        print("\n| photo | people | ms per photo | ms per person | detect ms | articulate ms | refine ms | render ms "
+              "| reprojection median px | IoU |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
         for name, path in photos.items():
             runs = []
             for _ in range(repeats):
                 t0 = time.perf_counter()
                 scene = fit_people(path, iterations=100)
                 views = render_scene(scene)
-                runs.append(((time.perf_counter() - t0) * 1000, scene.timings_ms["detect"]))
-            ms = float(np.median([r[0] for r in runs]))
-            det = float(np.median([r[1] for r in runs]))
+                t = scene.timings_ms
+                runs.append(((time.perf_counter() - t0) * 1000, t["detect"], t["articulate"], t["refine"], t["render"]))
+            ms, det, art, ref, ren = (float(np.median([r[k] for r in runs])) for k in range(5))
             n = len(scene.people)
             m = [alignment_metrics(r, views["masks"][i]) for i, r in enumerate(scene.people)]
             rep = ", ".join(f"{x['reprojection_px_median']:.1f}" for x in m)
             iou = ", ".join(f"{x['silhouette_iou']:.2f}" for x in m)
-            print(f"| {name} | {n} | {ms:.0f} | {ms / n:.0f} | {det:.0f} | {rep} | {iou} |")
+            print(f"| {name} | {n} | {ms:.0f} | {ms / n:.0f} | {det:.0f} | {art:.0f} | {ref:.0f} | {ren:.0f} | {rep} "
+                  f"| {iou} |")
             if overlays:
                 pathlib.Path(overlays).mkdir(parents=True, exist_ok=True)
                 stem = name.replace(" ", "_").replace("+", "_").rsplit(".", 1)[0]

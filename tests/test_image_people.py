@@ -209,3 +209,36 @@ def test_cropped_at_the_waist_keeps_the_legs_plausible(tmp_path):
     for side in ("left", "right"):
         assert uv[idx[f"{side}_ankle"], 1] > uv[idx[f"{side}_knee"], 1] > uv[idx[f"{side}_hip"], 1]
     assert torch.isfinite(r.fit.pose).all()
+
+
+def test_overlay_greys_the_parts_not_seen():
+    from kama.image_pipeline import _part_faces, render_scene
+    from kama.render import render_mask
+
+    scene = fit_people(B1, refine=False)
+    views = render_scene(scene)
+    overlay = views["overlay"].astype(int)
+    assert views["masks"].shape == (2, 480, 640)
+    # the photo is greyscale: colour in the overlay comes from the meshes alone
+    greyed = 0
+    for i, r in enumerate(scene.people):
+        verts = r.fit.vertices()[0].detach().numpy()
+        seen, unseen = _part_faces(r, verts)
+        seen_px = render_mask(verts, seen, r.intrinsics)
+        others = np.zeros_like(seen_px)
+        for j, q in enumerate(scene.people):
+            if j != i:
+                others |= render_mask(q.fit.vertices()[0].detach().numpy(), q.fit.body.faces, q.intrinsics)
+        hue = overlay[..., 2] - overlay[..., 0]  # blue minus red
+        mine = seen_px & ~others
+        if i == 0:  # person 0's colour is blue (PERSON_COLOURS), person 1's orange
+            assert (hue[mine] > 15).mean() > 0.9
+        else:
+            assert (hue[mine] < -15).mean() > 0.9
+        if len(unseen):
+            grey_only = render_mask(verts, unseen, r.intrinsics) & ~seen_px & ~others
+            if grey_only.sum() > 50:
+                assert (np.abs(hue[grey_only]) < 8).mean() > 0.9
+                greyed += 1
+    # the player cut by the frame: right elbow, wrist and knee barely visible, measured ~1000 px grey
+    assert greyed >= 1

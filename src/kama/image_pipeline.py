@@ -570,46 +570,53 @@ def slice_fit(fit: Fit, i: int) -> Fit:
         frame_ids=None if fit.frame_ids is None else [fit.frame_ids[i]], extras=dict(fit.extras))
 
 
-def _part_faces(result: ImageResult) -> tuple[np.ndarray, np.ndarray]:
+def _part_faces(result: ImageResult, verts: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The mesh's faces split into (seen, unseen): a face is unseen when each of its vertices is
-    nearest (in 3D) to a fitted keypoint that was not seen in the photo."""
+    nearest (in 3D) to a fitted keypoint that was not seen in the photo. verts: the fit's (V, 3)
+    vertices when already computed."""
     faces = np.asarray(result.fit.body.faces.cpu() if hasattr(result.fit.body.faces, "cpu") else result.fit.body.faces)
     bad = np.array([n in result.unseen for n in _names()])
     if not bad.any():
         return faces, faces[:0]
-    verts = result.fit.vertices()[0].detach().cpu().double()
+    if verts is None:
+        verts = result.fit.vertices()[0].detach().cpu().numpy()
     kp = result.fit.keypoints[0].detach().cpu().double()
-    nearest = torch.cdist(verts, kp).argmin(1).numpy()
+    nearest = torch.cdist(torch.as_tensor(verts, dtype=torch.float64), kp).argmin(1).numpy()
     unseen_face = bad[nearest][faces].all(1)
     return faces[~unseen_face], faces[unseen_face]
 
 
+def _shaded(verts, faces, K, colour) -> tuple[np.ndarray, np.ndarray]:
+    """One rasterisation: (H, W, 3) float shaded mesh on black and its (H, W) mask (the shading
+    has an ambient term, so no mesh pixel is black)."""
+    img = render_mesh(verts, faces, K, None, color=colour, alpha=1.0, background=(0, 0, 0))
+    return img.astype(np.float32), img.any(-1)
+
+
 def render_scene(scene: SceneResult, alpha: float = 0.6) -> dict[str, np.ndarray]:
     """{"overlay": everyone over the photo, far to near (nearer people drawn over farther ones),
-    person i in PERSON_COLOURS[i] with the parts not seen in grey; "masks": (N, H, W) bool
-    each person's own silhouette (for the IoU), "keypoints": everyone's 2D keypoints}."""
+    person i in PERSON_COLOURS[i] with the parts not seen in grey (where a person's unseen and
+    seen parts overlap in the picture the seen part is drawn); "masks": (N, H, W) bool each
+    person's own silhouette (for the IoU); "keypoints": everyone's 2D keypoints, the ones not
+    seen left out}. Timed into scene.timings_ms["render"]."""
     t0 = time.perf_counter()
     K = scene.intrinsics
-    canvas = scene.image.copy()
-    masks = []
-    for r in scene.people:
-        verts = r.fit.vertices()[0].detach().cpu().numpy()
-        masks.append(render_mask(verts, r.fit.body.faces, K))
+    canvas = scene.image.astype(np.float32)
+    masks = [None] * len(scene.people)
     for i in scene.depth_order():
         r = scene.people[i]
         verts = r.fit.vertices()[0].detach().cpu().numpy()
-        seen, unseen = _part_faces(r)
-        colour = PERSON_COLOURS[i % len(PERSON_COLOURS)]
-        layer = canvas
-        if len(unseen):
-            grey = render_mesh(verts, unseen, K, canvas, color=UNSEEN_COLOUR, alpha=alpha)
-            m = render_mask(verts, unseen, K)
-            layer = np.where(m[..., None], grey, canvas)
-        if len(seen):
-            col = render_mesh(verts, seen, K, canvas, color=colour, alpha=alpha)
-            m = render_mask(verts, seen, K)
-            layer = np.where(m[..., None], col, layer)
-        canvas = layer
+        seen, unseen = _part_faces(r, verts)
+        shade = np.zeros_like(canvas)
+        mask = np.zeros(canvas.shape[:2], bool)
+        for part, colour in ((unseen, UNSEEN_COLOUR), (seen, PERSON_COLOURS[i % len(PERSON_COLOURS)])):
+            if len(part):
+                img, m = _shaded(verts, part, K, colour)
+                shade[m] = img[m]
+                mask |= m
+        canvas = np.where(mask[..., None], (1.0 - alpha) * canvas + alpha * shade, canvas)
+        masks[i] = mask
+    overlay = np.clip(np.rint(canvas), 0, 255).astype(np.uint8)
     edges = edges_from_parents(get_keypoint_set("kama26").parents)
     kimg = scene.image
     for i, r in enumerate(scene.people):
@@ -617,4 +624,4 @@ def render_scene(scene: SceneResult, alpha: float = 0.6) -> dict[str, np.ndarray
         kimg = draw_keypoints(kimg, r.keypoints2d, shown, edges=edges, threshold=0.0,
                               color=tuple(int(255 * c) for c in PERSON_COLOURS[i % len(PERSON_COLOURS)]))
     scene.timings_ms["render"] = (time.perf_counter() - t0) * 1000
-    return {"overlay": canvas, "masks": np.stack(masks), "keypoints": kimg}
+    return {"overlay": overlay, "masks": np.stack(masks), "keypoints": kimg}
