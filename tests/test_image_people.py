@@ -19,8 +19,9 @@ from kama.camera import project
 from kama.cli import main
 from kama.commands.image import output_files
 from kama.detect.people import Person, detect_people, separate, tiles
-from kama.image_pipeline import fit_people
+from kama.image_pipeline import _part_faces, fit_people, render_scene
 from kama.keypoints import get_keypoint_set
+from kama.render import render_mask
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent / "browser"))
 import npm_cache  # noqa: E402
@@ -212,9 +213,6 @@ def test_cropped_at_the_waist_keeps_the_legs_plausible(tmp_path):
 
 
 def test_overlay_greys_the_parts_not_seen():
-    from kama.image_pipeline import _part_faces, render_scene
-    from kama.render import render_mask
-
     scene = fit_people(B1, refine=False)
     views = render_scene(scene)
     overlay = views["overlay"].astype(int)

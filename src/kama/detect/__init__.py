@@ -1,4 +1,5 @@
-"""Person detectors that turn a photo into keypoints (BlazePose GHUM 3D via MediaPipe)."""
+"""Person detectors that turn a photo into keypoints (BlazePose GHUM 3D via MediaPipe): `detect`
+(MediaPipe's single-person graph) and `detect_people` (everyone, kama.detect.people)."""
 
 from kama.detect.blazepose import (
     BLAZEPOSE33_EDGES,
@@ -9,6 +10,7 @@ from kama.detect.blazepose import (
     exif_focal_px,
     load_image,
 )
+from kama.detect.people import Person, detect_people, separate
 
 __all__ = [
     "BLAZEPOSE33_EDGES",
@@ -18,4 +20,7 @@ __all__ = [
     "detect",
     "exif_focal_px",
     "load_image",
+    "Person",
+    "detect_people",
+    "separate",
 ]
