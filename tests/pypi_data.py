@@ -1,0 +1,77 @@
+"""Test and benchmark data shipped inside wheels on PyPI, fetched once with pip and cached.
+
+    path = sports2d_demo()           # Sports2D/Demo/demo.mp4, 230 frames, 1768x994, 30 fps
+
+The wheel is downloaded with `pip download --no-deps` (the ordinary client, no index scraping)
+into KAMA_PYPI_CACHE (default ~/.cache/kama/pypi); the wanted member is extracted next to it and
+reused while it exists. Nothing lands in the repository. Under pytest, `require(...)` turns a
+failed download into a skip naming the reason; scripts get DataUnavailable.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import subprocess
+import sys
+import zipfile
+
+SPORTS2D = ("sports2d", "0.8.34", "Sports2D/Demo/demo.mp4")
+
+
+class DataUnavailable(RuntimeError):
+    """The wheel could not be downloaded (no registry access) or lacks the file."""
+
+
+def cache_dir() -> pathlib.Path:
+    return pathlib.Path(os.environ.get("KAMA_PYPI_CACHE", pathlib.Path.home() / ".cache" / "kama" / "pypi"))
+
+
+def wheel_member(package: str, version: str, member: str) -> pathlib.Path:
+    """The file `member` of the wheel package==version, extracted into the cache."""
+    root = cache_dir() / f"{package}-{version}"
+    target = root / member
+    if target.is_file() and target.stat().st_size > 0:
+        return target
+    root.mkdir(parents=True, exist_ok=True)
+    wheels = sorted(root.glob("*.whl"))
+    if not wheels:
+        cmd = [sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary", ":all:",
+               f"{package}=={version}", "-d", str(root), "--quiet"]
+        try:
+            r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            raise DataUnavailable(f"pip download {package}=={version} failed: {exc}") from None
+        wheels = sorted(root.glob("*.whl"))
+        if r.returncode != 0 or not wheels:
+            tail = (r.stderr or r.stdout).strip().splitlines()[-1:] or ["no output"]
+            raise DataUnavailable(f"pip could not download {package}=={version}: {tail[0][:200]}")
+    with zipfile.ZipFile(wheels[0]) as zf:
+        try:
+            data = zf.read(member)
+        except KeyError:
+            raise DataUnavailable(f"{wheels[0].name} has no {member}") from None
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(target.name + ".part")
+    tmp.write_bytes(data)
+    os.replace(tmp, target)
+    return target
+
+
+def sports2d_demo() -> pathlib.Path:
+    """Sports2D's demo clip (a walker, and a person standing on a box; 1768x994, 30 fps)."""
+    return wheel_member(*SPORTS2D)
+
+
+def require(fetch=sports2d_demo) -> pathlib.Path:
+    """`fetch()` under pytest: skips the calling test with the reason when the data is unavailable."""
+    import pytest
+
+    try:
+        return fetch()
+    except DataUnavailable as exc:
+        pytest.skip(str(exc))
+
+
+if __name__ == "__main__":  # pragma: no cover - a helper for benchmarks: prints the path
+    print(sports2d_demo())
