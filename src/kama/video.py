@@ -492,20 +492,28 @@ def video_metrics(result: VideoResult) -> dict:
 
 
 # ----------------------------------------------------------------------------------- rendering
-def side_camera(vertices: np.ndarray, size: int = SIDE_SIZE, fov_deg: float = 30.0, margin: float = 0.1):
+def side_camera(vertices: np.ndarray, size: int = SIDE_SIZE, fov_deg: float = 30.0, margin: float = 0.1,
+                coverage: float = 90.0):
     """A side view that stays put over the clip: (rotation R (3, 3), centre c (3,), distance d,
-    Intrinsics) such that every frame's vertices v map to (v - c) R^T + (0, 0, d) inside the
-    picture. The view looks from the original camera's right (as kama.render.render_side_view):
-    a quarter turn about the vertical axis through the clip's bounding-box centre."""
-    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
-    v = v[np.isfinite(v).all(-1)]
+    Intrinsics) such that a frame's vertices v are drawn at (v - c) R^T + (0, 0, d). The view
+    looks from the original camera's right (as kama.render.render_side_view does): a quarter
+    turn about the vertical axis through c, the median of the frames' bounding-box centres; d
+    frames `coverage` percent of the frames whole (a few wild frames, e.g. a first detection
+    that is off, would otherwise shrink everyone else to a few pixels).
+
+    vertices: (F, V, 3) camera-space metres of the frames to frame."""
+    v = np.asarray(vertices, dtype=np.float64)
+    if v.ndim == 2:
+        v = v[None]
     K = default_intrinsics(size, size, fov_deg)
-    c = 0.5 * (v.min(0) + v.max(0))
+    centres = 0.5 * (v.min(1) + v.max(1))
+    c = np.median(centres, axis=0)
     R = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # +90 degrees about y
     r = (v - c) @ R.T
     tan = (1.0 - margin) * (size / 2.0) / K.fx
-    d = max(float(np.max(np.abs(r[:, 0]) / tan - r[:, 2])), float(np.max(np.abs(r[:, 1]) / tan - r[:, 2])))
-    d = max(d, float(np.max(-r[:, 2])) + 0.1)
+    need = np.maximum((np.abs(r[..., 0]) / tan - r[..., 2]).max(1), (np.abs(r[..., 1]) / tan - r[..., 2]).max(1))
+    need = np.maximum(need, (-r[..., 2]).max(1) + 0.1)  # in front of the near plane
+    d = float(np.percentile(need, coverage))
     return R, c, d, K
 
 
@@ -602,8 +610,11 @@ def render_video(result: VideoResult, overlay_path, side_path, progress: bool = 
                 overlay.write(overlay_frame(verts[k], faces, K, rgb, alpha=alpha))
                 r = (verts[k].astype(np.float64) - c) @ R.T
                 r[:, 2] += d
-                side.write(render_mesh(r, faces, Kside, None, alpha=1.0, background=(255, 255, 255),
-                                       far=float(r[:, 2].max()) + 1.0))
+                if (r[:, 2] > 0.06).all():
+                    side.write(render_mesh(r, faces, Kside, None, alpha=1.0, background=(255, 255, 255),
+                                           far=float(r[:, 2].max()) + 1.0))
+                else:  # a wild frame reaching behind the side camera
+                    side.write(_label(np.full((Kside.height, Kside.width, 3), 255, np.uint8), "out of view"))
             else:
                 overlay.write(_label(rgb, "no person detected"))
                 side.write(_label(np.full((Kside.height, Kside.width, 3), 255, np.uint8), "no person detected"))
