@@ -1,0 +1,531 @@
+"""Fitting a body to a keypoint sequence: one body (shape and scale) for the clip, smooth motion.
+
+`fit_sequence` turns F frames of 3D keypoints (and optionally 2D keypoints with the camera) into
+one Fit of F frames, in four stages:
+
+1. Articulation of every frame (kama.articulate; of the filtered keypoints for
+   smoothing="filter" and "temporal"), chunk by chunk.
+2. One body per clip: the shape and scale are refined on a subset of well-observed frames
+   (`SequenceSettings.shape_frames`, spread evenly over the clip) and then fixed for every frame
+   (`SequenceSettings.shape_from`: "shared" solves one shape and scale for the subset jointly,
+   "median" takes the per-component median of independent per-frame refinements; BENCHMARKS.md,
+   "Sequences", compares them).
+3. Pose and translation per frame with that body fixed, by one of three smoothings:
+   - "none": independent per-frame refinements (the usual loss terms, kama.refine.terms);
+   - "filter": the keypoints go through a zero-phase One-Euro filter (`one_euro`) before the
+     articulation and the per-frame refinement;
+   - "temporal": the refinement runs over the clip with an acceleration term on the body's
+     keypoints (which carries the root translation): for each keypoint,
+     `w_accel * |d^2 x_hat / dt^2|^2` in (m/s^2)^2, beside the usual terms against the raw
+     keypoints, starting from the filtered articulation.
+   Long clips are solved in overlapping chunks (`chunk_size` frames, `overlap` shared with the
+   previous chunk and cross-faded), so memory is bounded by the chunk, not the clip.
+4. Frames without keypoints are bridged: see `fit_sequence`.
+
+Units: metres, seconds, camera space (x right, y down, z forward), like the rest of kama.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, replace
+from typing import Callable
+
+import numpy as np
+import roma
+import torch
+
+from kama.articulate import articulate, prepare_keypoints
+from kama.bodies import SkinnedBody, load_body
+from kama.errors import InputError
+from kama.fit import Fit
+from kama.geometry import similarity_fit
+from kama.keypoints import get_keypoint_set
+from kama.refine import (
+    ALL_LOSSES,
+    RefineWeights,
+    camera_tensor,
+    loss_terms,
+    refine as refine_frames,
+    set_up,
+    solver_threads,
+)
+from kama.runtime import torch_threads
+
+log = logging.getLogger(__name__)
+
+SMOOTHINGS = ("temporal", "filter", "none")
+SHAPE_FROM = ("shared", "median")
+#: the status suffix of frames whose parameters are interpolated from their neighbours
+BRIDGED = "(parameters interpolated from neighbouring frames)"
+#: status of a frame without any valid keypoint
+MISSING = f"failed: no keypoints {BRIDGED}"
+
+
+@dataclass(frozen=True)
+class SequenceSettings:
+    """The knobs of `fit_sequence` beyond its arguments (defaults measured in BENCHMARKS.md,
+    "Sequences").
+
+    w_accel: weight of the keypoint acceleration term, per (m/s^2)^2 per keypoint and frame
+        (the 3D data term has RefineWeights.w3d = 2e4 per m^2: the two together set the
+        smoothing's cut-off, which does not depend on the frame rate).
+    filter_min_cutoff (Hz), filter_beta (s/m), filter_d_cutoff (Hz): the One-Euro filter.
+    shape_frames: frames the body (shape, scale) is estimated on; shape_from: "shared" or "median".
+    shape_iterations: Adam steps of that estimate.
+    lr: Adam's learning rate for the pose (translation: lr / 2).
+    weights: the refinement's loss weights (kama.refine.RefineWeights).
+    """
+
+    w_accel: float = 0.1
+    filter_min_cutoff: float = 1.0
+    filter_beta: float = 0.5
+    filter_d_cutoff: float = 1.0
+    shape_frames: int = 64
+    shape_from: str = "shared"
+    shape_iterations: int = 100
+    lr: float = 0.02
+    weights: RefineWeights = RefineWeights()
+
+
+#: Adam steps per chunk when `iterations` is None
+DEFAULT_ITERATIONS = {"temporal": 60, "filter": 60, "none": 60}
+
+
+def fit_sequence(
+    keypoints,
+    confidence=None,
+    keypoints2d=None,
+    camera=None,
+    body: SkinnedBody | str | None = None,
+    keypoint_set: str = "kama26",
+    smoothing: str = "temporal",
+    fps: float = 30.0,
+    refine: bool = True,
+    iterations: int | None = None,
+    chunk_size: int = 256,
+    overlap: int = 16,
+    device=None,
+    progress: Callable[[int, int], None] | None = None,
+    settings: SequenceSettings | None = None,
+) -> Fit:
+    """Fit one body to a keypoint sequence: the same shape and scale in every frame, smooth motion.
+
+    Args:
+        keypoints: (F, K, 3) positions in metres, camera space (x right, y down, z forward), F
+            consecutive frames at `fps`. NaN marks a missing keypoint.
+        confidence: (F, K) in [0, 1] (0: missing) or None (all 1).
+        keypoints2d: (F, K, 2) pixels or None; with them the refinement adds the reprojection
+            term and needs `camera`.
+        camera: intrinsics (kama.camera.Intrinsics, a dict, or (4,) / (F, 4) fx, fy, cx, cy px).
+        body: a loaded body, a body name, or None (anny).
+        keypoint_set: the convention of `keypoints` ("kama26" or a body's own joint set).
+        smoothing: "temporal" (default: a refinement over the clip with a keypoint acceleration
+            term), "filter" (One-Euro-filtered keypoints, per-frame fits) or "none" (per-frame
+            fits). All three share one body per clip.
+        fps: the frame rate (Hz): the filter's cut-offs and the acceleration term are in seconds.
+        refine: False skips the refinement: articulation (of the filtered keypoints unless
+            smoothing="none"), the mean shape, and one scale for the clip (the median of the
+            per-frame articulation scales), translations re-solved for it. smoothing="temporal"
+            needs the refinement.
+        iterations: Adam steps per chunk (None: DEFAULT_ITERATIONS).
+        chunk_size: frames solved together (memory grows with it, not with F).
+        overlap: frames a temporal chunk shares with the previous one (cross-faded); at most
+            chunk_size // 2. The per-frame smoothings need none.
+        device: torch device of a body loaded here (a given body keeps its own; the inputs move
+            to the body's device).
+        progress: called as progress(frames_done, F) after each chunk.
+        settings: SequenceSettings (weights, filter constants, body estimate).
+    Returns:
+        Fit of F frames: pose (F, J, 3), shape (F, S) and scale (F,) equal in every frame,
+        translation (F, 3), keypoints (F, K, 3) of the fitted bodies, residuals (F, K) against
+        the input (not the filtered) keypoints, target and confidence (the input's).
+        status: None when every frame was fitted, else per frame "ok" or "failed: <reason>
+        (parameters interpolated from neighbouring frames)". A frame fails when it has no valid
+        keypoint (MISSING, "failed: no keypoints ...") or when the articulation refuses it (too
+        few or degenerate keypoints: kama.articulate). A failed frame's pose is the spherical
+        interpolation (per bone) and its translation the linear interpolation of the nearest
+        fitted frames before and after it, in time; before the first and after the last
+        fitted frame the nearest fitted frame's values are held. Its parameters animate the
+        gap but are not observations: its status says so, and its residuals are NaN when it
+        had no keypoint. extras: "smoothing", "fps", "iterations", "shape_from",
+        "bridged_frames" (how many frames were interpolated).
+    Raises:
+        InputError: keypoints not (F, K, 3) with F >= 1, no valid keypoint in any frame, no
+            frame the articulation can fit, an unknown smoothing, fps not positive, bad
+            chunk_size / overlap / iterations, temporal smoothing without the refinement, 2D
+            keypoints without a camera, and everything kama.articulate refuses.
+    """
+    settings = settings or SequenceSettings()
+    if smoothing not in SMOOTHINGS:
+        raise InputError(f"smoothing must be one of {', '.join(map(repr, SMOOTHINGS))}, got {smoothing!r}")
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not (math.isfinite(fps) and fps > 0):
+        raise InputError(f"fps must be a positive number, got {fps!r}")
+    for name, value, low in (("chunk_size", chunk_size, 1), ("overlap", overlap, 0)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise InputError(f"{name} must be an integer >= {low}, got {value!r}")
+    if overlap > chunk_size // 2:
+        raise InputError(f"overlap must be at most chunk_size // 2 = {chunk_size // 2}, got {overlap}")
+    if iterations is None:
+        iterations = DEFAULT_ITERATIONS[smoothing]
+    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
+        raise InputError(f"iterations must be an int >= 0, got {iterations!r}")
+    if smoothing == "temporal" and not refine:
+        raise InputError("smoothing='temporal' is a refinement over the clip: use refine=True, or smoothing='filter'")
+    if settings.shape_from not in SHAPE_FROM:
+        raise InputError(f"shape_from must be one of {SHAPE_FROM}, got {settings.shape_from!r}")
+    body = _load(body, device)
+    kp = get_keypoint_set(keypoint_set)
+    raw = keypoints if torch.is_tensor(keypoints) else np.asarray(keypoints) if not isinstance(keypoints, np.ndarray) else keypoints
+    if getattr(raw, "ndim", None) != 3:
+        raise InputError(f"keypoints must be (F, {kp.num_keypoints}, 3) for a sequence, got {tuple(np.shape(raw))}")
+    x, c, valid = prepare_keypoints(keypoints, confidence, kp.num_keypoints, body)
+    F, K = c.shape
+    u = cam = None
+    if keypoints2d is not None:
+        u = torch.as_tensor(keypoints2d).to(device=body.device, dtype=body.dtype)
+        if u.shape != (F, K, 2):
+            raise InputError(f"keypoints2d must be (F, K, 2) = ({F}, {K}, 2), got {tuple(u.shape)}")
+        cam = camera_tensor(camera, F, body.dtype, body.device)
+
+    threads = solver_threads(min(chunk_size, F), body.device)
+    with torch_threads(threads), torch.no_grad():
+        x_in = x if smoothing == "none" else _filtered(x, valid, fps, settings)
+        art = articulate(torch.where(valid.unsqueeze(-1), x_in, torch.full_like(x_in, float("nan"))), c,
+                         body=body, keypoint_set=keypoint_set)
+    ok = _ok_frames(art.status, F, body.device)
+    if not ok.any():
+        first = next(s for s in art.status if s != "ok")
+        raise InputError(f"no frame of the {F} could be fitted (first problem: {first})")
+    pose = _bridge_pose(art.pose, ok)
+
+    if refine:
+        shape, scale = _estimate_body(body, keypoint_set, x, c, u, cam, art, ok, settings, threads)
+    else:
+        shape = body.mean_shape(1)
+        scale = art.scale[ok].median().reshape(1)
+
+    data_x = x if smoothing != "filter" else x_in
+    w_accel = settings.w_accel if smoothing == "temporal" else 0.0
+    overlap = overlap if smoothing == "temporal" else 0
+    trans = torch.zeros(F, 3, dtype=body.dtype, device=body.device)
+    out_pose = pose.clone()
+    step = chunk_size - overlap
+    starts = list(range(0, max(F - overlap, 1), step))
+    done = 0
+    for n, s in enumerate(starts):
+        e = min(F, s + chunk_size)
+        sl = slice(s, e)
+        with torch_threads(threads):
+            p, t = _solve_chunk(body, keypoint_set, data_x[sl], c[sl], valid[sl], ok[sl], pose[sl],
+                                None if u is None else u[sl], None if cam is None else cam[sl], shape, scale,
+                                iterations if refine else 0, w_accel, fps, settings)
+        if n == 0 or overlap == 0:
+            out_pose[sl], trans[sl] = p, t
+        else:
+            m = min(overlap, e - s)
+            w = torch.arange(1, m + 1, dtype=body.dtype, device=body.device) / (m + 1)
+            out_pose[s:s + m] = _blend_rotvec(out_pose[s:s + m], p[:m], w)
+            trans[s:s + m] = (1 - w[:, None]) * trans[s:s + m] + w[:, None] * t[:m]
+            out_pose[s + m:e], trans[s + m:e] = p[m:], t[m:]
+        done = e
+        if progress is not None:
+            progress(done, F)
+        if e >= F:
+            break
+
+    out_pose = _bridge_pose(out_pose, ok)
+    trans = _bridge_linear(trans, ok)
+    return _make_fit(body, keypoint_set, x, c, valid, out_pose, shape, scale, trans, art, ok, smoothing, fps,
+                     iterations if refine else 0, settings, chunk_size)
+
+
+# ------------------------------------------------------------------------------ the stages
+def _load(body, device) -> SkinnedBody:
+    if body is None or isinstance(body, str):
+        return load_body(body or "anny", device=device)
+    if not isinstance(body, SkinnedBody):
+        raise InputError(f"body must be a loaded body, a body name or None, got {type(body).__name__}")
+    return body
+
+
+def _ok_frames(status, F: int, device) -> torch.Tensor:
+    if status is None:
+        return torch.ones(F, dtype=torch.bool, device=device)
+    return torch.tensor([s == "ok" for s in status], dtype=torch.bool, device=device)
+
+
+def _filtered(x: torch.Tensor, valid: torch.Tensor, fps: float, settings: SequenceSettings) -> torch.Tensor:
+    """The keypoints through the zero-phase One-Euro filter (missing points stay missing)."""
+    xn = x.detach().to("cpu", torch.float64).numpy()
+    vn = valid.detach().cpu().numpy()
+    y = one_euro(xn, vn, fps, settings.filter_min_cutoff, settings.filter_beta, settings.filter_d_cutoff)
+    return torch.as_tensor(y).to(device=x.device, dtype=x.dtype)
+
+
+def one_euro(x: np.ndarray, valid: np.ndarray, fps: float, min_cutoff: float = 1.0, beta: float = 0.5,
+             d_cutoff: float = 1.0, zero_phase: bool = True) -> np.ndarray:
+    """One-Euro filter (Casiez, Roussel, Vogel, CHI 2012) of keypoint tracks.
+
+    Each point's low-pass cut-off rises with its speed: fc = min_cutoff + beta * |dx/dt| (Hz, with
+    the speed in m/s, smoothed at d_cutoff Hz), so slow motion is smoothed hard (jitter) and fast
+    motion little (lag). zero_phase: run it forward and backward in time and average the two, which
+    cancels the causal filter's lag (an offline clip allows it). A missing point (valid False)
+    neither updates nor reads the filter: its track resumes from the last state.
+
+    Args:
+        x: (F, K, 3) metres; valid: (F, K) bool.
+    Returns:
+        (F, K, 3) filtered positions (float64; the input's values where not valid).
+    """
+    if zero_phase:
+        fwd = one_euro(x, valid, fps, min_cutoff, beta, d_cutoff, zero_phase=False)
+        bwd = one_euro(x[::-1], valid[::-1], fps, min_cutoff, beta, d_cutoff, zero_phase=False)[::-1]
+        return 0.5 * (fwd + bwd)
+    F = x.shape[0]
+    dt = 1.0 / fps
+    out = np.array(x, dtype=np.float64, copy=True)
+    prev = np.zeros(x.shape[1:], dtype=np.float64)
+    dprev = np.zeros_like(prev)
+    seen = np.zeros(x.shape[1], dtype=bool)
+
+    def alpha(fc):
+        r = 2 * math.pi * fc * dt
+        return r / (r + 1)
+
+    a_d = alpha(d_cutoff)
+    for f in range(F):
+        v = valid[f]
+        if not v.any():
+            continue
+        xf = x[f]
+        dx = np.where(seen[:, None], (xf - prev) / dt, 0.0)
+        dhat = a_d * dx + (1 - a_d) * dprev
+        speed = np.linalg.norm(dhat, axis=-1, keepdims=True)
+        a = alpha(min_cutoff + beta * speed)
+        xhat = np.where(seen[:, None], a * xf + (1 - a) * prev, xf)
+        upd = v[:, None]
+        prev = np.where(upd, xhat, prev)
+        dprev = np.where(upd, dhat, dprev)
+        out[f] = np.where(upd, xhat, xf)
+        seen |= v
+    return out
+
+
+def _subset(ok: torch.Tensor, counts: torch.Tensor, n: int) -> torch.Tensor:
+    """Up to n fitted frames spread evenly over the clip, each the best-observed of its stretch."""
+    frames = torch.nonzero(ok).squeeze(1)
+    if len(frames) <= n:
+        return frames
+    edges = torch.linspace(0, len(frames), n + 1).long()
+    pick = []
+    for a, b in zip(edges[:-1].tolist(), edges[1:].tolist()):
+        seg = frames[a:b]
+        pick.append(seg[int(torch.argmax(counts[seg]))])
+    return torch.stack(pick)
+
+
+def _estimate_body(body, keypoint_set, x, c, u, cam, art: Fit, ok, settings: SequenceSettings, threads):
+    """(1, S) shape and (1,) scale for the clip, from a subset of frames (module docstring)."""
+    idx = _subset(ok, (c > 0).sum(1), settings.shape_frames)
+    sub = _take(art, idx)
+    k2 = None if u is None else u[idx]
+    cm = None if cam is None else cam[idx]
+    if settings.shape_from == "median":
+        fit = refine_frames(sub, x[idx], c[idx], keypoints2d=k2, camera=cm, iterations=settings.shape_iterations,
+                            weights=settings.weights, lr=settings.lr)
+        return fit.shape.median(0).values.reshape(1, -1), fit.scale.median().reshape(1)
+    problem = set_up(sub, x[idx], c[idx], k2, cm, settings.weights, body, keypoint_set, ALL_LOSSES)
+    with torch_threads(threads):
+        return _solve_shared(problem, sub, settings.shape_iterations, settings.lr)
+
+
+def _take(fit: Fit, idx: torch.Tensor) -> Fit:
+    return replace(fit, pose=fit.pose[idx], shape=fit.shape[idx], scale=fit.scale[idx],
+                   translation=fit.translation[idx], keypoints=fit.keypoints[idx], residuals=fit.residuals[idx],
+                   target=fit.target[idx], confidence=fit.confidence[idx], status=None)
+
+
+def _solve_shared(problem, start: Fit, iterations: int, lr: float):
+    """Adam over the subset's poses and translations with ONE shape and log-scale shared by all
+    its frames (the shape prior counted once); returns the shape (1, S) and scale (1,)."""
+    body, bones = problem.body, problem.bones
+    B = problem.batch
+    pose0 = start.pose.detach()
+    free = pose0[:, bones].clone().requires_grad_(True)
+    shape = start.shape[:1].detach().clone().requires_grad_(True)
+    log_scale = start.scale.detach().clamp_min(1e-3).log().median().reshape(1).clone().requires_grad_(True)
+    trans = start.translation.detach().clone().requires_grad_(True)
+    opt = torch.optim.Adam([
+        {"params": [free], "lr": lr}, {"params": [shape], "lr": lr},
+        {"params": [log_scale], "lr": lr * 0.25}, {"params": [trans], "lr": lr * 0.5},
+    ])
+    bounds = body.shape_bounds
+    R0 = roma.rotvec_to_rotmat(pose0)
+    alignment = None
+    for it in range(iterations):
+        if it % 10 == 0:
+            with torch.no_grad():
+                alignment = body.bone_alignment(body.blend_coefficients(shape))
+        opt.zero_grad(set_to_none=True)
+        pose = pose0.index_copy(1, bones, free)
+        R = R0.index_copy(1, bones, roma.rotvec_to_rotmat(free))
+        xh = body(pose=R, pose_is_rotmat=True, shape=shape.expand(B, -1), scale=log_scale.exp().expand(B),
+                  translation=trans, vertices=False, keypoint_set=problem.keypoint_set, alignment=alignment).keypoints
+        terms = loss_terms(problem, pose, xh, shape.expand(B, -1))
+        total = sum(t.sum() for k, t in terms.items() if k != "shape")
+        if "shape" in terms:
+            total = total + terms["shape"][0]
+        total.backward()
+        opt.step()
+        if bounds is not None:
+            with torch.no_grad():
+                shape.clamp_(bounds[:, 0], bounds[:, 1])
+    return shape.detach(), log_scale.exp().detach()
+
+
+def _translations(body, keypoint_set, pose, shape, scale, x, c, alignment) -> torch.Tensor:
+    """(B, 3) the translations that best place bodies of fixed shape and scale on x (weighted)."""
+    B = pose.shape[0]
+    kp = body(pose=pose, shape=shape.expand(B, -1), scale=scale.expand(B), vertices=False,
+              keypoint_set=keypoint_set, alignment=alignment).keypoints
+    w = c / c.sum(1, keepdim=True).clamp_min(1e-9)
+    return ((x - kp) * w.unsqueeze(-1)).sum(1)
+
+
+def _solve_chunk(body, keypoint_set, x, c, valid, ok, pose0, u, cam, shape, scale, iterations, w_accel, fps,
+                 settings: SequenceSettings):
+    """Pose (B, J, 3) and translation (B, 3) of one chunk with the body (shape, scale) fixed."""
+    B = x.shape[0]
+    with torch.no_grad():
+        alignment = body.bone_alignment(body.blend_coefficients(shape))
+        trans0 = _translations(body, keypoint_set, pose0, shape, scale, x, c, alignment)
+        trans0 = _bridge_linear(trans0, ok) if ok.any() else trans0
+    if iterations == 0 or not valid.any():
+        return pose0, trans0
+    xin = torch.where(valid.unsqueeze(-1), x, torch.full_like(x, float("nan")))
+    problem = set_up(None, xin, c, u, cam, settings.weights, body, keypoint_set,
+                     tuple(t for t in ALL_LOSSES if t != "shape"))
+    bones = problem.bones
+    free = pose0[:, bones].clone().requires_grad_(True)
+    trans = trans0.clone().requires_grad_(True)
+    opt = torch.optim.Adam([{"params": [free], "lr": settings.lr}, {"params": [trans], "lr": settings.lr * 0.5}])
+    R0 = roma.rotvec_to_rotmat(pose0)
+    S, s = shape.expand(B, -1), scale.expand(B)
+    w_frames = w_accel * fps ** 4  # (m/s^2)^2 -> (m/frame^2)^2
+    for _ in range(iterations):
+        opt.zero_grad(set_to_none=True)
+        pose = pose0.index_copy(1, bones, free)
+        R = R0.index_copy(1, bones, roma.rotvec_to_rotmat(free))
+        xh = body(pose=R, pose_is_rotmat=True, shape=S, scale=s, translation=trans, vertices=False,
+                  keypoint_set=keypoint_set, alignment=alignment).keypoints
+        terms = loss_terms(problem, pose, xh, S)
+        total = sum(t.sum() for t in terms.values())
+        if w_frames > 0 and B >= 3:
+            acc = xh[2:] - 2 * xh[1:-1] + xh[:-2]
+            total = total + w_frames * acc.square().sum()
+        total.backward()
+        opt.step()
+    return pose0.index_copy(1, bones, free.detach()), trans.detach()
+
+
+# ------------------------------------------------------------------------------ bridging
+def _gaps(ok: torch.Tensor):
+    """(first, last, before, after) of each run of frames not ok; before/after: the fitted
+    frames around it (-1 / None at the clip's ends)."""
+    okl = ok.tolist()
+    F = len(okl)
+    runs, f = [], 0
+    while f < F:
+        if okl[f]:
+            f += 1
+            continue
+        g = f
+        while g < F and not okl[g]:
+            g += 1
+        runs.append((f, g - 1, f - 1 if f > 0 else -1, g if g < F else None))
+        f = g
+    return runs
+
+
+def _bridge_pose(pose: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
+    """Frames not ok get the per-bone slerp of the fitted frames around them (held at the ends)."""
+    if ok.all() or not ok.any():
+        return pose
+    out = pose.clone()
+    for a, b, before, after in _gaps(ok):
+        if before < 0:
+            out[a:b + 1] = pose[after]
+        elif after is None:
+            out[a:b + 1] = pose[before]
+        else:
+            steps = torch.arange(1, b - a + 2, dtype=pose.dtype, device=pose.device) / (after - before)
+            out[a:b + 1] = roma.rotvec_slerp(pose[before], pose[after], steps)
+    return out
+
+
+def _bridge_linear(v: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
+    """Frames not ok get the linear interpolation of the fitted frames around them."""
+    if ok.all() or not ok.any():
+        return v
+    out = v.clone()
+    for a, b, before, after in _gaps(ok):
+        if before < 0:
+            out[a:b + 1] = v[after]
+        elif after is None:
+            out[a:b + 1] = v[before]
+        else:
+            w = (torch.arange(1, b - a + 2, dtype=v.dtype, device=v.device) / (after - before)).view(-1, *[1] * (v.dim() - 1))
+            out[a:b + 1] = (1 - w) * v[before] + w * v[after]
+    return out
+
+
+def _blend_rotvec(r0: torch.Tensor, r1: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """(B, J, 3) rotations blended per frame, weight w (B,) on r1 (normalised quaternion lerp:
+    the two chunks' solutions of a shared frame are close)."""
+    q0, q1 = roma.rotvec_to_unitquat(r0), roma.rotvec_to_unitquat(r1)
+    q1 = torch.where(((q0 * q1).sum(-1, keepdim=True) < 0), -q1, q1)
+    q = (1 - w.view(-1, 1, 1)) * q0 + w.view(-1, 1, 1) * q1
+    return roma.unitquat_to_rotvec(q / q.norm(dim=-1, keepdim=True))
+
+
+def _make_fit(body, keypoint_set, x, c, valid, pose, shape, scale, trans, art: Fit, ok, smoothing, fps,
+              iterations, settings, chunk_size) -> Fit:
+    F = x.shape[0]
+    S = shape.expand(F, -1).clone()
+    s = scale.expand(F).clone()
+    parts = []
+    with torch.no_grad():
+        for a in range(0, F, chunk_size):
+            sl = slice(a, a + chunk_size)
+            parts.append(body(pose=pose[sl], shape=S[sl], scale=s[sl], translation=trans[sl], vertices=False,
+                              keypoint_set=keypoint_set).keypoints)
+    fitted = torch.cat(parts)
+    nan = torch.full_like(x, float("nan"))
+    residuals = torch.where(valid, (fitted - x).norm(dim=-1), nan[..., 0])
+    status = None
+    if not ok.all():
+        status = []
+        for f, st in enumerate(art.status):
+            if st == "ok":
+                status.append("ok")
+            elif not valid[f].any():
+                status.append(MISSING)
+            else:
+                status.append(f"{st} {BRIDGED}")
+    bridged = int((~ok).sum())
+    if bridged:
+        log.info("%d of %d frame(s) had no usable keypoints; their parameters are interpolated", bridged, F)
+    return Fit(
+        body=body, keypoint_set=keypoint_set, pose=pose, shape=S, scale=s, translation=trans, keypoints=fitted,
+        residuals=residuals, target=torch.where(valid.unsqueeze(-1), x, nan), confidence=c,
+        method=f"sequence ({smoothing}, {'refined, ' + str(iterations) + ' it' if iterations else 'articulation'}, one body)",
+        extras={"smoothing": smoothing, "fps": float(fps), "iterations": int(iterations),
+                "shape_from": settings.shape_from if iterations else "mean", "bridged_frames": bridged},
+        status=status, twist=art.twist,
+    )
+
+
+__all__ = ["BRIDGED", "DEFAULT_ITERATIONS", "MISSING", "SHAPE_FROM", "SMOOTHINGS", "SequenceSettings",
+           "fit_sequence", "one_euro"]
