@@ -26,10 +26,10 @@ from kama.cli import main  # noqa: E402
 from kama.commands.video import OUTPUT_FILES  # noqa: E402
 from kama.detect import Detection  # noqa: E402
 from kama.io.params import load_params  # noqa: E402
+from kama.sequence import BRIDGED  # noqa: E402
 from kama.video import (  # noqa: E402
     MISSING,
     _second_difference,
-    _smooth_track,
     fit_video,
     frame_range,
     overlay_frame,
@@ -137,7 +137,12 @@ def test_blank_frame_is_marked_missing_and_not_drawn(run_clip, clip):
     assert code == 0
     rec = load_params(out / "params.npz")
     status = rec["status"]
-    assert status[BLANK] == MISSING and all(s == "ok" for k, s in enumerate(status) if k != BLANK)
+    # inside the track: parameters interpolated from its neighbours, and the status says so
+    assert status[BLANK] == f"{MISSING} {BRIDGED}" and all(s == "ok" for k, s in enumerate(status) if k != BLANK)
+    pose = np.asarray(rec["pose"])
+    assert np.isfinite(pose[BLANK]).all()
+    between = np.linalg.norm(pose[BLANK] - 0.5 * (pose[BLANK - 1] + pose[BLANK + 1]), axis=-1)
+    assert between.max() < 0.1  # radians: between its neighbours (slerp, close to the midpoint)
     assert rec["meta"]["tracks"][BLANK] == -1
     assert "1 of 7 frame(s) without a detection" in stdout
     decoded = [f for _, f in read_frames(clip, rgb=False)]
@@ -167,7 +172,7 @@ def test_report_lists_every_frame(run_clip):
     _, _, stdout, _ = run_clip
     rows = [line.split() for line in stdout.splitlines() if line[:5].strip().isdigit()]
     assert [int(r[0]) for r in rows] == list(range(7))
-    assert rows[BLANK][-4:] == MISSING.split()
+    assert " ".join(rows[BLANK][6:]) == f"{MISSING} {BRIDGED}"
     assert "2D jitter" in stdout and "kama beyond decoding and detection" in stdout
 
 
@@ -236,13 +241,16 @@ def _det(hip_xy, height=100.0):
     return Detection(np.zeros((33, 3), np.float32), p2, np.ones(33, np.float32), None, (640, 480))
 
 
-def test_tracks_split_at_gaps_and_jumps():
+def test_tracks_split_at_jumps_and_long_gaps():
     dets = [_det((100, 200)), _det((110, 200)), None, _det((120, 200)), _det((125, 205)),
             _det((400, 200)), _det((405, 200))]
-    assert split_tracks(dets).tolist() == [0, 0, -1, 1, 1, 2, 2]
+    # a short gap stays in its track; a jump of more than a body height (100 px) starts a new one
+    assert split_tracks(dets, fps=30).tolist() == [0, 0, -1, 0, 0, 1, 1]
+    # at 1 fps the same gap lasts 2 s: a new track
+    assert split_tracks(dets, fps=1).tolist() == [0, 0, -1, 1, 1, 2, 2]
 
 
-def test_second_difference_and_filter():
+def test_second_difference():
     k = np.arange(9, dtype=np.float64)[:, None, None]
     ok = np.ones((9, 2), bool)
     tracks = np.zeros(9, np.int64)
@@ -255,13 +263,6 @@ def test_second_difference_and_filter():
     tracks[5:] = 1
     jit = _second_difference(quad, ok, tracks)
     assert np.isnan(jit[4]) and np.isnan(jit[5]) and np.allclose(jit[[1, 2, 3, 6, 7]], 1.0)
-    # the filter keeps straight lines (inside) and missing points missing, and damps noise
-    c = np.ones((9, 2))
-    c[3, 1] = 0.0
-    sm = _smooth_track(linear, c)
-    assert np.isnan(sm[3, 1]).all() and np.allclose(sm[3:6, 0], linear[3:6, 0], atol=1e-9)
-    noise = np.random.default_rng(1).normal(size=(200, 1, 3))
-    assert _smooth_track(noise, np.ones((200, 1))).std() < 0.6 * noise.std()
 
 
 def test_overlay_crop_equals_full_render(anny32):

@@ -16,13 +16,14 @@ Stages (each timed in `VideoResult.timings_ms`):
    invented per frame.
 3. keypoints: as for a photo (kama.image_pipeline.place_keypoints with the learned correction),
    with the video's intrinsics (--focal, else the default 55 degree horizontal field of view).
-4. tracks: the detections are split into tracks where the person is lost for a frame or the
-   hips jump by more than a body height between two selected frames (BlazePose re-detecting
-   someone else: Sports2D's demo switches between its two people twice). Each track is fitted
-   on its own (its own shape and smoothing), so nothing is smoothed across two people.
-5. fit: per track, the articulation and the refinement with L2D on every frame (one batch),
-   after a light temporal filter of the keypoints (smoothing="filter"/"temporal"; "none": per
-   frame as detected). The call site is `_fit_track`.
+4. tracks: the detections are split into tracks where the hips jump by more than a body height
+   from the last detection (BlazePose re-detecting someone else: Sports2D's demo switches
+   between its two people twice) or after a second without one. Each track is fitted on its
+   own, so no body or smoothing spans two people.
+5. fit: kama.sequence.fit_sequence per track: one body (shape, scale) per track, temporal
+   smoothing ("temporal": an acceleration term in the refinement; "filter": One-Euro-filtered
+   keypoints; "none": per frame), the 2D keypoints in the refinement, the short gaps inside a
+   track bridged by interpolation (their status says so; they are not drawn in the overlay).
 6. render (render_video): the mesh over each frame with the photo renderer (kama.render) and a
    side view from a camera fixed for the whole clip, written with cv2.VideoWriter (mp4v).
 
@@ -45,7 +46,6 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from kama.articulate import articulate
 from kama.bodies import load_body
 from kama.camera import DEFAULT_FOV_DEG, Intrinsics, default_intrinsics, project
 from kama.detect import BLAZEPOSE33_NAMES
@@ -55,18 +55,19 @@ from kama.fit import Fit
 from kama.image_pipeline import CONFIDENT, place_keypoints, resolve_intrinsics
 from kama.io import CameraIntrinsics
 from kama.keypoints.conventions import convert
-from kama.refine import refine as refine_fit
 from kama.render import render_mesh
-from kama.runtime import torch_threads
+from kama.sequence import BRIDGED, SMOOTHINGS, fit_sequence
 
 log = logging.getLogger(__name__)
 
 MISSING = "failed: no person detected"
-SMOOTHING = ("temporal", "filter", "none")
+SMOOTHING = SMOOTHINGS
 MAX_FPS = 1000.0
 # a new track starts when the hip midpoint moves by more than this many body heights (the
 # detected landmarks' bounding-box height) between two selected frames
 TRACK_JUMP = 1.0
+# ... or after this long without a detection (seconds)
+MAX_GAP_S = 1.0
 SIDE_SIZE = 512
 _HIPS = (BLAZEPOSE33_NAMES.index("left_hip"), BLAZEPOSE33_NAMES.index("right_hip"))
 
@@ -219,15 +220,15 @@ class VideoResult:
     raw2d: np.ndarray
     tracks: np.ndarray
     every: int = 1
-    smoothing: str = "filter"
+    smoothing: str = "temporal"
     metrics: dict = field(default_factory=dict)
     timings_ms: dict = field(default_factory=dict)
     notes: list = field(default_factory=list)
 
     @property
     def ok(self) -> np.ndarray:
-        """(F,) bool: frames with a detection and a fit."""
-        return self.tracks >= 0
+        """(F,) bool: frames with a detection and a fit (status "ok")."""
+        return np.array([s == "ok" for s in self.fit.status], dtype=bool)
 
 
 def fit_video(
@@ -238,14 +239,13 @@ def fit_video(
     every: int = 1,
     fps: float | None = None,
     refine: bool = True,
-    iterations: int = 100,
-    smoothing: str = "filter",
+    iterations: int | None = None,
+    smoothing: str | None = None,
     body="anny",
     model_path: str | None = None,
     device: str = "cpu",
     correction="default",
     progress: bool = False,
-    threads: int | None = 1,
 ) -> VideoResult:
     """Fit a body mesh to every selected frame of a video (the tracked person).
 
@@ -254,17 +254,20 @@ def fit_video(
         focal: focal length in pixels (fx = fy), or None for the default field of view.
         start, end: the time window in seconds ([start, end)); every: keep every N-th frame.
         fps: override the container's frame rate.
-        refine, iterations: the refinement with L2D after the articulation.
-        smoothing: "filter" / "temporal" (filter the keypoints along each track) or "none".
+        refine, iterations: the refinement with L2D after the articulation (iterations: Adam
+            steps per chunk, None for kama.sequence's default).
+        smoothing: "temporal", "filter" or "none" (kama.sequence.fit_sequence); None:
+            "temporal" with the refinement, else "filter".
         body, model_path, device, correction: as for kama.image_pipeline.fit_image.
         progress: tqdm bars per stage (shown on a terminal only).
-        threads: torch CPU threads for the fit (None keeps torch's setting).
     Returns:
         VideoResult.
     Raises:
         FileNotFoundError / InputError (one line) for a missing, empty, corrupt or undecodable
         video, a bad time window, or a clip in which nobody is detected.
     """
+    if smoothing is None:
+        smoothing = "temporal" if refine else "filter"
     if smoothing not in SMOOTHING:
         raise InputError(f"smoothing must be one of {', '.join(SMOOTHING)}, got {smoothing!r}")
     timings = {"decode": 0.0, "detect": 0.0}
@@ -320,7 +323,7 @@ def fit_video(
             continue
         p3[k], p2[k], conf[k], _ = place_keypoints(d.landmarks3d, d.landmarks2d, d.visibility, K, correction)
         raw2[k], _ = convert(d.landmarks2d.astype(np.float64), d.visibility, source="blazepose33", target="kama26")
-    tracks = split_tracks(dets)
+    tracks = split_tracks(dets, info.fps / every)
     timings["keypoints"] = (time.perf_counter() - t0) * 1000
     n_missing = F - int(sum(found))
     if n_missing:
@@ -331,9 +334,8 @@ def fit_video(
                      "is fitted on its own (BlazePose follows one person at a time)")
 
     t0 = time.perf_counter()
-    with torch_threads(threads if str(device) == "cpu" else None):
-        fit = _fit_all(p3, p2, conf, tracks, K, body, model_path, device, refine, iterations, smoothing,
-                       info.fps / every, progress)
+    fit = _fit_all(p3, p2, conf, tracks, K, body, model_path, device, refine, iterations, smoothing,
+                   info.fps / every, progress)
     timings["fit"] = (time.perf_counter() - t0) * 1000
     fit.camera = CameraIntrinsics(K.fx, K.fy, K.cx, K.cy, K.width, K.height)
     fit.frame_ids = [int(i) for i in indices]
@@ -347,98 +349,72 @@ def fit_video(
     return result
 
 
-def split_tracks(dets) -> np.ndarray:
-    """(F,) track number per frame, -1 where there is no detection. A track ends at a frame
-    without a detection or where the hip midpoint moves more than TRACK_JUMP body heights from
-    the previous frame (body height: the landmarks' bounding box, the larger of the two frames)."""
+def split_tracks(dets, fps: float = 30.0) -> np.ndarray:
+    """(F,) track number per frame, -1 where there is no detection. A new track starts where the
+    hip midpoint lands more than TRACK_JUMP body heights (the landmarks' bounding-box height,
+    the larger of the two frames) from the last detection, or after more than MAX_GAP_S seconds
+    without one (fps: the selected frames' rate). A shorter gap stays inside its track."""
     out = np.full(len(dets), -1, dtype=np.int64)
-    track, prev = -1, None
+    track, prev, last = -1, None, -1
     for k, d in enumerate(dets):
         if d is None:
-            prev = None
             continue
         p = np.asarray(d.landmarks2d, dtype=np.float64)
         hip = p[list(_HIPS)].mean(0)
         height = float(np.ptp(p[:, 1]))
-        if prev is None or np.linalg.norm(hip - prev[0]) > TRACK_JUMP * max(height, prev[1], 1.0):
+        if (prev is None or (k - last) / fps > MAX_GAP_S
+                or np.linalg.norm(hip - prev[0]) > TRACK_JUMP * max(height, prev[1], 1.0)):
             track += 1
         out[k] = track
-        prev = (hip, height)
+        prev, last = (hip, height), k
     return out
 
 
 # ----------------------------------------------------------------------------------- fitting
-def _smooth_track(x: np.ndarray, c: np.ndarray, sigma: float = 1.0) -> np.ndarray:
-    """Confidence-weighted Gaussian filter along time (axis 0) of (T, K, D) points; missing
-    points (NaN or confidence 0) do not contribute and stay missing."""
-    T = len(x)
-    if T < 3 or sigma <= 0:
-        return x
-    r = int(math.ceil(3 * sigma))
-    w = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
-    valid = np.isfinite(x).all(-1) & (c > 0)
-    cw = np.where(valid, c, 0.0)
-    xs = np.where(valid[..., None], x, 0.0)
-    num = np.zeros_like(xs)
-    den = np.zeros(cw.shape)
-    for o, wo in zip(range(-r, r + 1), w):
-        lo, hi = max(0, -o), min(T, T - o)
-        num[lo:hi] += wo * (cw[lo + o:hi + o, :, None] * xs[lo + o:hi + o])
-        den[lo:hi] += wo * cw[lo + o:hi + o]
-    out = np.where((den > 0)[..., None], num / np.maximum(den, 1e-12)[..., None], np.nan)
-    return np.where(valid[..., None], out, np.nan)
-
-
-def _fit_track(b, X, C, U, K, refine, iterations, smoothing, fps) -> tuple[Fit, Fit]:
-    """One track's frames (all detected) -> (articulated Fit, final Fit): optional keypoint
-    filter, the articulation and the refinement with L2D, one batch."""
-    if smoothing != "none":
-        X = _smooth_track(X, C)
-        U = _smooth_track(U, C)
-    dtype, dev = b.dtype, b.device
-    Xt = torch.as_tensor(np.nan_to_num(X), dtype=dtype, device=dev)
-    Ct = torch.as_tensor(np.where(np.isfinite(X).all(-1), C, 0.0), dtype=dtype, device=dev)
-    fit = articulate(Xt, Ct, body=b)
-    final = fit
-    if refine and iterations > 0:
-        Ut = torch.as_tensor(np.nan_to_num(U), dtype=dtype, device=dev)
-        final = refine_fit(fit, Xt, Ct, keypoints2d=Ut, camera=K, iterations=iterations)
-    return fit, final
-
-
 _FIELDS = ("pose", "shape", "scale", "translation", "keypoints", "residuals", "target", "confidence")
 
 
 def _fit_all(p3, p2, conf, tracks, K, body, model_path, device, refine, iterations, smoothing, fps, progress) -> Fit:
-    """Each track fitted on its own, gathered into one Fit of all frames. Frames without a
-    detection get the parameters articulate gives a frame without keypoints (zero pose, the
-    mean shape, scale 1, translation 0), NaN keypoints and targets, and status MISSING."""
+    """Each track fitted on its own by kama.sequence.fit_sequence (one body per track; its
+    frames from its first to its last detection, gaps bridged by fit_sequence), gathered into
+    one Fit of all frames. Frames outside every track get zero pose, the track's shape and
+    scale, translation 0, NaN keypoints and targets. Status: "ok", or MISSING (outside any
+    track) / MISSING + BRIDGED (a gap inside a track, parameters interpolated), or what the
+    fit says of a frame it could not fit."""
     b = body if not isinstance(body, str) else load_body(body, path=model_path, device=device)
     F = len(tracks)
     n_tracks = int(tracks.max()) + 1
-    bar = _progress(int((tracks >= 0).sum()), "fit", progress)
+    bar = _progress(int(np.ptp(np.flatnonzero(tracks >= 0))) + 1, "fit", progress)
     full, status, methods = None, [MISSING] * F, set()
     for t in range(n_tracks):
-        idx = np.flatnonzero(tracks == t)
-        articulated, part = _fit_track(b, p3[idx], conf[idx], p2[idx], K, refine, iterations, smoothing, fps)
+        members = np.flatnonzero(tracks == t)
+        idx = np.arange(members[0], members[-1] + 1)
+        done = [0]
+
+        def step(n, total, done=done):
+            bar.update(n - done[0])
+            done[0] = n
+
+        part = fit_sequence(
+            p3[idx], conf[idx], np.nan_to_num(p2[idx]), camera=K, body=b, keypoint_set="kama26",
+            smoothing=smoothing, fps=fps, refine=refine, iterations=iterations, progress=step,
+        )
         if full is None:
             full = {}
             for name in _FIELDS:
                 a = getattr(part, name).detach()
-                fill = {"scale": 1.0, "confidence": 0.0, "pose": 0.0, "translation": 0.0}.get(name, float("nan"))
+                fill = {"confidence": 0.0, "pose": 0.0, "translation": 0.0}.get(name, float("nan"))
                 full[name] = torch.full((F,) + tuple(a.shape[1:]), fill, dtype=a.dtype, device=a.device)
-            full["shape"][:] = articulated.shape[0].detach()  # the articulation's shape: the mean
-            method = part.method
+            full["shape"][:] = part.shape[0].detach()
+            full["scale"][:] = part.scale[0].detach()
         sel = torch.as_tensor(idx, device=full["pose"].device)
         for name in _FIELDS:
             full[name][sel] = getattr(part, name).detach().to(full[name].dtype)
         for k, s in zip(idx, part.status or ["ok"] * len(idx)):
-            status[k] = s
+            status[k] = f"{MISSING} {BRIDGED}" if tracks[k] < 0 else s
         methods.add(part.method)
-        bar.update(len(idx))
     bar.close()
-    return Fit(body=b, keypoint_set="kama26", method=method if len(methods) == 1 else " + ".join(sorted(methods)),
-               status=status, **full)
+    return Fit(body=b, keypoint_set="kama26", method=" + ".join(sorted(methods)), status=status, **full)
 
 
 # ----------------------------------------------------------------------------------- metrics

@@ -1,8 +1,9 @@
 """`kama video clip.mp4 -o out/`: a video -> one body mesh per frame, tracked, animated outputs.
 
-Writes animation.glb (one skinned body, the clip's shape baked in, animated over the frames
-with a detection at their times in the clip, with the video's perspective camera, so a glTF
-viewer can play it from the camera's view), params.npz (the fit of every selected frame in the
+Writes animation.glb (one skinned body, the first track's shape baked in, animated over the
+frames with a fit at their times in the clip, with the video's perspective camera, so a glTF
+viewer can play it from the camera's view), animation.bvh (the same motion, kama.io.bvh),
+params.npz (the fit of every selected frame in the
 "kama-fit" format, docs/params-format.md; frames without a detection have status "failed: no
 person detected"; under "meta" the video, frame rate, frame indices, times, tracks, notes,
 timings and per-frame metrics), overlay.mp4 (the mesh over each frame), side.mp4 (a fixed side
@@ -21,12 +22,13 @@ import numpy as np
 
 from kama.commands import args as A
 from kama.errors import InputError
+from kama.io.bvh import save_bvh
 from kama.io.gltf import save_skinned_glb
 from kama.io.params import fit_twist
 from kama.io.staging import check_output_folder, staged_folder
 from kama.video import SMOOTHING, fit_video, render_video
 
-OUTPUT_FILES = ("animation.glb", "params.npz", "overlay.mp4", "side.mp4", "manifest.json")
+OUTPUT_FILES = ("animation.glb", "animation.bvh", "params.npz", "overlay.mp4", "side.mp4", "manifest.json")
 
 
 def _seconds(text: str) -> float:
@@ -59,9 +61,14 @@ def add_parser(sub):
     p.add_argument("--end", type=_seconds, default=None, help="fit frames before this time, seconds (default: to the end)")
     p.add_argument("--every", type=A.positive_int, default=1, help="fit every N-th frame (default 1)")
     p.add_argument("--fps", type=_positive, default=None, help="override the container's frame rate")
-    p.add_argument("--smoothing", choices=SMOOTHING, default="filter",
-                   help="temporal smoothing of the keypoints along each track (default filter; none: per frame)")
-    A.add_refine(p)
+    p.add_argument("--smoothing", choices=SMOOTHING, default=None,
+                   help="temporal smoothing per track (kama.sequence): temporal (default with the refinement: "
+                        "an acceleration term), filter (One-Euro-filtered keypoints; the default with "
+                        "--no-refine), none (per frame)")
+    p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
+                   help="refine the articulation against the 3D and 2D keypoints (default: on)")
+    p.add_argument("--iterations", type=A.non_negative_int, default=None,
+                   help="refinement steps per chunk (default: kama.sequence's, 60)")
     p.add_argument("--body", default="anny", help="body model (see `kama bodies`)")
     p.add_argument("--model-path", default=None, help="model file for SMPL-family bodies")
     A.add_device(p)
@@ -98,9 +105,10 @@ def write_outputs(result, folder: pathlib.Path, progress: bool = False) -> list[
 
 
 def _write_bvh(path: pathlib.Path, fit, frames, fps: float) -> bool:
-    """The BVH output's single call site: written when kama.io.bvh (save_bvh) is available."""
-    # BVH: kama.io.bvh.save_bvh(path, fit, frames, fps) is not part of this tree yet.
-    return False
+    """animation.bvh: the skeleton and motion of the frames with a fit (the frames between
+    them interpolated as in the GLB)."""
+    save_bvh(path, fit, frames=frames, fps=fps)
+    return True
 
 
 def run(args) -> int:

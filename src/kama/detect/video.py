@@ -66,7 +66,7 @@ class VideoTracker:
                 min_tracking_confidence=min_tracking_confidence,
             )
         self._last_us: int | None = None
-        self._warm = False
+        self._quiet_after = 3  # frames with a detection still run with fd 2 routed into logging
 
     def __enter__(self) -> "VideoTracker":
         return self
@@ -101,14 +101,17 @@ class VideoTracker:
         rgb = _as_rgb(image)
         H, W = rgb.shape[:2]
         self._stamp(seconds)
-        if self._warm:
+        if self._quiet_after <= 0:
             result = self._pose.process(rgb)
-        else:  # the first run initialises the inference delegates, which print to fd 2
+        else:
+            # The graph's first runs of the detector, of the landmark model and of the tracking
+            # path initialise their delegates, which print to fd 2: routed into logging until a
+            # few frames after the first detection.
             with _stderr_to_log():
                 result = self._pose.process(rgb)
-            self._warm = True
         if result.pose_landmarks is None or result.pose_world_landmarks is None:
             return None
+        self._quiet_after -= 1
         img_lm = result.pose_landmarks.landmark
         world = result.pose_world_landmarks.landmark
         p2 = np.array([[lm.x * W, lm.y * H] for lm in img_lm], dtype=np.float32)
