@@ -56,15 +56,17 @@ class VideoTracker:
         if not model.exists():
             raise InputError(f"BlazePose model file {model} is missing: model_complexity={model_complexity} needs it")
         self.segmentation = segmentation
-        with _stderr_to_log():
-            self._pose = mp.solutions.pose.Pose(
-                static_image_mode=False,
-                model_complexity=model_complexity,
-                smooth_landmarks=smooth,
-                enable_segmentation=segmentation,
-                min_detection_confidence=min_detection_confidence,
-                min_tracking_confidence=min_tracking_confidence,
-            )
+        self._settings = dict(
+            static_image_mode=False,
+            model_complexity=model_complexity,
+            smooth_landmarks=smooth,
+            enable_segmentation=segmentation,
+            min_detection_confidence=min_detection_confidence,
+            min_tracking_confidence=min_tracking_confidence,
+        )
+        self._mp_pose = mp.solutions.pose.Pose
+        self._pose = None  # built with the first frame (see track)
+        self._closed = False
         self._last_us: int | None = None
         self._quiet_after = 3  # frames with a detection still run with fd 2 routed into logging
 
@@ -79,6 +81,7 @@ class VideoTracker:
             with _stderr_to_log():
                 self._pose.close()
             self._pose = None
+        self._closed = True
 
     def _stamp(self, seconds: float | None) -> None:
         """Give the graph the frame's real time. The legacy solution API stamps packets itself,
@@ -93,22 +96,28 @@ class VideoTracker:
         self._pose._simulated_timestamp = us - 33333
         self._last_us = us
 
+    def _process(self, rgb, seconds):
+        self._stamp(seconds)
+        return self._pose.process(rgb)
+
     def track(self, image, seconds: float | None = None) -> Detection | None:
         """The tracked person's landmarks in the next frame ((H, W, 3) uint8 RGB) at time
         `seconds` (None: MediaPipe's own 30 fps clock), or None when nobody is found."""
-        if self._pose is None:
+        if self._closed:
             raise RuntimeError("VideoTracker is closed")
         rgb = _as_rgb(image)
         H, W = rgb.shape[:2]
-        self._stamp(seconds)
         if self._quiet_after <= 0:
-            result = self._pose.process(rgb)
+            result = self._process(rgb, seconds)
         else:
-            # The graph's first runs of the detector, of the landmark model and of the tracking
-            # path initialise their delegates, which print to fd 2: routed into logging until a
-            # few frames after the first detection.
+            # Building the graph starts threads that set up the models, and the first runs of
+            # the detector, the landmark model and the tracking path initialise their
+            # delegates; all of them print to fd 2, routed into logging until a few frames
+            # after the first detection.
             with _stderr_to_log():
-                result = self._pose.process(rgb)
+                if self._pose is None:
+                    self._pose = self._mp_pose(**self._settings)
+                result = self._process(rgb, seconds)
         if result.pose_landmarks is None or result.pose_world_landmarks is None:
             return None
         self._quiet_after -= 1
