@@ -33,13 +33,14 @@ def main() -> None:
     ap.add_argument("--end", type=float, default=None)
     ap.add_argument("--every", type=int, default=1)
     ap.add_argument("--focal", type=float, default=None)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads for the fit (0: torch's setting)")
     args = ap.parse_args()
     import pypi_data
 
     from kama.video import fit_video, render_video
 
     clip = args.clip or str(pypi_data.sports2d_demo())
-    print(machine())
+    print(machine(), f"; fit on {args.threads or 'torch default'} thread(s)")
     print(f"clip {clip}")
     print("| smoothing | frames fitted / selected | tracks | reprojection mean / median (px) | jitter mesh mean / "
           "median (px/frame^2) | jitter BlazePose mean / median | fit ms/frame | kama ms/frame beyond decode+detect "
@@ -47,7 +48,8 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|---|")
     for smoothing in args.smoothing.split(","):
         t0 = time.perf_counter()
-        r = fit_video(clip, focal=args.focal, start=args.start, end=args.end, every=args.every, smoothing=smoothing)
+        r = fit_video(clip, focal=args.focal, start=args.start, end=args.end, every=args.every, smoothing=smoothing,
+                      threads=args.threads or None)
         if args.render:
             with tempfile.TemporaryDirectory() as tmp:
                 render_video(r, pathlib.Path(tmp) / "overlay.mp4", pathlib.Path(tmp) / "side.mp4")

@@ -56,6 +56,7 @@ from kama.image_pipeline import CONFIDENT, place_keypoints, resolve_intrinsics
 from kama.io import CameraIntrinsics
 from kama.keypoints.conventions import convert
 from kama.render import render_mesh
+from kama.runtime import torch_threads
 from kama.sequence import BRIDGED, SMOOTHINGS, fit_sequence
 
 log = logging.getLogger(__name__)
@@ -246,6 +247,7 @@ def fit_video(
     device: str = "cpu",
     correction="default",
     progress: bool = False,
+    threads: int | None = 1,
 ) -> VideoResult:
     """Fit a body mesh to every selected frame of a video (the tracked person).
 
@@ -260,6 +262,10 @@ def fit_video(
             "temporal" with the refinement, else "filter".
         body, model_path, device, correction: as for kama.image_pipeline.fit_image.
         progress: tqdm bars per stage (shown on a terminal only).
+        threads: torch CPU threads for the fit (restored afterwards; None keeps torch's
+            setting). One thread by default, as for a photo: on a shared 2-core machine two
+            threads made the fit of Sports2D's demo (230 frames) several times slower
+            (BENCHMARKS.md, "Video front end").
     Returns:
         VideoResult.
     Raises:
@@ -334,8 +340,9 @@ def fit_video(
                      "is fitted on its own (BlazePose follows one person at a time)")
 
     t0 = time.perf_counter()
-    fit = _fit_all(p3, p2, conf, tracks, K, body, model_path, device, refine, iterations, smoothing,
-                   info.fps / every, progress)
+    with torch_threads(threads if torch.device(device).type == "cpu" else None):
+        fit = _fit_all(p3, p2, conf, tracks, K, body, model_path, device, refine, iterations, smoothing,
+                       info.fps / every, progress)
     timings["fit"] = (time.perf_counter() - t0) * 1000
     fit.camera = CameraIntrinsics(K.fx, K.fy, K.cx, K.cy, K.width, K.height)
     fit.frame_ids = [int(i) for i in indices]
