@@ -293,3 +293,28 @@ def test_real_clip_tracks_the_person(tmp_path):
     assert r.metrics["reprojection_px_median"] < 15.0
     # the mesh's keypoints jitter less than BlazePose's own landmarks
     assert r.metrics["jitter_mesh_px_mean"] < r.metrics["jitter_detector_px_mean"]
+
+
+def test_side_camera_keeps_the_frames_in_view():
+    """A body-sized box drifting 3 m in depth and 1 m sideways over 60 frames with a quick
+    wobble, two tracks: every frame's corners project inside the side picture."""
+    from kama.camera import project
+    from kama.video import side_camera
+
+    import torch
+
+    corners = np.array([[x, y, z] for x in (-0.25, 0.25) for y in (-0.9, 0.9) for z in (-0.15, 0.15)])
+    k = np.arange(60)[:, None]
+    drift = np.concatenate([0.02 * k, 0 * k, 4.0 + 0.05 * k], axis=1)
+    wobble = 0.1 * np.sin(np.pi * k / 2) * np.array([[1.0, 0.0, 1.0]])  # a 4-frame period
+    path = drift + wobble
+    verts = corners[None] + path[:, None]
+    tracks = (np.arange(60) >= 30).astype(np.int64)
+    R, c, d, K = side_camera(verts, tracks, size=256)
+    assert c.shape == (60, 3)
+    for f in range(60):
+        r = (verts[f] - c[f]) @ R.T + [0.0, 0.0, d]
+        uv = project(torch.as_tensor(r), K).numpy()
+        assert (uv > 0).all() and (uv < 256).all(), f
+    # it follows the steady drift (to the ends of each track) and not the wobble
+    assert np.abs(c - drift).max() < 0.02 and np.abs(path - drift).max() > 0.09

@@ -475,24 +475,39 @@ def video_metrics(result: VideoResult) -> dict:
 
 
 # ----------------------------------------------------------------------------------- rendering
-def side_camera(vertices: np.ndarray, size: int = SIDE_SIZE, fov_deg: float = 30.0, margin: float = 0.1,
-                coverage: float = 90.0):
-    """A side view that stays put over the clip: (rotation R (3, 3), centre c (3,), distance d,
-    Intrinsics) such that a frame's vertices v are drawn at (v - c) R^T + (0, 0, d). The view
-    looks from the original camera's right (as kama.render.render_side_view does): a quarter
-    turn about the vertical axis through c, the median of the frames' bounding-box centres; d
-    frames `coverage` percent of the frames whole (a few wild frames, e.g. a first detection
-    that is off, would otherwise shrink everyone else to a few pixels).
+def side_camera(vertices: np.ndarray, tracks=None, size: int = SIDE_SIZE, fov_deg: float = 30.0,
+                margin: float = 0.1, follow: float = 15.0, coverage: float = 95.0):
+    """A side view for a clip: (rotation R (3, 3), centres c (F, 3), distance d, Intrinsics) such
+    that frame k's vertices v are drawn at (v - c[k]) R^T + (0, 0, d). The view looks from the
+    original camera's right (as kama.render.render_side_view does): a quarter turn about the
+    vertical axis. The camera follows each track slowly: c is the frames' bounding-box centres
+    smoothed along the track (a local linear fit with Gaussian weights of `follow` frames'
+    standard deviation), so the body
+    stays in the picture while its frame-to-frame wobble (depth jitter included) shows; d, the
+    same for the whole clip, frames `coverage` percent of the frames whole (so a few wild frames
+    do not shrink everyone else).
 
-    vertices: (F, V, 3) camera-space metres of the frames to frame."""
+    vertices: (F, V, 3) camera-space metres; tracks: (F,) track ids (None: one track)."""
     v = np.asarray(vertices, dtype=np.float64)
     if v.ndim == 2:
         v = v[None]
+    F = len(v)
+    tracks = np.zeros(F, dtype=np.int64) if tracks is None else np.asarray(tracks)
     K = default_intrinsics(size, size, fov_deg)
     centres = 0.5 * (v.min(1) + v.max(1))
-    c = np.median(centres, axis=0)
+    c = centres.copy()
+    for t in np.unique(tracks):
+        idx = np.flatnonzero(tracks == t)
+        if follow > 0 and len(idx) > 2:
+            # Gaussian-weighted local linear fit: a steady drift is followed without lag (also
+            # at the track's ends), wobble faster than `follow` frames is not
+            lag = (idx[None, :] - idx[:, None]).astype(np.float64)
+            w = np.exp(-0.5 * (lag / follow) ** 2)
+            s0, s1, s2 = w.sum(1), (w * lag).sum(1), (w * lag**2).sum(1)
+            t0, t1 = w @ centres[idx], (w * lag) @ centres[idx]
+            c[idx] = (s2[:, None] * t0 - s1[:, None] * t1) / (s0 * s2 - s1**2)[:, None]
     R = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # +90 degrees about y
-    r = (v - c) @ R.T
+    r = (v - c[:, None]) @ R.T
     tan = (1.0 - margin) * (size / 2.0) / K.fx
     need = np.maximum((np.abs(r[..., 0]) / tan - r[..., 2]).max(1), (np.abs(r[..., 1]) / tan - r[..., 2]).max(1))
     need = np.maximum(need, (-r[..., 2]).max(1) + 0.1)  # in front of the near plane
@@ -570,7 +585,9 @@ def render_video(result: VideoResult, overlay_path, side_path, progress: bool = 
     for s in range(0, len(ok_idx), chunk):
         sel = ok_idx[s:s + chunk]
         verts[sel] = fit.vertices(sel.tolist()).detach().cpu().numpy()
-    R, c, d, Kside = side_camera(verts[ok_idx])
+    R, centres, d, Kside = side_camera(verts[ok_idx], result.tracks[ok_idx])
+    c = np.full((F, 3), np.nan)
+    c[ok_idx] = centres
     first = int(result.frame_indices[0])
     stop = int(result.frame_indices[-1]) + 1
     overlay = _Writer(overlay_path, result.fps, (K.width, K.height))
@@ -591,7 +608,7 @@ def render_video(result: VideoResult, overlay_path, side_path, progress: bool = 
                 raise RuntimeError(f"decoding again gave frame {i}, expected {result.frame_indices[k]}")
             if ok[k]:
                 overlay.write(overlay_frame(verts[k], faces, K, rgb, alpha=alpha))
-                r = (verts[k].astype(np.float64) - c) @ R.T
+                r = (verts[k].astype(np.float64) - c[k]) @ R.T
                 r[:, 2] += d
                 if (r[:, 2] > 0.06).all():
                     side.write(render_mesh(r, faces, Kside, None, alpha=1.0, background=(255, 255, 255),
