@@ -264,7 +264,7 @@ def fit_video(
         progress: tqdm bars per stage (shown on a terminal only).
         threads: torch CPU threads for the fit (restored afterwards; None keeps torch's
             setting). One thread by default, as for a photo: on a shared 2-core machine two
-            threads made the fit of Sports2D's demo (230 frames) several times slower
+            threads made the fit of Sports2D's demo (230 frames) 15 times slower
             (BENCHMARKS.md, "Video front end").
     Returns:
         VideoResult.
@@ -573,21 +573,33 @@ def render_video(result: VideoResult, overlay_path, side_path, progress: bool = 
                  chunk: int = 32) -> dict:
     """Write the overlay (the mesh over each decoded frame; missing frames plain, labelled) and
     the side view (fixed camera, SIDE_SIZE square) as mp4v videos at the selection's frame rate.
-    Decodes the clip again (frames are not kept in memory). Returns {"overlay": n, "side": n}
-    frames written; timed into result.timings_ms["render"]."""
+    Decodes the clip again (frames are not kept in memory), and skins the meshes `chunk` frames
+    at a time, twice (once for the side camera's framing, once to draw), so memory stays that
+    of one chunk however long the clip. Returns {"overlay": n, "side": n} frames written; timed
+    into result.timings_ms["render"]."""
     t0 = time.perf_counter()
     fit, K = result.fit, result.intrinsics
     faces = fit.body.faces
     ok = result.ok
     F = len(fit)
-    verts = np.full((F, fit.body.template_vertices.shape[-2], 3), np.nan, dtype=np.float32)
     ok_idx = np.flatnonzero(ok)
-    for s in range(0, len(ok_idx), chunk):
-        sel = ok_idx[s:s + chunk]
-        verts[sel] = fit.vertices(sel.tolist()).detach().cpu().numpy()
-    R, centres, d, Kside = side_camera(verts[ok_idx], result.tracks[ok_idx])
+    chunks = [ok_idx[s:s + chunk] for s in range(0, len(ok_idx), chunk)]
+
+    def skinned(sel):
+        return fit.vertices(sel.tolist()).detach().cpu().double().numpy()
+
+    # the side camera frames each mesh's bounding box (its 8 corners: the quarter turn maps
+    # boxes to boxes, so this bounds the mesh's own extent)
+    corners = []
+    for sel in chunks:
+        v = skinned(sel)
+        lo, hi = v.min(1), v.max(1)
+        corners.append(np.stack([np.where(np.array(m, bool), hi, lo) for m in np.ndindex(2, 2, 2)], axis=1))
+    R, centres, d, Kside = side_camera(np.concatenate(corners), result.tracks[ok_idx])
     c = np.full((F, 3), np.nan)
     c[ok_idx] = centres
+    where = {int(k): (n, j) for n, sel in enumerate(chunks) for j, k in enumerate(sel)}
+    loaded = (None, None)
     first = int(result.frame_indices[0])
     stop = int(result.frame_indices[-1]) + 1
     overlay = _Writer(overlay_path, result.fps, (K.width, K.height))
@@ -607,8 +619,12 @@ def render_video(result: VideoResult, overlay_path, side_path, progress: bool = 
             if i != result.frame_indices[k]:
                 raise RuntimeError(f"decoding again gave frame {i}, expected {result.frame_indices[k]}")
             if ok[k]:
-                overlay.write(overlay_frame(verts[k], faces, K, rgb, alpha=alpha))
-                r = (verts[k].astype(np.float64) - c[k]) @ R.T
+                n, j = where[k]
+                if loaded[0] != n:
+                    loaded = (n, skinned(chunks[n]))
+                v = loaded[1][j]
+                overlay.write(overlay_frame(v, faces, K, rgb, alpha=alpha))
+                r = (v - c[k]) @ R.T
                 r[:, 2] += d
                 if (r[:, 2] > 0.06).all():
                     side.write(render_mesh(r, faces, Kside, None, alpha=1.0, background=(255, 255, 255),
