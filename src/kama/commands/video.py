@@ -77,16 +77,15 @@ def add_parser(sub):
     p.set_defaults(func=run)
 
 
-def write_outputs(result, folder: pathlib.Path, progress: bool = False) -> list[str]:
-    """Write the output files of a VideoResult into `folder` (which must exist); returns their names."""
+def write_outputs(result, folder: pathlib.Path, progress: bool = False) -> None:
+    """Write the output files of a VideoResult into `folder` (which must exist)."""
     fit = result.fit
     ok_idx = np.flatnonzero(result.ok)
     render_video(result, folder / "overlay.mp4", folder / "side.mp4", progress=progress)
     t0 = time.perf_counter()
     save_skinned_glb(folder / "animation.glb", fit, frames=ok_idx, fps=result.fps)
-    names = ["animation.glb", "params.npz", "overlay.mp4", "side.mp4"]
-    if _write_bvh(folder / "animation.bvh", fit, ok_idx, result.fps):
-        names.append("animation.bvh")
+    # the same motion as BVH: the frames between fitted ones are interpolated as in the GLB
+    save_bvh(folder / "animation.bvh", fit, frames=ok_idx, fps=result.fps)
     fit.twist = fit_twist(fit)
     info = result.info
     meta = {
@@ -101,14 +100,6 @@ def write_outputs(result, folder: pathlib.Path, progress: bool = False) -> list[
     }
     fit.save(folder / "params.npz", meta=meta)
     result.timings_ms["write"] = (time.perf_counter() - t0) * 1000
-    return names
-
-
-def _write_bvh(path: pathlib.Path, fit, frames, fps: float) -> bool:
-    """animation.bvh: the skeleton and motion of the frames with a fit (the frames between
-    them interpolated as in the GLB)."""
-    save_bvh(path, fit, frames=frames, fps=fps)
-    return True
 
 
 def run(args) -> int:
@@ -121,7 +112,7 @@ def run(args) -> int:
         model_path=args.model_path, device=args.device, progress=True,
     )
     with staged_folder(out, command="kama video") as tmp:
-        names = write_outputs(result, tmp, progress=True)
+        write_outputs(result, tmp, progress=True)
     info, K, m, t = result.info, result.intrinsics, result.metrics, result.timings_ms
     F = len(result.fit)
     print(f"fitted {result.fit.body.name} to {m['frames_fitted']} of {F} frame(s) of {args.video} "
@@ -131,7 +122,7 @@ def run(args) -> int:
         print(f"note: {note}")
     if args.report:
         _report(result)
-    print(f"wrote {', '.join(names + ['manifest.json'])} to {out}")
+    print(f"wrote {', '.join(OUTPUT_FILES)} to {out}")
     return 0
 
 
