@@ -79,6 +79,11 @@ class SequenceSettings:
     """
 
     w_accel: float = 0.1
+    w_pose_accel: float = 0.0
+    lr_decay: bool = False
+    precondition: bool = True
+    temporal_target: str = "raw"
+    temporal_start: str = "smoothed"
     filter_min_cutoff: float = 1.0
     filter_beta: float = 0.5
     filter_d_cutoff: float = 1.0
@@ -192,6 +197,10 @@ def fit_sequence(
     threads = solver_threads(min(chunk_size, F), body.device)
     with torch_threads(threads), torch.no_grad():
         x_in = x if smoothing == "none" else _filtered(x, valid, fps, settings)
+        if smoothing == "temporal" and settings.temporal_start == "smoothed":
+            lam = settings.w_accel * fps ** 4 / settings.weights.w3d
+            xs = smooth_tracks(x.detach().cpu().double().numpy(), c.detach().cpu().double().numpy(), lam)
+            x_in = torch.as_tensor(xs).to(device=x.device, dtype=x.dtype)
         art = articulate(torch.where(valid.unsqueeze(-1), x_in, torch.full_like(x_in, float("nan"))), c,
                          body=body, keypoint_set=keypoint_set)
     ok = _ok_frames(art.status, F, body.device)
@@ -206,7 +215,7 @@ def fit_sequence(
         shape = body.mean_shape(1)
         scale = art.scale[ok].median().reshape(1)
 
-    data_x = x if smoothing != "filter" else x_in
+    data_x = x_in if smoothing == "filter" or (smoothing == "temporal" and settings.temporal_target == "filtered") else x
     w_accel = settings.w_accel if smoothing == "temporal" else 0.0
     overlap = overlap if smoothing == "temporal" else 0
     trans = torch.zeros(F, 3, dtype=body.dtype, device=body.device)
@@ -313,6 +322,53 @@ def one_euro(x: np.ndarray, valid: np.ndarray, fps: float, min_cutoff: float = 1
     return out
 
 
+def second_difference_matrix(n: int, dtype=torch.float64, device=None) -> torch.Tensor:
+    """(n - 2, n) D with (D p)_t = p_t - 2 p_{t+1} + p_{t+2} (empty for n < 3)."""
+    D = torch.zeros(max(n - 2, 0), n, dtype=dtype, device=device)
+    i = torch.arange(max(n - 2, 0), device=device)
+    D[i, i], D[i, i + 1], D[i, i + 2] = 1.0, -2.0, 1.0
+    return D
+
+
+def smooth_tracks(x: np.ndarray, weight: np.ndarray, lam: float) -> np.ndarray:
+    """Whittaker smoother of keypoint tracks: per keypoint and axis, the y minimising
+    sum_t w_t (y_t - x_t)^2 + lam * sum_t (y_{t+1} - 2 y_t + y_{t-1})^2, i.e.
+    (W + lam D^T D) y = W x, a banded solve (O(F) per track; points with weight 0 are
+    interpolated by the smoothness term alone).
+
+    Args:
+        x: (F, K, 3) metres (any value where weight is 0); weight: (F, K) >= 0; lam: frames^4.
+    Returns:
+        (F, K, 3) float64; a track with no weight at all is returned as it came.
+    """
+    from scipy.linalg import solveh_banded
+
+    F, K = weight.shape
+    x = np.where(weight[..., None] > 0, x, 0.0).astype(np.float64)
+    out = x.copy()
+    if F < 3 or lam <= 0:
+        return out
+    # lam D^T D in upper banded storage (bandwidth 2): diagonals 0, 1, 2
+    d0 = np.full(F, 6.0)
+    d0[[0, -1]], d0[[1, -2]] = 1.0, 5.0
+    d1 = np.full(F - 1, -4.0)
+    d1[[0, -1]] = -2.0
+    d2 = np.ones(F - 2)
+    for k in range(K):
+        w = weight[:, k].astype(np.float64)
+        if not (w > 0).any():
+            continue
+        ab = np.zeros((3, F))
+        ab[2] = lam * d0 + w
+        ab[1, 1:] = lam * d1
+        ab[0, 2:] = lam * d2
+        if (w > 0).sum() < 2:  # one point fixes no line: hold it
+            out[:, k] = x[np.argmax(w > 0), k]
+            continue
+        out[:, k] = solveh_banded(ab, w[:, None] * x[:, k])
+    return out
+
+
 def _subset(ok: torch.Tensor, counts: torch.Tensor, n: int) -> torch.Tensor:
     """Up to n fitted frames spread evenly over the clip, each the best-observed of its stretch."""
     frames = torch.nonzero(ok).squeeze(1)
@@ -414,7 +470,24 @@ def _solve_chunk(body, keypoint_set, x, c, valid, ok, pose0, u, cam, shape, scal
     R0 = roma.rotvec_to_rotmat(pose0)
     S, s = shape.expand(B, -1), scale.expand(B)
     w_frames = w_accel * fps ** 4  # (m/s^2)^2 -> (m/frame^2)^2
-    for _ in range(iterations):
+    # Adam's steps are about lr in size whatever the gradient, so at a constant rate its last
+    # iterates jitter by ~lr about the optimum in every frame independently: exactly the
+    # frame-to-frame noise the smoothing removes. The rate decays (cosine) to settle them.
+    base = [g["lr"] for g in opt.param_groups]
+    precondition = None
+    if w_frames > 0 and B >= 3 and settings.precondition:
+        # Sobolev gradients: the acceleration term couples neighbouring frames, which a
+        # first-order solver only propagates a frame per step; applying (I + mu D^T D)^-1 along
+        # time to the gradients moves whole stretches of the clip at once and keeps the steps
+        # smooth in time (mu: the coupling's own ratio to the data term)
+        D = second_difference_matrix(B, dtype=x.dtype, device=x.device)
+        mu = w_frames / settings.weights.w3d
+        precondition = torch.linalg.inv(torch.eye(B, dtype=x.dtype, device=x.device) + mu * D.T @ D)
+    for it in range(iterations):
+        if settings.lr_decay:
+            f = 0.5 * (1 + math.cos(math.pi * it / iterations))
+            for g, b in zip(opt.param_groups, base):
+                g["lr"] = b * max(f, 0.02)
         opt.zero_grad(set_to_none=True)
         pose = pose0.index_copy(1, bones, free)
         R = R0.index_copy(1, bones, roma.rotvec_to_rotmat(free))
@@ -425,7 +498,14 @@ def _solve_chunk(body, keypoint_set, x, c, valid, ok, pose0, u, cam, shape, scal
         if w_frames > 0 and B >= 3:
             acc = xh[2:] - 2 * xh[1:-1] + xh[:-2]
             total = total + w_frames * acc.square().sum()
+        if settings.w_pose_accel > 0 and B >= 3 and w_frames > 0:
+            body_bones = free[:, 1:] if int(bones[0]) == 0 else free
+            pacc = body_bones[2:] - 2 * body_bones[1:-1] + body_bones[:-2]
+            total = total + settings.w_pose_accel * fps ** 4 * pacc.square().sum()
         total.backward()
+        if precondition is not None:
+            for v in (free, trans):
+                v.grad = (precondition @ v.grad.reshape(B, -1)).reshape(v.shape)
         opt.step()
     return pose0.index_copy(1, bones, free.detach()), trans.detach()
 

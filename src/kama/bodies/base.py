@@ -521,7 +521,11 @@ class SkinnedBody(torch.nn.Module):
         if shape is None:  # the mean shape's rest state is computed once
             coeffs, h, A = (None if x is None else x.expand(B, *x.shape[1:]) for x in self._mean_state())
         else:
-            coeffs, h, A = self.shape_state(self._shape_or_mean(shape, B).expand(B, -1), alignment is None)
+            # one shape for the whole batch (a (1, S) shape): its rest state is computed once
+            shared = shape.shape[0] == 1 and B > 1
+            coeffs, h, A = self.shape_state(self._shape_or_mean(shape, B), alignment is None)
+            coeffs, h = coeffs.expand(B, -1), h.expand(B, -1, -1)
+            A = None if A is None else A.expand(B, -1, -1, -1)
         if alignment is not None:
             A = alignment.expand(B, -1, -1, -1)
         G = self.global_rotations(R)
@@ -550,7 +554,8 @@ class SkinnedBody(torch.nn.Module):
             if keypoint_set is not None and kps is None:
                 kps = self.keypoints_from_vertices(verts, keypoint_set)
         elif keypoint_set is not None and kps is None:
-            kps = self._fast_keypoints(keypoint_set, coeffs, GA, joints, h, pose_feat, mean_shape=shape is None)
+            kps = self._fast_keypoints(keypoint_set, coeffs, GA, joints, h, pose_feat, mean_shape=shape is None,
+                                       shared_shape=shape is not None and shared)
 
         s = None if scale is None else scale.reshape(B, 1, 1)
         t = None if translation is None else translation.reshape(B, 1, 3)
@@ -572,7 +577,7 @@ class SkinnedBody(torch.nn.Module):
             keypoint_names=[] if keypoint_set is None else self.keypoint_names(keypoint_set),
         )
 
-    def _fast_keypoints(self, keypoint_set, coeffs, GA, joints, h, pose_feat, mean_shape=False):
+    def _fast_keypoints(self, keypoint_set, coeffs, GA, joints, h, pose_feat, mean_shape=False, shared_shape=False):
         """keypoint_k = sum_c a_kc p_c + G_c A_c m_kc with m_kc = n_kc - a_kc h_c.
 
         Both sums run as dense products over (keypoint, bone) (a few hundred of the K x J pairs
@@ -592,6 +597,9 @@ class SkinnedBody(torch.nn.Module):
             if key not in mom:
                 mom[key] = self._dense_m(mom, coeffs[:1], h[:1], K, J).detach()
             m = mom[key]
+            rotated = torch.einsum("bjxy,kjy->bkx", GA, m[0])
+        elif shared_shape and pose_feat is None:  # one shape for every frame: one moment table
+            m = self._dense_m(mom, coeffs[:1], h[:1], K, J)
             rotated = torch.einsum("bjxy,kjy->bkx", GA, m[0])
         else:
             m = self._dense_m(mom, coeffs, h, K, J, pose_feat)

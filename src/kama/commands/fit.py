@@ -12,6 +12,12 @@ inputs are streamed, see kama.io.keypoint_chunks; parameters stream into params.
 
 Frames the fit marks failed (Fit.status) get no mesh and are left out of the summary's means;
 when every frame failed the command exits with code 3.
+
+--sequence fits the file as one clip (kama.sequence.fit_sequence): one body (shape and scale)
+for every frame, smoothed motion (--smoothing), frames without keypoints bridged by interpolation
+(status "failed: no keypoints (parameters interpolated ...)": no mesh, but a key in
+animation.glb, which then covers every frame). The keypoints are read whole (F x K x 3 numbers);
+the fit itself runs in chunks of frames.
 """
 
 from __future__ import annotations
@@ -34,7 +40,8 @@ from kama.io.keypoint_chunks import open_keypoints
 from kama.io.params import FitWriter, load_params, write_json
 from kama.io.staging import check_output_folder, staged_folder
 from kama.keypoints import keypoint_sets
-from kama.refine import refine
+from kama.refine import DEFAULT_ITERATIONS, refine
+from kama.sequence import DEFAULT_ITERATIONS as SEQUENCE_ITERATIONS, SMOOTHINGS, fit_sequence
 
 MAX_JSON_FRAMES = 1000  # params.json beside params.npz up to this many frames
 MESH_BATCH = 256  # frames skinned per call when writing meshes
@@ -56,6 +63,7 @@ def add_parser(sub):
     p.add_argument("--keypoint-set", default=None, help="the keypoint set the file must hold (checked)")
     p.add_argument("--twist", default="hinge", choices=A.TWISTS, help=A.TWIST_HELP)
     A.add_refine(p)
+    p.set_defaults(iterations=None)  # the default depends on the path: see --sequence
     A.add_device(p)
     p.add_argument("--format", default=["obj"], type=A.mesh_formats,
                    help="mesh formats, comma separated: obj, ply, glb (default obj)")
@@ -65,7 +73,15 @@ def add_parser(sub):
     p.add_argument("--chunk-size", type=A.positive_int, default=4096, help="frames per batch (default 4096)")
     p.add_argument("--animated", action="store_true",
                    help="also write animation.glb: the rigged body (first frame's shape) animated over the fitted frames")
-    p.add_argument("--fps", type=float, default=30.0, help="frame rate of animation.glb (default 30)")
+    p.add_argument("--fps", type=float, default=30.0,
+                   help="frame rate of the keypoints (for --sequence) and of animation.glb (default 30)")
+    p.add_argument("--sequence", action="store_true",
+                   help="fit the frames as one clip: one body shape and scale, smoothed motion, missing frames "
+                        f"interpolated (--iterations then counts Adam steps per chunk, default "
+                        f"{SEQUENCE_ITERATIONS['temporal']})")
+    p.add_argument("--smoothing", default="temporal", choices=SMOOTHINGS,
+                   help="with --sequence: temporal (default: refinement with an acceleration term), filter "
+                        "(One-Euro-filtered keypoints, per-frame fits) or none (per-frame fits)")
     p.set_defaults(func=run)
 
 
@@ -117,12 +133,13 @@ def run(args) -> int:
     n_mesh = F if args.meshes is None else min(F, args.meshes)
 
     with staged_folder(out, command="kama fit") as tmp:
-        stats = _fit_all(args, source, body, kset, n_mesh, tmp)
+        fit_frames = _fit_sequence if args.sequence else _fit_all
+        stats = fit_frames(args, source, body, kset, n_mesh, tmp)
         if F <= MAX_JSON_FRAMES:
 
             write_json(tmp / "params.json", load_params(tmp / "params.npz"))
         if args.animated and stats["ok"]:
-            _write_animation(tmp, body, args.fps)
+            _write_animation(tmp, body, args.fps, every_frame=args.sequence)
         summary = _summary(args, source, body, kset, stats)
         (tmp / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=False) + "\n")
     _report(summary, out, args.format)
@@ -153,7 +170,7 @@ def _fit_all(args, source, body, kset, n_mesh, tmp: pathlib.Path) -> dict:
             if args.refine:
 
                 k2 = None if data.keypoints2d is None else torch.as_tensor(data.keypoints2d)
-                fit = refine(fit, kp, conf, keypoints2d=k2, camera=camera, iterations=args.iterations)
+                fit = refine(fit, kp, conf, keypoints2d=k2, camera=camera, iterations=_iterations(args))
                 if fit.status is None:
                     fit.status = status
             fit.twist, fit.camera, fit.frame_ids = args.twist, camera, None
@@ -166,14 +183,54 @@ def _fit_all(args, source, body, kset, n_mesh, tmp: pathlib.Path) -> dict:
         if bar is not None:
             bar.close()
         writer.close(meta={"input": str(args.keypoints), "refine": bool(args.refine),
-                           "iterations": args.iterations if args.refine else 0})
+                           "iterations": _iterations(args) if args.refine else 0})
     return stats
 
 
-def _write_animation(folder: pathlib.Path, body, fps: float) -> None:
-    """animation.glb of the fitted frames (failed frames left out: their keys are missing)."""
+def _iterations(args) -> int:
+    if args.iterations is not None:
+        return args.iterations
+    return SEQUENCE_ITERATIONS[args.smoothing] if args.sequence else DEFAULT_ITERATIONS["adam"]
+
+
+def _fit_sequence(args, source, body, kset, n_mesh, tmp: pathlib.Path) -> dict:
+    """Fit all frames as one clip (kama.sequence), then write them like `_fit_all`."""
+
+    K = len(body.keypoint_names(kset))
+    stats = {"ok": 0, "failed": [], "n_failed": 0, "res_sum": np.zeros(K), "res_count": np.zeros(K, np.int64),
+             "scale_sum": 0.0, "meshes": 0, "method": None}
+    kps, confs, k2s = [], [], []
+    for _, data in source.chunks():
+        if data.keypoint_set != kset:
+            data = data.to(kset)
+        kps.append(data.filled(np.nan))
+        confs.append(data.confidence)
+        k2s.append(data.keypoints2d)
+    k2 = None if any(k is None for k in k2s) or source.camera is None else np.concatenate(k2s)
+    bar = _progress(source.num_frames, "fitting")
+    fit = fit_sequence(np.concatenate(kps), np.concatenate(confs), keypoints2d=k2, camera=source.camera, body=body,
+                       keypoint_set=kset, smoothing=args.smoothing, fps=args.fps, refine=args.refine,
+                       iterations=_iterations(args) if args.refine else None,
+                       progress=None if bar is None else lambda done, total: bar.update(done - bar.n))
+    if bar is not None:
+        bar.close()
+    fit.twist, fit.camera, fit.frame_ids = args.twist, source.camera, None
+    with FitWriter(tmp / "params.npz", source.num_frames, frame_ids=source.frame_ids) as writer:
+        writer.append(fit)
+        stats["method"] = fit.method
+        _accumulate(stats, fit, 0)
+        stats["meshes"] += _write_meshes(fit, 0, n_mesh, args.format, tmp, save_meshes, args.frame)
+        writer.close(meta={"input": str(args.keypoints), "refine": bool(args.refine),
+                           "iterations": fit.extras["iterations"]})
+    return stats
+
+
+def _write_animation(folder: pathlib.Path, body, fps: float, every_frame: bool = False) -> None:
+    """animation.glb of the fitted frames (failed frames left out: their keys are missing), or
+    of every frame (a sequence fit, whose failed frames carry interpolated parameters)."""
     fit = load_fit(folder / "params.npz", body=body)
-    save_skinned_glb(folder / "animation.glb", fit, frames=np.flatnonzero(_ok_mask(fit)), fps=fps)
+    frames = np.arange(len(fit)) if every_frame else np.flatnonzero(_ok_mask(fit))
+    save_skinned_glb(folder / "animation.glb", fit, frames=frames, fps=fps)
 
 
 def _ok_mask(fit) -> np.ndarray:
@@ -228,6 +285,7 @@ def _summary(args, source, body, kset, stats) -> dict:
         "method": stats["method"],
         "twist": args.twist,
         "refine": bool(args.refine),
+        "sequence": args.smoothing if args.sequence else None,
         "mean_residual_mm": float(stats["res_sum"].sum() / total * 1000.0) if total else None,
         "per_keypoint_residual_mm": {n: (None if np.isnan(v) else round(float(v), 2)) for n, v in zip(names, per_kp)},
         "meshes_written": stats["meshes"],
