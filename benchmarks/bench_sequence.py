@@ -214,11 +214,12 @@ def long_clip(body, frames: int, iterations: int | None, chunk_size: int, smooth
     x3, c = x3.repeat(reps, 1, 1)[:frames], c.repeat(reps, 1)[:frames]
     del clips, parts
     rss0 = peak_rss_mb()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     fit = fit_sequence(x3, c, body=body, smoothing=smoothing, iterations=iterations, chunk_size=chunk_size)
-    dt = time.perf_counter() - t0
-    print(f"{frames} frames, {smoothing}, {fit.extras['iterations']} it, chunk {chunk_size}: {dt:.1f} s, "
-          f"{dt / frames * 1000:.2f} ms/frame; peak RSS {peak_rss_mb():.0f} MB (before the fit {rss0:.0f} MB)")
+    dt, dc = time.perf_counter() - t0, time.process_time() - c0
+    print(f"{frames} frames, {smoothing}, {fit.extras['iterations']} it, chunk {chunk_size}: wall {dt:.1f} s "
+          f"({dt / frames * 1000:.2f} ms/frame), CPU {dc:.1f} s ({dc / frames * 1000:.2f} ms/frame over "
+          f"{torch.get_num_threads()} threads); peak RSS {peak_rss_mb():.0f} MB (before the fit {rss0:.0f} MB)")
 
 
 def main():

@@ -17,9 +17,16 @@ one Fit of F frames, in four stages:
    - "temporal": the refinement runs over the clip with an acceleration term on the body's
      keypoints (which carries the root translation): for each keypoint,
      `w_accel * |d^2 x_hat / dt^2|^2` in (m/s^2)^2, beside the usual terms against the raw
-     keypoints, starting from the filtered articulation.
+     keypoints. It starts from the articulation of the keypoints through the Whittaker
+     smoother (`smooth_tracks`) of the same data + acceleration objective, runs Adam with its
+     gradients preconditioned along time (Sobolev gradients: the coupled frames move together)
+     and a cosine-decaying rate, and ends with a light Whittaker smoothing of the parameters
+     (`smooth_parameters`, `SequenceSettings.post_smooth`), which removes the frame-to-frame
+     jitter a fixed number of first-order steps leaves (BENCHMARKS.md: it halves the
+     acceleration error at no cost in MPVE).
    Long clips are solved in overlapping chunks (`chunk_size` frames, `overlap` shared with the
-   previous chunk and cross-faded), so memory is bounded by the chunk, not the clip.
+   previous chunk and cross-faded), so memory is bounded by the chunk, not the clip (the
+   keypoint arrays themselves, F x K x 3 numbers, are held whole).
 4. Frames without keypoints are bridged: see `fit_sequence`.
 
 Units: metres, seconds, camera space (x right, y down, z forward), like the rest of kama.
@@ -70,7 +77,18 @@ class SequenceSettings:
 
     w_accel: weight of the keypoint acceleration term, per (m/s^2)^2 per keypoint and frame
         (the 3D data term has RefineWeights.w3d = 2e4 per m^2: the two together set the
-        smoothing's cut-off, which does not depend on the frame rate).
+        smoothing's cut-off, which does not depend on the frame rate). It also sets the
+        Whittaker smoother of the temporal start: lam = w_accel fps^4 / w3d (frames^4).
+    w_pose_accel: weight of an acceleration term on the refined bones' rotation vectors (root
+        excluded), per (rad/s^2)^2; 0 (default) leaves it out.
+    lr_decay: cosine decay of Adam's rate over the chunk's steps (temporal and per-frame).
+    precondition: Sobolev-precondition the temporal refinement's gradients.
+    post_smooth: lam (frames^4) of the Whittaker smoothing of the temporal result's parameters
+        (0: none).
+    temporal_target: "raw" (the data term of the temporal refinement is against the input
+        keypoints) or "filtered" (the One-Euro-filtered ones).
+    temporal_start: "smoothed" (articulation of the Whittaker-smoothed keypoints) or "filtered"
+        (of the One-Euro-filtered ones).
     filter_min_cutoff (Hz), filter_beta (s/m), filter_d_cutoff (Hz): the One-Euro filter.
     shape_frames: frames the body (shape, scale) is estimated on; shape_from: "shared" or "median".
     shape_iterations: Adam steps of that estimate.
@@ -78,10 +96,11 @@ class SequenceSettings:
     weights: the refinement's loss weights (kama.refine.RefineWeights).
     """
 
-    w_accel: float = 0.1
+    w_accel: float = 0.03
     w_pose_accel: float = 0.0
-    lr_decay: bool = False
+    lr_decay: bool = True
     precondition: bool = True
+    post_smooth: float = 4.0
     temporal_target: str = "raw"
     temporal_start: str = "smoothed"
     filter_min_cutoff: float = 1.0
@@ -180,6 +199,9 @@ def fit_sequence(
         raise InputError("smoothing='temporal' is a refinement over the clip: use refine=True, or smoothing='filter'")
     if settings.shape_from not in SHAPE_FROM:
         raise InputError(f"shape_from must be one of {SHAPE_FROM}, got {settings.shape_from!r}")
+    if settings.temporal_target not in ("raw", "filtered") or settings.temporal_start not in ("smoothed", "filtered"):
+        raise InputError(f"temporal_target must be 'raw' or 'filtered' and temporal_start 'smoothed' or 'filtered', "
+                         f"got {settings.temporal_target!r}, {settings.temporal_start!r}")
     body = _load(body, device)
     kp = get_keypoint_set(keypoint_set)
     raw = keypoints if torch.is_tensor(keypoints) else np.asarray(keypoints) if not isinstance(keypoints, np.ndarray) else keypoints
@@ -246,6 +268,10 @@ def fit_sequence(
 
     out_pose = _bridge_pose(out_pose, ok)
     trans = _bridge_linear(trans, ok)
+    if smoothing == "temporal" and settings.post_smooth > 0 and refine:
+        out_pose, trans = smooth_parameters(out_pose, trans, ok, settings.post_smooth)
+        # the bridged frames keep the documented interpolation of their smoothed neighbours
+        out_pose, trans = _bridge_pose(out_pose, ok), _bridge_linear(trans, ok)
     return _make_fit(body, keypoint_set, x, c, valid, out_pose, shape, scale, trans, art, ok, smoothing, fps,
                      iterations if refine else 0, settings, chunk_size)
 
@@ -367,6 +393,26 @@ def smooth_tracks(x: np.ndarray, weight: np.ndarray, lam: float) -> np.ndarray:
             continue
         out[:, k] = solveh_banded(ab, w[:, None] * x[:, k])
     return out
+
+
+def smooth_parameters(pose: torch.Tensor, translation: torch.Tensor, ok: torch.Tensor, lam: float):
+    """The Whittaker smoother (`smooth_tracks`) over the fitted frames' parameters: each bone's
+    rotation as a unit quaternion (signs aligned frame to frame, renormalised after) and the
+    translation. It removes what a first-order solver leaves of frame-to-frame jitter after a
+    fixed number of steps. Frames not ok get no weight (they follow their neighbours)."""
+    F, J = pose.shape[:2]
+    q = roma.rotvec_to_unitquat(pose.detach().to("cpu", torch.float64))  # (F, J, 4)
+    # align each quaternion's sign with the previous frame's (q and -q are one rotation)
+    for f in range(1, F):
+        flip = (q[f] * q[f - 1]).sum(-1) < 0
+        q[f] = torch.where(flip[:, None], -q[f], q[f])
+    w = ok.detach().cpu().double().numpy()[:, None].repeat(J, 1)
+    qs = np.concatenate([smooth_tracks(q[..., :3].numpy(), w, lam), smooth_tracks(q[..., 3:].numpy().repeat(3, -1), w, lam)[..., :1]], -1)
+    qs = torch.as_tensor(qs)
+    qs = qs / qs.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    ts = smooth_tracks(translation.detach().cpu().double().numpy()[:, None], w[:, :1], lam)[:, 0]
+    cast = dict(dtype=pose.dtype, device=pose.device)
+    return roma.unitquat_to_rotvec(qs).to(**cast), torch.as_tensor(ts).to(**cast)
 
 
 def _subset(ok: torch.Tensor, counts: torch.Tensor, n: int) -> torch.Tensor:

@@ -1,0 +1,217 @@
+"""kama.sequence: one body per clip, smoothing against per-frame fits, chunking, bridged frames,
+bad input, and `kama fit --sequence`."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import roma
+import torch
+
+import kama
+from kama.cli import main
+from kama.errors import InputError
+from kama.io import load_params, save_keypoints
+from kama.io.keypoint_file import KeypointData
+from kama.sequence import MISSING, SequenceSettings, fit_sequence, one_euro, smooth_tracks
+from kama.synth import random_pose, random_shape
+
+FAST = SequenceSettings(shape_frames=8, shape_iterations=15)
+F = 36
+
+
+@pytest.fixture(scope="module")
+def body():
+    return kama.load_body("anny")
+
+
+@pytest.fixture(scope="module")
+def clip(body):
+    """F frames at 30 fps: a body swinging smoothly between two random poses while walking
+    sideways, and its keypoints with 3 cm Gaussian noise."""
+    g = torch.Generator().manual_seed(3)
+    ends = random_pose(body, 2, g)
+    t = torch.linspace(0, 1, F)
+    w = (0.5 - 0.5 * torch.cos(math.pi * t))[:, None, None]
+    pose = roma.rotvec_slerp(ends[0], ends[1], w[:, 0, 0]).to(body.dtype)
+    shape = random_shape(body, 1, g)
+    trans = torch.stack([0.6 * t - 0.3, 0.05 * torch.sin(2 * math.pi * t), torch.full_like(t, 3.5)], 1)
+    with torch.no_grad():
+        true = body(pose=pose, shape=shape.expand(F, -1), translation=trans, vertices=False).keypoints
+    noisy = true + 0.03 * torch.randn(true.shape, generator=g)
+    return {"true": true, "noisy": noisy, "shape": shape}
+
+
+def accel_error_mm(pred, true):
+    a = lambda p: p[2:] - 2 * p[1:-1] + p[:-2]  # noqa: E731
+    return float((a(pred) - a(true)).norm(dim=-1).mean()) * 1000
+
+
+def keypoint_error_mm(pred, true):
+    return float((pred - true).norm(dim=-1).mean()) * 1000
+
+
+@pytest.fixture(scope="module")
+def fits(body, clip):
+    return {s: fit_sequence(clip["noisy"], body=body, smoothing=s, iterations=25, settings=FAST)
+            for s in ("none", "filter", "temporal")}
+
+
+def test_one_body_per_clip(fits, body, clip):
+    for fit in fits.values():
+        assert len(fit) == F and fit.status is None
+        assert torch.equal(fit.shape, fit.shape[:1].expand(F, -1)) and torch.equal(fit.scale, fit.scale[:1].expand(F))
+        assert not torch.allclose(fit.shape[0], body.mean_shape(1)[0])  # the shape was refined
+        # the fitted keypoints are the body's at the fitted parameters
+        with torch.no_grad():
+            kp = body(pose=fit.pose, shape=fit.shape, scale=fit.scale, translation=fit.translation, vertices=False).keypoints
+        torch.testing.assert_close(kp, fit.keypoints, atol=1e-5, rtol=0)
+        torch.testing.assert_close(fit.residuals, (fit.keypoints - clip["noisy"]).norm(dim=-1), atol=1e-5, rtol=0)
+
+
+def test_smoothing_reduces_the_acceleration_error(fits, clip):
+    err = {s: accel_error_mm(f.keypoints, clip["true"]) for s, f in fits.items()}
+    pos = {s: keypoint_error_mm(f.keypoints, clip["true"]) for s, f in fits.items()}
+    assert accel_error_mm(clip["noisy"], clip["true"]) > 50  # the input: 3 cm noise in every frame
+    assert err["temporal"] < 0.3 * err["none"] and err["filter"] < 0.6 * err["none"], err
+    # smoother and no further from the truth
+    assert pos["temporal"] < pos["none"] and pos["filter"] < pos["none"], pos
+
+
+def test_chunk_size_does_not_change_the_result(body, clip):
+    one = fit_sequence(clip["noisy"], body=body, iterations=25, settings=FAST, chunk_size=64)
+    chunked = fit_sequence(clip["noisy"], body=body, iterations=25, settings=FAST, chunk_size=16, overlap=6)
+    torch.testing.assert_close(chunked.shape, one.shape)
+    gap = (chunked.keypoints - one.keypoints).norm(dim=-1)
+    assert float(gap.mean()) < 0.004 and float(gap.max()) < 0.02, (float(gap.mean()), float(gap.max()))
+
+
+@pytest.mark.parametrize("smoothing", ["filter", "temporal"])
+def test_missing_frames_are_marked_and_bridged(body, clip, smoothing):
+    x = clip["noisy"].clone()
+    x[10:13] = float("nan")
+    c = torch.ones(F, 26)
+    c[20] = 0.0  # confidence 0 is missing too
+    fit = fit_sequence(x, c, body=body, smoothing=smoothing, iterations=10, settings=FAST)
+    missing = {10, 11, 12, 20}
+    assert [i for i, s in enumerate(fit.status) if s != "ok"] == sorted(missing)
+    assert all(fit.status[i] == MISSING for i in missing) and MISSING.startswith("failed: no keypoints")
+    assert torch.isnan(fit.residuals[sorted(missing)]).all() and torch.isfinite(fit.residuals[9]).all()
+    # translation: linear between the fitted neighbours; pose: per-bone slerp
+    for f, (a, b) in {10: (9, 13), 11: (9, 13), 12: (9, 13), 20: (19, 21)}.items():
+        w = (f - a) / (b - a)
+        torch.testing.assert_close(fit.translation[f], (1 - w) * fit.translation[a] + w * fit.translation[b])
+        expected = roma.rotvec_slerp(fit.pose[a], fit.pose[b], torch.tensor([w]))[0]
+        angle = roma.rotmat_geodesic_distance(roma.rotvec_to_rotmat(fit.pose[f]), roma.rotvec_to_rotmat(expected))
+        assert float(angle.max()) < 1e-3
+    assert fit.extras["bridged_frames"] == 4
+
+
+def test_frames_missing_at_the_ends_hold_the_nearest_fit(body, clip):
+    x = clip["noisy"].clone()
+    x[:3] = float("nan")
+    x[-2:] = float("nan")
+    fit = fit_sequence(x, body=body, smoothing="none", refine=False)
+    assert torch.equal(fit.translation[0], fit.translation[3]) and torch.equal(fit.pose[1], fit.pose[3])
+    assert torch.equal(fit.translation[-1], fit.translation[-3])
+    assert fit.status[:3] == [MISSING] * 3 and fit.status[3] == "ok"
+
+
+def test_without_refinement_one_scale_and_the_mean_shape(body, clip):
+    fit = fit_sequence(clip["noisy"], body=body, smoothing="none", refine=False)
+    art = kama.articulate(clip["noisy"], body=body)
+    assert torch.equal(fit.shape, body.mean_shape(F)) and float(fit.scale[0]) == pytest.approx(float(art.scale.median()))
+    assert fit.extras["iterations"] == 0
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"keypoints": np.zeros((0, 26, 3))}, "no frames"),
+    ({"keypoints": np.zeros((26, 3))}, "(F, 26, 3)"),
+    ({"keypoints": np.zeros((5, 26, 2))}, "must be (B, 26, 3)"),
+    ({"keypoints": np.full((5, 26, 3), np.nan)}, "no valid keypoint"),
+    ({"smoothing": "kalman"}, "smoothing must be one of"),
+    ({"fps": 0}, "fps must be a positive number"),
+    ({"overlap": 40, "chunk_size": 64}, "overlap must be at most"),
+    ({"chunk_size": 0}, "chunk_size must be an integer >= 1"),
+    ({"refine": False}, "smoothing='temporal' is a refinement"),
+    ({"iterations": -1}, "iterations must be an int >= 0"),
+    ({"keypoints2d": np.zeros((4, 26, 2))}, "2D keypoints need camera intrinsics"),
+])
+def test_bad_input_is_refused(body, clip, kwargs, message):
+    args = {"keypoints": clip["noisy"][:4].numpy(), "body": body, **kwargs}
+    with pytest.raises(InputError, match=message.replace("(", r"\(").replace(")", r"\)").replace("*", r"\*")):
+        fit_sequence(**args)
+
+
+def test_whittaker_smoother_keeps_lines_and_fills_gaps():
+    t = np.arange(30, dtype=np.float64)
+    x = np.stack([0.01 * t, -0.02 * t + 1, np.full_like(t, 3.0)], -1)[:, None].repeat(2, 1)  # (30, 2, 3)
+    w = np.ones((30, 2))
+    w[12:17, 0] = 0.0
+    x_holes = x.copy()
+    x_holes[12:17, 0] = 99.0  # values at weight 0 are not used
+    y = smooth_tracks(x_holes, w, lam=50.0)
+    np.testing.assert_allclose(y, x, atol=1e-9)  # zero acceleration: nothing to smooth away
+    # a noisy track gets closer to the truth
+    rng = np.random.default_rng(0)
+    noisy = x + 0.03 * rng.standard_normal(x.shape)
+    assert np.abs(smooth_tracks(noisy, np.ones((30, 2)), 20.0) - x).mean() < 0.6 * np.abs(noisy - x).mean()
+
+
+def test_one_euro_filter():
+    t = np.arange(60) / 30.0
+    x = np.stack([0.3 * t, np.zeros_like(t), np.full_like(t, 3.0)], -1)[:, None]  # constant velocity
+    valid = np.ones((60, 1), dtype=bool)
+    y = one_euro(x, valid, fps=30.0)
+    # zero phase: no lag on a straight line away from the ends
+    np.testing.assert_allclose(y[15:45], x[15:45], atol=2e-3)
+    rng = np.random.default_rng(1)
+    noisy = x + 0.02 * rng.standard_normal(x.shape)
+    assert np.abs(one_euro(noisy, valid, 30.0) - x).mean() < 0.7 * np.abs(noisy - x).mean()
+    # a missing point is neither used nor changed
+    valid[30] = False
+    noisy[30] = 50.0
+    z = one_euro(noisy, valid, 30.0)
+    assert z[30, 0, 0] == 50.0 and np.abs(z[31] - x[31]).max() < 0.1
+
+
+def test_one_shape_for_a_batch_equals_the_expanded_shape(body):
+    pose = random_pose(body, 4, 5)
+    shape = random_shape(body, 1, 6)
+    a = body(pose=pose, shape=shape, vertices=True, keypoint_set="kama26")
+    b = body(pose=pose, shape=shape.expand(4, -1).clone(), vertices=True, keypoint_set="kama26")
+    torch.testing.assert_close(a.vertices, b.vertices, atol=1e-6, rtol=0)
+    fast = body(pose=pose, shape=shape, vertices=False).keypoints
+    torch.testing.assert_close(fast, b.keypoints, atol=1e-5, rtol=0)
+
+
+def _keypoint_file(path, x, c):
+    save_keypoints(path, KeypointData(keypoints=x.numpy().astype(np.float64), confidence=c.numpy().astype(np.float64),
+                                      keypoint_set="kama26"))
+
+
+def test_cli_sequence(tmp_path, clip):
+    x = clip["noisy"][:12].clone()
+    c = torch.ones(12, 26)
+    x[5] = float("nan")
+    c[5] = 0.0
+    src = tmp_path / "clip.npz"
+    _keypoint_file(src, x, c)
+    out = tmp_path / "out"
+    code = main(["fit", str(src), "-o", str(out), "--sequence", "--iterations", "5", "--meshes", "7", "--animated"])
+    assert code == 0
+    rec = load_params(out / "params.npz")
+    assert rec["num_frames"] == 12 and np.all(rec["shape"] == rec["shape"][:1]) and np.all(rec["scale"] == rec["scale"][0])
+    assert rec["status"][5] == MISSING and rec["status"].count("ok") == 11
+    assert rec["meta"]["smoothing"] == "temporal" and rec["meta"]["iterations"] == 5
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["sequence"] == "temporal" and summary["frames_ok"] == 11 and summary["frames_failed"] == 1
+    assert (out / "animation.glb").is_file() and (out / "mesh_00004.obj").is_file()
+    assert not (out / "mesh_00005.obj").exists()  # a bridged frame is not presented as observed
+    # --no-refine with the temporal smoothing is refused before anything is written
+    code = main(["fit", str(src), "-o", str(tmp_path / "bad"), "--sequence", "--no-refine"])
+    assert code == 2 and not (tmp_path / "bad").exists()
+    code = main(["fit", str(src), "-o", str(tmp_path / "filt"), "--sequence", "--no-refine", "--smoothing", "filter",
+                 "--meshes", "none"])
+    assert code == 0 and load_params(tmp_path / "filt" / "params.npz")["meta"]["smoothing"] == "filter"
