@@ -24,8 +24,9 @@ Stages (each timed in `VideoResult.timings_ms`):
    smoothing ("temporal": an acceleration term in the refinement; "filter": One-Euro-filtered
    keypoints; "none": per frame), the 2D keypoints in the refinement, the short gaps inside a
    track bridged by interpolation (their status says so; they are not drawn in the overlay).
-6. render (render_video): the mesh over each frame with the photo renderer (kama.render) and a
-   side view from a camera fixed for the whole clip, written with cv2.VideoWriter (mp4v).
+6. render (render_video): the mesh over each frame with the photo renderer (kama.render, inside
+   the mesh's bounding box only) and a side view whose camera follows each track slowly at one
+   distance for the clip, written with cv2.VideoWriter (mp4v).
 
 Metrics (`VideoResult.metrics`, `--report`): per frame the reprojection (px) of the fitted
 mesh's keypoints against the 2D targets, and the 2D jitter (mean |x[k+1] - 2 x[k] + x[k-1]|
@@ -571,8 +572,9 @@ class _Writer:
 
 def render_video(result: VideoResult, overlay_path, side_path, progress: bool = False, alpha: float = 0.6,
                  chunk: int = 32) -> dict:
-    """Write the overlay (the mesh over each decoded frame; missing frames plain, labelled) and
-    the side view (fixed camera, SIDE_SIZE square) as mp4v videos at the selection's frame rate.
+    """Write the overlay (the mesh over each decoded frame; frames without a fit plain, labelled)
+    and the side view (see side_camera; SIDE_SIZE square) as mp4v videos at the selection's
+    frame rate.
     Decodes the clip again (frames are not kept in memory), and skins the meshes `chunk` frames
     at a time, twice (once for the side camera's framing, once to draw), so memory stays that
     of one chunk however long the clip. Returns {"overlay": n, "side": n} frames written; timed
