@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 
 from kama.io.mesh import DEFAULT_FRAME, MESH_FORMATS, MESH_FRAMES
+from kama.view.report import write_report
 
 TWISTS = ("hinge", "top-down", "local", "keep")
 TWIST_HELP = (
@@ -113,3 +114,17 @@ def add_refine(p: argparse.ArgumentParser) -> None:
                    help="refine the articulation with Adam and the pose/shape priors (default: on; "
                         "--no-refine gives the closed-form articulation alone)")
     p.add_argument("--iterations", type=non_negative_int, default=100, help="refinement iterations (default 100)")
+
+
+def add_html(p: argparse.ArgumentParser) -> None:
+    """--html: also write report.html (see write_html)."""
+    p.add_argument("--html", action="store_true",
+                   help="also write report.html: the figures and a 3D view of the fit in one self-contained "
+                        "page that opens offline (see also `kama view`)")
+
+
+def write_html(args, folder, **kw) -> None:
+    """report.html into `folder` (the staged output folder, so it lands with the other files)
+    when --html was given; kw: write_report's fits / body / model_path."""
+    if getattr(args, "html", False):
+        write_report(folder, **kw)

@@ -66,6 +66,7 @@ def add_parser(sub):
     p.add_argument("--animated", action="store_true",
                    help="also write animation.glb: the rigged body (first frame's shape) animated over the fitted frames")
     p.add_argument("--fps", type=float, default=30.0, help="frame rate of animation.glb (default 30)")
+    A.add_html(p)
     p.set_defaults(func=run)
 
 
@@ -125,6 +126,7 @@ def run(args) -> int:
             _write_animation(tmp, body, args.fps)
         summary = _summary(args, source, body, kset, stats)
         (tmp / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=False) + "\n")
+        A.write_html(args, tmp, body=body, model_path=args.model_path)
     _report(summary, out, args.format)
     return 3 if stats["ok"] == 0 else 0
 

@@ -44,6 +44,7 @@ def add_parser(sub):
     A.add_device(p)
     A.add_frame(p)
     p.add_argument("--report", action="store_true", help="print alignment metrics (reprojection px, silhouette IoU)")
+    A.add_html(p)
     p.set_defaults(func=run)
 
 
@@ -104,6 +105,7 @@ def run(args) -> int:
     metrics = alignment_metrics(result, mask=views["mask"])
     with staged_folder(out, command="kama image") as tmp:
         write_outputs(result, views, tmp, metrics, frame=args.frame)
+        A.write_html(args, tmp, fits={"articulation": result.articulated}, body=result.fit.body)
     K = result.intrinsics
     t = result.timings_ms
     total = sum(t.values())
