@@ -108,12 +108,13 @@ def _table(summary: dict) -> str:
     return "<table>" + "".join(rows) + "</table>" if rows else ""
 
 
-def render_html(scene: Scene, title: str | None = None) -> str:
-    """The page of a scene, as text."""
+def render_html(scene: Scene, title: str | None = None, where: str | None = None) -> str:
+    """The page of a scene, as text; where: the folder as shown (default the scene's)."""
     js, licence = _viewer_js()
     data = json.dumps(scene_json(scene), separators=(",", ":"), allow_nan=False)
     data = data.replace("</", "<\\/")  # inside <script>: no early end tag
-    title = title or f"kama: {scene.folder.name}"
+    where = where or str(scene.folder)
+    title = title or f"kama: {pathlib.Path(where).name}"
     people = []
     for layer in scene.layers:
         rgb = ",".join(str(round(255 * c)) for c in layer.colour)
@@ -129,7 +130,7 @@ def render_html(scene: Scene, title: str | None = None) -> str:
 <meta name="viewport" content="width=device-width, initial-scale=1"><style>{_STYLE}</style></head>
 <body>
 <h1>{html.escape(title)}</h1>
-<div class="folder">{html.escape(str(scene.folder))} &middot; {frames} frame(s) &middot; {len(scene.layers)} fitted bod{'y' if len(scene.layers) == 1 else 'ies'}</div>
+<div class="folder">{html.escape(where)} &middot; {frames} frame(s) &middot; {len(scene.layers)} fitted bod{'y' if len(scene.layers) == 1 else 'ies'}</div>
 <section id="kama-view">
 <div class="canvas"></div>
 <div class="bar"><button data-kama="photo-view">photo view</button><button data-kama="side-view">side view</button>
@@ -150,12 +151,14 @@ def render_html(scene: Scene, title: str | None = None) -> str:
 
 
 def write_report(folder, fits: dict | None = None, body=None, title: str | None = None,
-                 path=None, model_path=None) -> pathlib.Path:
+                 path=None, model_path=None, where: str | None = None) -> pathlib.Path:
     """Write report.html for an output folder of kama (see the module docstring) and return its
     path. fits, body, model_path: as for kama.view.scene.load_scene; path: where to write
-    (default folder/report.html), atomically."""
+    (default folder/report.html), atomically; title, where: the page's title and the folder it
+    names (default the folder's name and path; a command writing into a staged folder passes
+    the final one)."""
     scene = load_scene(folder, fits=fits, body=body, model_path=model_path)
-    text = render_html(scene, title=title)
+    text = render_html(scene, title=title, where=where)
     out = pathlib.Path(path) if path is not None else pathlib.Path(folder) / REPORT
     with atomic_path(out) as tmp:
         pathlib.Path(tmp).write_text(text, encoding="utf-8")

@@ -26,6 +26,7 @@ log = logging.getLogger(__name__)
 
 CHUNK = 32  # frames skinned per call
 CACHE_BYTES = 512 * 2**20  # vertex cache budget over all layers
+BODY_OPACITY = 0.8  # the keypoints inside the body stay visible (viser draws everything depth-tested)
 PHOTO_PIXELS = 1280  # the photo's longer side as sent to the browser
 VISER_HINT = "kama view needs viser: pip install 'kama-mesh[view]' (or pip install viser==1.1.1)"
 
@@ -99,7 +100,7 @@ class Viewer:
             rgb = tuple(int(round(255 * c)) for c in layer.colour)
             dark = tuple(int(round(0.45 * c)) for c in rgb)
             self._nodes.append({
-                "mesh": sv.scene.add_mesh_simple(f"{name}/mesh", verts, faces, color=rgb),
+                "mesh": sv.scene.add_mesh_simple(f"{name}/mesh", verts, faces, color=rgb, opacity=BODY_OPACITY),
                 "target": sv.scene.add_point_cloud(f"{name}/input_keypoints", np.zeros((1, 3)), dark,
                                                    point_size=0.025, point_shape="circle"),
                 "fitted": sv.scene.add_point_cloud(f"{name}/fitted_keypoints", np.zeros((1, 3)), (15, 15, 15),
@@ -153,6 +154,13 @@ class Viewer:
                 box = gui.add_checkbox(label, initial_value=label == labels[-1])
                 box.on_update(lambda _e: self.set_frame(self.frame))
                 self._show[label] = box
+        opacity = gui.add_slider("body opacity", min=0.1, max=1.0, step=0.05, initial_value=BODY_OPACITY)
+
+        @opacity.on_update
+        def _(_e) -> None:
+            for nodes in self._nodes:
+                nodes["mesh"].opacity = None if opacity.value >= 1.0 else float(opacity.value)
+
         self._keypoints = gui.add_checkbox("keypoints", initial_value=True)
         self._residuals = gui.add_checkbox("residuals", initial_value=True)
         for box in (self._keypoints, self._residuals):

@@ -48,12 +48,13 @@ function setPositions(obj, values) {
   obj.geometry.computeBoundingSphere();
 }
 
-function photoPlane(corners, url) {
+async function photoPlane(corners, url) {
   const g = new THREE.BufferGeometry();
   g.setAttribute("position", new THREE.BufferAttribute(new Float32Array(corners.flat()), 3));
   g.setAttribute("uv", new THREE.BufferAttribute(new Float32Array([0, 1, 1, 1, 1, 0, 0, 0]), 2));
   g.setIndex([0, 3, 2, 0, 2, 1]);
-  const tex = new THREE.TextureLoader().load(url, () => (status.photo = true));
+  const tex = await new THREE.TextureLoader().loadAsync(url);
+  status.photo = true;
   tex.colorSpace = THREE.SRGBColorSpace;
   return new THREE.Mesh(g, new THREE.MeshBasicMaterial({ map: tex, side: THREE.DoubleSide }));
 }
@@ -107,7 +108,7 @@ async function main() {
     cone = frustum(data.plane);
     scene.add(cone);
     if (data.photo) {
-      photo = photoPlane(data.plane, data.photo);
+      photo = await photoPlane(data.plane, data.photo);
       scene.add(photo);
     }
   }
@@ -203,20 +204,13 @@ async function main() {
 
   photoView();
   draw();
+  const r = canvasBox.getBoundingClientRect();
+  Object.assign(status, { layers: layers.length, frames: T, canvas: [r.left, r.top, W, H], fov: camera.fov,
+                          aspect: camera.aspect, setFrame: (i) => { frame = i; slider.value = String(i); draw(); } });
   status.ready = true;
-  if (new URLSearchParams(location.search).has("selftest")) {  // for the browser tests: the state in the DOM
-    const pre = document.createElement("pre");
-    pre.id = "kama-selftest";
-    pre.textContent = JSON.stringify({ errors: status.errors, ready: true, layers: layers.length, frames: T });
-    document.body.appendChild(pre);
-  }
 }
 
 main().catch((err) => {
   status.errors.push(String(err && err.stack || err));
   console.error(err);
-  const pre = document.createElement("pre");
-  pre.id = "kama-selftest";
-  pre.textContent = JSON.stringify({ errors: status.errors, ready: false });
-  document.body.appendChild(pre);
 });
