@@ -24,7 +24,7 @@ from kama.view.scene import CAMERA_WXYZ, Scene, image_plane, load_scene, to_view
 
 log = logging.getLogger(__name__)
 
-CHUNK = 32  # frames skinned per call
+CHUNK = 16  # frames skinned per call (the first chunk is skinned before the viewer serves)
 CACHE_BYTES = 512 * 2**20  # vertex cache budget over all layers
 BODY_OPACITY = 0.8  # the keypoints inside the body stay visible (viser draws everything depth-tested)
 PHOTO_PIXELS = 1280  # the photo's longer side as sent to the browser
@@ -49,6 +49,7 @@ class FrameVertices:
         self.max_chunks = max(2, max_chunks)
         self._chunks: collections.OrderedDict[int, np.ndarray] = collections.OrderedDict()
         self._lock = threading.Lock()
+        self._threads: list[threading.Thread] = []
 
     def _chunk(self, c: int) -> np.ndarray:
         with self._lock:
@@ -70,7 +71,15 @@ class FrameVertices:
         """Skin the chunk after frame k's in a background thread."""
         c = k // CHUNK + 1
         if c * CHUNK < len(self.fit) and c not in self._chunks:
-            threading.Thread(target=self._chunk, args=(c,), daemon=True).start()
+            self._threads = [t for t in self._threads if t.is_alive()]
+            if len(self._threads) < 2:
+                t = threading.Thread(target=self._chunk, args=(c,), daemon=True)
+                t.start()
+                self._threads.append(t)
+
+    def join(self) -> None:
+        for t in self._threads:
+            t.join()
 
 
 class Viewer:
@@ -237,6 +246,8 @@ class Viewer:
     def stop(self) -> None:
         self._stopped.set()
         self.server.stop()
+        for v in self._vertices:  # torch work must not outlive the interpreter
+            v.join()
 
 
 def _node(text: str) -> str:

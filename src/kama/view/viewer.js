@@ -206,7 +206,8 @@ async function main() {
   draw();
   const r = canvasBox.getBoundingClientRect();
   Object.assign(status, { layers: layers.length, frames: T, canvas: [r.left, r.top, W, H], fov: camera.fov,
-                          aspect: camera.aspect, setFrame: (i) => { frame = i; slider.value = String(i); draw(); } });
+                          aspect: camera.aspect, setFrame: (i) => { frame = i; slider.value = String(i); draw(); },
+                          look: (from, at) => { camera.position.set(...from); controls.target.set(...at); draw(); } });
   status.ready = true;
 }
 
