@@ -1,6 +1,6 @@
 """The viewers on a 300-frame sequence: how long `kama view` takes until it serves (from the
 command's launch, and inside the command after Python has imported kama and torch), and the
-size and writing time of report.html.
+size and writing time of report.html, and how fast the viewer steps through the frames.
 
 The sequence: the bundled sample's 6 frames, interpolated to 300 frames (linear in the keypoints,
 cyclic) while the body walks 1.5 m across the image; fitted with `kama fit --no-refine` (the
@@ -103,6 +103,18 @@ def main() -> None:
     print(f"kama view ({args.frames} frames) until it serves: from launch {np.median(launch):.2f} s "
           f"(runs {', '.join(f'{x:.2f}' for x in launch)}); inside the command (after imports) "
           f"{np.median(inside):.2f} s (runs {', '.join(f'{x:.2f}' for x in inside)})")
+    from kama.view.server import serve
+
+    viewer = serve(fit, port=free_port())
+    try:
+        t0 = time.perf_counter()
+        for i in range(args.frames):
+            viewer.set_frame(i)
+        per_frame = (time.perf_counter() - t0) / args.frames
+    finally:
+        viewer.stop()
+    print(f"stepping through all {args.frames} frames once (meshes skinned on the way, no browser attached): "
+          f"{per_frame * 1000:.1f} ms per frame ({1 / per_frame:.0f} frames/s)")
     print(f"load after: {os.getloadavg()}")
 
 

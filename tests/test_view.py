@@ -220,3 +220,21 @@ def test_view_html_rewrites_the_report(sample_fit, tmp_path):
     (folder / "report.html").unlink()
     assert _quiet(["view", str(folder), "--html"]) == 0
     assert (folder / "report.html").stat().st_size > 500_000  # the bundled viewer alone is ~650 kB
+
+
+def test_frame_vertices_cache_matches_the_fit(sample_fit):
+    """The viser viewer's meshes: each frame equals the fit's mesh in the viewer's frame, whether
+    skinned alone or in its chunk, and the cache keeps at most max_chunks chunks."""
+    fit = load_fit(sample_fit / "params.npz")
+    for k in ("pose", "shape", "scale", "translation"):  # 40 frames: three chunks of 16
+        setattr(fit, k, getattr(fit, k)[np.arange(40) % 6])
+    cache = view_server.FrameVertices(fit, max_chunks=2)
+    want = to_view(fit.vertices([37])[0].double().numpy())
+    np.testing.assert_allclose(cache[37], want, atol=2e-6)  # skinned alone, chunk 2 started
+    cache.join()
+    for k in (5, 20, 37):
+        cache.prefetch(k)
+        cache.join()
+    np.testing.assert_allclose(cache[5], to_view(fit.vertices([5])[0].double().numpy()), atol=2e-6)
+    np.testing.assert_allclose(cache[20], to_view(fit.vertices([20])[0].double().numpy()), atol=2e-6)
+    assert len(cache._chunks) <= 2

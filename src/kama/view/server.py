@@ -24,7 +24,7 @@ from kama.view.scene import CAMERA_WXYZ, Scene, image_plane, load_scene, to_view
 
 log = logging.getLogger(__name__)
 
-CHUNK = 16  # frames skinned per call (the first chunk is skinned before the viewer serves)
+CHUNK = 16  # frames skinned per call in the background
 CACHE_BYTES = 512 * 2**20  # vertex cache budget over all layers
 BODY_OPACITY = 0.8  # the keypoints inside the body stay visible (viser draws everything depth-tested)
 PHOTO_PIXELS = 1280  # the photo's longer side as sent to the browser
@@ -42,43 +42,55 @@ def import_viser():
 
 class FrameVertices:
     """Viewer-frame vertices (V, 3) float32 of one layer's frames, skinned CHUNK frames at a time
-    and kept in a least-recently-used cache of at most `max_chunks` chunks."""
+    in background threads and kept in a least-recently-used cache of at most `max_chunks`
+    chunks; a frame asked for before its chunk is ready is skinned alone (so the first frame
+    costs one frame's skinning, not a chunk's)."""
 
     def __init__(self, fit, max_chunks: int):
         self.fit = fit
         self.max_chunks = max(2, max_chunks)
         self._chunks: collections.OrderedDict[int, np.ndarray] = collections.OrderedDict()
         self._lock = threading.Lock()
-        self._threads: list[threading.Thread] = []
+        self._threads: dict[int, threading.Thread] = {}
 
-    def _chunk(self, c: int) -> np.ndarray:
-        with self._lock:
-            if c in self._chunks:
-                self._chunks.move_to_end(c)
-                return self._chunks[c]
-        frames = list(range(c * CHUNK, min(len(self.fit), (c + 1) * CHUNK)))
-        v = to_view(self.fit.vertices(frames).detach().cpu().double().numpy()).astype(np.float32)
+    def _skin(self, frames: list[int]) -> np.ndarray:
+        return to_view(self.fit.vertices(frames).detach().cpu().double().numpy()).astype(np.float32)
+
+    def _chunk(self, c: int) -> None:
+        v = self._skin(list(range(c * CHUNK, min(len(self.fit), (c + 1) * CHUNK))))
         with self._lock:
             self._chunks[c] = v
             while len(self._chunks) > self.max_chunks:
                 self._chunks.popitem(last=False)
-        return v
+
+    def _start(self, c: int) -> None:
+        """Skin chunk c in the background unless it is cached or under way (at most 2 at once)."""
+        if not 0 <= c * CHUNK < len(self.fit):
+            return
+        with self._lock:
+            self._threads = {k: t for k, t in self._threads.items() if t.is_alive()}
+            if c in self._chunks or c in self._threads or len(self._threads) >= 2:
+                return
+            t = threading.Thread(target=self._chunk, args=(c,), daemon=True)
+            self._threads[c] = t
+        t.start()
 
     def __getitem__(self, k: int) -> np.ndarray:
-        return self._chunk(k // CHUNK)[k % CHUNK]
+        c = k // CHUNK
+        with self._lock:
+            if c in self._chunks:
+                self._chunks.move_to_end(c)
+                return self._chunks[c][k % CHUNK]
+        self._start(c)
+        return self._skin([k])[0]
 
     def prefetch(self, k: int) -> None:
-        """Skin the chunk after frame k's in a background thread."""
-        c = k // CHUNK + 1
-        if c * CHUNK < len(self.fit) and c not in self._chunks:
-            self._threads = [t for t in self._threads if t.is_alive()]
-            if len(self._threads) < 2:
-                t = threading.Thread(target=self._chunk, args=(c,), daemon=True)
-                t.start()
-                self._threads.append(t)
+        """Skin frame k's chunk and the next one in the background."""
+        self._start(k // CHUNK)
+        self._start(k // CHUNK + 1)
 
     def join(self) -> None:
-        for t in self._threads:
+        for t in list(self._threads.values()):
             t.join()
 
 
