@@ -40,7 +40,7 @@ def report_shot(folder: pathlib.Path, out: pathlib.Path) -> None:
         page.evaluate(f"kamaViewer.look([{t[0] + 2.2 * -t[2] * 0.45}, {t[1] + 0.9}, {0.35 * t[2]}], [{t[0]}, {t[1]}, {0.8 * t[2]}])")
         page.screenshot()
         left, top, w, h = state
-        save_small(page.last_png, out, box=(int(left), int(top) - 70, int(left + w), int(top + h + 60)))
+        save_small(page.last_png, out, box=(int(left), int(top) - 70, int(left + w), min(720, int(top + h + 34))))
         assert not page.errors, page.errors
 
 

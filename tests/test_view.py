@@ -238,3 +238,18 @@ def test_frame_vertices_cache_matches_the_fit(sample_fit):
     np.testing.assert_allclose(cache[5], to_view(fit.vertices([5])[0].double().numpy()), atol=2e-6)
     np.testing.assert_allclose(cache[20], to_view(fit.vertices([20])[0].double().numpy()), atol=2e-6)
     assert len(cache._chunks) <= 2
+
+
+def test_long_sequences_keep_every_nth_frame(sample_fit):
+    scene = load_scene(sample_fit)
+    data = scene_json(scene, max_frames=2)
+    assert data["timeline"] == ["0", "3"] and data["step"] == 3 and data["fps"] == scene.fps / 3
+    (layer,) = data["layers"]
+    assert layer["frames"] == [0, 1] and layer["times"] == [0, 3]
+    doc, binary = _glb(base64.b64decode(layer["glb"]))
+    acc = doc["accessors"][doc["animations"][0]["samplers"][0]["input"]]
+    view = doc["bufferViews"][acc["bufferView"]]
+    np.testing.assert_array_equal(np.frombuffer(binary, "<f4", acc["count"], view["byteOffset"]), [0, 3])
+    fit = load_fit(sample_fit / "params.npz")
+    np.testing.assert_allclose(np.array(layer["fitted"][1], dtype=float).reshape(-1, 3),
+                               to_view(fit.keypoints[3].double().numpy()), atol=6e-5)

@@ -25,6 +25,7 @@ from kama.io.gltf import glb_bytes, skinned_glb_bytes, vertex_normals
 from kama.view.scene import Scene, image_plane, load_scene, to_view
 
 REPORT = "report.html"
+MAX_FRAMES = 2000  # timeline entries a report holds (longer sequences: every n-th frame)
 _STYLE = """
 body { font-family: system-ui, sans-serif; margin: 1.5em; color: #222; background: #fff; }
 h1 { font-size: 1.3em; margin: 0 0 0.3em; } .folder { color: #666; font-size: 0.9em; }
@@ -57,35 +58,44 @@ def _rounded(a: np.ndarray) -> list:
     return out
 
 
-def layer_glb(layer, camera=None) -> tuple[bytes, bool]:
+def layer_glb(layer, frames=None) -> tuple[bytes, bool]:
     """(GLB bytes, animated) of a layer in the viewer's frame: the exact mesh of a single frame,
-    or for several frames the skinned body animated over its fitted frames (frame k at k / fps
-    seconds of the file's timeline with fps = 1, the viewer's clock being frames)."""
+    or for several frames the skinned body animated over `frames` (default: the fitted ones),
+    frame k at k seconds (the viewer's clock counts frames)."""
     fit = layer.fit
     ok = np.flatnonzero(layer.ok)
+    if frames is not None:
+        ok = np.array([k for k in frames if layer.ok[k]], dtype=int)
     if len(fit) == 1 or len(ok) <= 1:
         k = int(ok[0]) if len(ok) else 0
         v = to_view(fit.vertices([k])[0].detach().cpu().double().numpy())
         faces = fit.body.faces.cpu().numpy()
-        return glb_bytes(v, faces, vertex_normals(v, faces), camera=camera), False
-    return skinned_glb_bytes(fit, frames=ok, fps=1.0, camera=camera), True
+        return glb_bytes(v, faces, vertex_normals(v, faces)), False
+    return skinned_glb_bytes(fit, frames=ok, fps=1.0), True
 
 
-def scene_json(scene: Scene) -> dict:
-    """The JSON the page's viewer reads (see kama/view/viewer.js for the fields)."""
+def scene_json(scene: Scene, max_frames: int = MAX_FRAMES) -> dict:
+    """The JSON the page's viewer reads (see kama/view/viewer.js for the fields). Sequences
+    longer than max_frames keep every n-th timeline entry (the page stays a few MB)."""
     cam = scene.camera
+    step = max(1, math.ceil(len(scene.timeline) / max_frames))
+    shown = list(range(0, len(scene.timeline), step))
     layers = []
     for layer in scene.layers:
-        glb, animated = layer_glb(layer)
+        local = scene.local_frames(layer)
+        kept = sorted({local[t] for t in shown if local[t] >= 0})
+        where = {k: i for i, k in enumerate(kept)}
+        glb, animated = layer_glb(layer, frames=kept)
         target, fitted = layer.keypoints()
+        ok = layer.ok
         layers.append({
             "person": layer.person, "label": layer.label, "colour": list(layer.colour),
-            "glb": base64.b64encode(glb).decode("ascii"), "animated": animated, "fps": 1.0,
-            "frames": scene.local_frames(layer), "ok": layer.ok.tolist(),
-            "target": _rounded(target), "fitted": _rounded(fitted),
+            "glb": base64.b64encode(glb).decode("ascii"), "animated": animated,
+            "frames": [where.get(local[t], -1) for t in shown], "times": kept,
+            "ok": [bool(ok[k]) for k in kept], "target": _rounded(target[kept]), "fitted": _rounded(fitted[kept]),
         })
-    out = {"timeline": [str(k) for k in scene.timeline], "fps": scene.fps, "layers": layers,
-           "target": scene.centre().round(4).tolist(), "camera": None, "plane": None, "photo": None}
+    out = {"timeline": [str(scene.timeline[t]) for t in shown], "step": step, "fps": scene.fps / step,
+           "layers": layers, "target": scene.centre().round(4).tolist(), "camera": None, "plane": None, "photo": None}
     if cam is not None:
         out["camera"] = {"yfov": math.atan(cam.height / (2.0 * cam.fy)) * 2.0, "aspect": cam.width / cam.height}
         out["plane"] = image_plane(cam, scene.backdrop_depth()).round(5).tolist()

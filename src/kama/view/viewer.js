@@ -6,8 +6,9 @@
 // Scene JSON: {timeline: [frame labels], fps, camera: {yfov, aspect} | null, plane: 4 corners
 // (top-left, top-right, bottom-right, bottom-left) | null, photo: data URL | null, target:
 // [x, y, z] (the orbit centre), layers: [{person, label, colour: [r, g, b], glb: base64,
-// animated, frames: [local frame per timeline entry, -1 absent], ok: [bool per local frame],
-// target: [per local frame K*3 numbers, null missing], fitted: [...]}]}.
+// animated, frames: [per timeline entry the index i of the layer's entries below, -1 absent],
+// times: [per entry i its animation time], ok: [per entry], target: [per entry K*3 numbers,
+// null missing], fitted: [...]}]}.
 //
 // Built into kama/data/viewer/viewer.min.js by scripts/build_viewer.sh (three.js bundled).
 import * as THREE from "three";
@@ -170,7 +171,7 @@ async function main() {
       layer.fitted.visible = on && showKeypoints;
       layer.residual.visible = on && showResiduals;
       if (!on) continue;
-      if (layer.mixer) layer.mixer.setTime(local / s.fps);
+      if (layer.mixer) layer.mixer.setTime(s.times[local]);
       const tg = s.target[local], ft = s.fitted[local];
       const a = [], b = [], r = [];
       for (let k = 0; k < ft.length; k += 3) {
