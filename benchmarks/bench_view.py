@@ -103,9 +103,19 @@ def main() -> None:
     print(f"kama view ({args.frames} frames) until it serves: from launch {np.median(launch):.2f} s "
           f"(runs {', '.join(f'{x:.2f}' for x in launch)}); inside the command (after imports) "
           f"{np.median(inside):.2f} s (runs {', '.join(f'{x:.2f}' for x in inside)})")
-    from kama.view.server import serve
+    from kama.bodies import load_body
+    from kama.view.scene import load_scene
+    from kama.view.server import Viewer
 
-    viewer = serve(fit, port=free_port())
+    t0 = time.perf_counter()
+    body = load_body("anny")
+    t1 = time.perf_counter()
+    scene = load_scene(fit, body=body)
+    t2 = time.perf_counter()
+    viewer = Viewer(scene, port=free_port())
+    t3 = time.perf_counter()
+    print(f"inside, in this process: load the body {t1 - t0:.2f} s, read the folder {t2 - t1:.2f} s, "
+          f"start viser with the first frame {t3 - t2:.2f} s")
     try:
         t0 = time.perf_counter()
         for i in range(args.frames):
