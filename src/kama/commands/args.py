@@ -127,4 +127,4 @@ def write_html(args, folder, **kw) -> None:
     """report.html into `folder` (the staged output folder, so it lands with the other files)
     when --html was given; kw: write_report's fits / body / model_path."""
     if getattr(args, "html", False):
-        write_report(folder, **kw)
+        write_report(folder, where=str(args.out), **kw)
