@@ -86,6 +86,7 @@ def add_parser(sub):
     p.add_argument("--smoothing", default="temporal", choices=SMOOTHINGS,
                    help="with --sequence: temporal (default: refinement with an acceleration term), filter "
                         "(One-Euro-filtered keypoints, per-frame fits) or none (per-frame fits)")
+    A.add_html(p)
     p.set_defaults(func=run)
 
 
@@ -146,6 +147,7 @@ def run(args) -> int:
             _write_animation(tmp, body, args.fps, every_frame=args.sequence)
         summary = _summary(args, source, body, kset, stats)
         (tmp / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=False) + "\n")
+        A.write_html(args, tmp, body=body, model_path=args.model_path)
     _report(summary, out, args.format)
     return 3 if stats["ok"] == 0 else 0
 

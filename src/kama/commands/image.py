@@ -65,6 +65,7 @@ def add_parser(sub):
     A.add_device(p)
     A.add_frame(p)
     p.add_argument("--report", action="store_true", help="print alignment metrics (reprojection px, silhouette IoU)")
+    A.add_html(p)
     p.set_defaults(func=run)
 
 
@@ -165,6 +166,9 @@ def run(args) -> int:
             "timings_ms": {k: round(v, 1) for k, v in scene.timings_ms.items()},
         }
         (tmp / "scene.json").write_text(json.dumps(summary, indent=1) + "\n", encoding="utf-8")
+        # the articulation layer rides along in memory when there is one person (the files hold the refined fit)
+        extra = {"articulation": scene.people[0].articulated} if len(scene.people) == 1 else None
+        A.write_html(args, tmp, fits=extra, body=scene.people[0].fit.body if scene.people else None)
     K = scene.intrinsics
     t = scene.timings_ms
     total = sum(t.values())
