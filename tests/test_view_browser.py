@@ -131,7 +131,7 @@ def messi_report(tmp_path_factory):
     chromium.executable()
     out = tmp_path_factory.mktemp("view_messi") / "messi"
     assert _quiet(["image", str(MESSI), "-o", str(out), "--iterations", "30", "--html"]) == 0
-    return out, load_fit(out / "params.json")
+    return out, load_fit(out / "person0_params.json")
 
 
 def test_messi_report_puts_the_photo_behind_the_body(messi_report):
