@@ -3,8 +3,10 @@
 The 2D keypoints of each view are undistorted first (`Camera.undistort`), then every keypoint
 of every frame is triangulated by a confidence-weighted direct linear transform (DLT) in
 normalised image coordinates (K^-1 applied, which keeps the 4x4 systems well conditioned).
-Views whose reprojection error exceeds `max_error_px` are dropped one at a time, the worst
-first, as long as `min_views` remain; a keypoint seen by fewer than `min_views` views (with
+With three views or more, each point starts from the views that agree with the best pair of
+views (the pair whose point reprojects within `max_error_px` into the most views), so one view
+that tracks someone else cannot pull the solution; then views whose reprojection error exceeds
+`max_error_px` are dropped one at a time, the worst first, as long as `min_views` remain; a keypoint seen by fewer than `min_views` views (with
 confidence above `min_confidence`) is left missing (NaN), never invented.
 
 Single-view detectors such as BlazePose label a person seen from behind with left and right
@@ -114,6 +116,8 @@ def triangulate(
     norm = np.einsum("vij,vfkj->vfki", Kinv, homo)[..., :2].reshape(V, F * K, 2)
     conf = c.reshape(V, F * K)
     used = conf >= min_confidence
+    if V > 2 and np.isfinite(max_error_px):
+        used = _consensus(norm, conf, used, Rt, p.reshape(V, F * K, 2), cameras, max_error_px, min_views)
     X = np.full((F * K, 3), np.nan)
     err = np.full((V, F * K), np.nan)
     for _ in range(V - 1):
@@ -141,6 +145,37 @@ def triangulate(
     mean_conf = np.where(n > 0, weights.sum(0) / np.maximum(n, 1), 0.0)
     return Triangulation(X.reshape(F, K, 3), mean_conf.reshape(F, K), used.reshape(V, F, K),
                          err.reshape(V, F, K))
+
+
+def _consensus(norm, conf, used, Rt, p, cameras, max_error_px: float, min_views: int) -> np.ndarray:
+    """The views each point starts from: for every pair of views, the point they triangulate and
+    the views it reprojects into within `max_error_px` (its inliers); the pair with the most
+    inliers (then the smallest mean inlier error) wins. Starting from all views, one view that
+    sees something else (another person, a wrong label) pulls the DLT towards it, and removing
+    the worst view first can then remove a good one; a pair of agreeing views cannot be pulled.
+    Points whose best pair has fewer than `min_views` inliers keep every view (the rejection
+    loop decides)."""
+    V, N = used.shape
+    best_n = np.full(N, -1)
+    best_e = np.full(N, np.inf)
+    best = used.copy()
+    for a in range(V):
+        for b in range(a + 1, V):
+            both = used[a] & used[b]
+            if not both.any():
+                continue
+            w = np.zeros((V, int(both.sum())))
+            w[a], w[b] = conf[a, both], conf[b, both]
+            X = np.full((N, 3), np.nan)
+            X[both] = _dlt(norm[:, both], w, Rt)
+            err = _reprojection(X, p, cameras)
+            inl = used & (err <= max_error_px)
+            n = inl.sum(0)
+            e = np.where(inl, err, 0.0).sum(0) / np.maximum(n, 1)
+            better = both & ((n > best_n) | ((n == best_n) & (e < best_e)))
+            best_n[better], best_e[better] = n[better], e[better]
+            best[:, better] = inl[:, better]
+    return np.where(best_n >= min_views, best, used)
 
 
 def _reprojection(X: np.ndarray, p: np.ndarray, cameras: Sequence[Camera]) -> np.ndarray:
