@@ -76,6 +76,9 @@ MAX_VIEWS = 8
 UP_SNAP_DEG = 30.0
 #: video sizes further than this fraction from the calibrated size are refused
 SIZE_TOLERANCE = 0.05
+#: a view-frame whose median residual exceeds this fraction of the person's height in that view
+#: (and max_error_px) follows someone else (`someone_else`)
+SOMEONE_ELSE = 0.15
 
 
 # ----------------------------------------------------------------------------------- inputs
@@ -256,7 +259,7 @@ def _views_to_points(p2, c2, cameras, min_views, max_error_px):
                                         min_views=min_views, max_error_px=max_error_px)
     und_s = np.where(c_s[..., None] > 0, und_s, np.nan)
     tri = triangulate(und_s, cameras, c_s, min_views=min_views, max_error_px=max_error_px, undistort=False)
-    other = someone_else(tri, c_s, max_error_px)
+    other = someone_else(tri, und_s, c_s, max_error_px)
     if other.any():
         c_s = np.where(other[..., None], 0.0, c_s)
         tri = triangulate(und_s, cameras, c_s, min_views=min_views, max_error_px=max_error_px, undistort=False)
@@ -306,9 +309,11 @@ def redetect_view(path, cam: Camera, indices: np.ndarray, frames: np.ndarray, po
     return out
 
 
-def someone_else(tri: Triangulation, confidence: np.ndarray, max_error_px: float) -> np.ndarray:
+def someone_else(tri: Triangulation, points2d: np.ndarray, confidence: np.ndarray, max_error_px: float) -> np.ndarray:
     """(V, F) bool: view-frames whose detection as a whole disagrees with the triangulation (the
-    median residual over its confident keypoints with a point above `max_error_px`): BlazePose
+    median residual over its confident keypoints with a point above `max_error_px` and above
+    SOMEONE_ELSE times the detection's height in pixels, so that a view close to the person,
+    where a few centimetres of detector bias are many pixels, is not mistaken): BlazePose
     follows one person per view, and in a scene with several people one view may follow
     another person than the others. Needs a point from the other views, so with two views it
     can only flag frames both views cannot agree on, and those have no points anyway."""
@@ -318,7 +323,16 @@ def someone_else(tri: Triangulation, confidence: np.ndarray, max_error_px: float
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: no point to compare with
         med = np.nanmedian(err, axis=-1)
-    return (n >= 3) & (med > max_error_px)
+    limit = np.maximum(max_error_px, SOMEONE_ELSE * _heights(points2d, confidence))
+    return (n >= 3) & (med > limit)
+
+
+def _heights(points2d: np.ndarray, confidence: np.ndarray) -> np.ndarray:
+    """(V, F) the vertical extent (px) of each view-frame's confident keypoints (0 if none)."""
+    y = np.where(confidence >= MIN_CONFIDENCE, points2d[..., 1], np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nan_to_num(np.nanmax(y, -1) - np.nanmin(y, -1))
 
 
 def keypoints_2d(dets: Sequence, F: int) -> tuple[np.ndarray, np.ndarray]:
@@ -352,6 +366,7 @@ def fit_multiview(
     threads: int | None = 1,
     detections=None,
     redetect: bool = True,
+    reference_2d: bool = True,
 ) -> MultiviewResult:
     """Fit a body mesh to every selected frame of V synchronised, calibrated videos.
 
@@ -476,7 +491,7 @@ def fit_multiview(
     t0 = time.perf_counter()
     b = body if not isinstance(body, str) else load_body(body, path=model_path, device=device)
     with torch_threads(threads if torch.device(device).type == "cpu" else None):
-        fit = fit_sequence(x3, conf3, np.nan_to_num(u2), camera=Kfit, body=b, keypoint_set="kama26",
+        fit = fit_sequence(x3, conf3, np.nan_to_num(u2) if reference_2d else None, camera=Kfit, body=b, keypoint_set="kama26",
                            smoothing=smoothing, fps=rate / every, refine=refine, iterations=iterations)
     timings["fit"] = (time.perf_counter() - t0) * 1000
     fit.camera = CameraIntrinsics(Kfit.fx, Kfit.fy, Kfit.cx, Kfit.cy, Kfit.width, Kfit.height)
