@@ -17,9 +17,16 @@ one Fit of F frames, in four stages:
    - "temporal": the refinement runs over the clip with an acceleration term on the body's
      keypoints (which carries the root translation): for each keypoint,
      `w_accel * |d^2 x_hat / dt^2|^2` in (m/s^2)^2, beside the usual terms against the raw
-     keypoints, starting from the filtered articulation.
+     keypoints. It starts from the articulation of the keypoints through the Whittaker
+     smoother (`smooth_tracks`) of the same data + acceleration objective, runs Adam with its
+     gradients preconditioned along time (Sobolev gradients: the coupled frames move together)
+     and a cosine-decaying rate, and ends with a light Whittaker smoothing of the parameters
+     (`smooth_parameters`, `SequenceSettings.post_smooth`), which removes the frame-to-frame
+     jitter a fixed number of first-order steps leaves (BENCHMARKS.md: it halves the
+     acceleration error at no cost in MPVE).
    Long clips are solved in overlapping chunks (`chunk_size` frames, `overlap` shared with the
-   previous chunk and cross-faded), so memory is bounded by the chunk, not the clip.
+   previous chunk and cross-faded), so memory is bounded by the chunk, not the clip (the
+   keypoint arrays themselves, F x K x 3 numbers, are held whole).
 4. Frames without keypoints are bridged: see `fit_sequence`.
 
 Units: metres, seconds, camera space (x right, y down, z forward), like the rest of kama.
@@ -70,7 +77,18 @@ class SequenceSettings:
 
     w_accel: weight of the keypoint acceleration term, per (m/s^2)^2 per keypoint and frame
         (the 3D data term has RefineWeights.w3d = 2e4 per m^2: the two together set the
-        smoothing's cut-off, which does not depend on the frame rate).
+        smoothing's cut-off, which does not depend on the frame rate). It also sets the
+        Whittaker smoother of the temporal start: lam = w_accel fps^4 / w3d (frames^4).
+    w_pose_accel: weight of an acceleration term on the refined bones' rotation vectors (root
+        excluded), per (rad/s^2)^2; 0 (default) leaves it out.
+    lr_decay: cosine decay of Adam's rate over the chunk's steps (temporal and per-frame).
+    precondition: Sobolev-precondition the temporal refinement's gradients.
+    post_smooth: lam (frames^4) of the Whittaker smoothing of the temporal result's parameters
+        (0: none).
+    temporal_target: "raw" (the data term of the temporal refinement is against the input
+        keypoints) or "filtered" (the One-Euro-filtered ones).
+    temporal_start: "smoothed" (articulation of the Whittaker-smoothed keypoints) or "filtered"
+        (of the One-Euro-filtered ones).
     filter_min_cutoff (Hz), filter_beta (s/m), filter_d_cutoff (Hz): the One-Euro filter.
     shape_frames: frames the body (shape, scale) is estimated on; shape_from: "shared" or "median".
     shape_iterations: Adam steps of that estimate.
@@ -78,7 +96,13 @@ class SequenceSettings:
     weights: the refinement's loss weights (kama.refine.RefineWeights).
     """
 
-    w_accel: float = 0.1
+    w_accel: float = 0.03
+    w_pose_accel: float = 0.0
+    lr_decay: bool = True
+    precondition: bool = True
+    post_smooth: float = 4.0
+    temporal_target: str = "raw"
+    temporal_start: str = "smoothed"
     filter_min_cutoff: float = 1.0
     filter_beta: float = 0.5
     filter_d_cutoff: float = 1.0
@@ -175,6 +199,9 @@ def fit_sequence(
         raise InputError("smoothing='temporal' is a refinement over the clip: use refine=True, or smoothing='filter'")
     if settings.shape_from not in SHAPE_FROM:
         raise InputError(f"shape_from must be one of {SHAPE_FROM}, got {settings.shape_from!r}")
+    if settings.temporal_target not in ("raw", "filtered") or settings.temporal_start not in ("smoothed", "filtered"):
+        raise InputError(f"temporal_target must be 'raw' or 'filtered' and temporal_start 'smoothed' or 'filtered', "
+                         f"got {settings.temporal_target!r}, {settings.temporal_start!r}")
     body = _load(body, device)
     kp = get_keypoint_set(keypoint_set)
     raw = keypoints if torch.is_tensor(keypoints) else np.asarray(keypoints) if not isinstance(keypoints, np.ndarray) else keypoints
@@ -192,6 +219,10 @@ def fit_sequence(
     threads = solver_threads(min(chunk_size, F), body.device)
     with torch_threads(threads), torch.no_grad():
         x_in = x if smoothing == "none" else _filtered(x, valid, fps, settings)
+        if smoothing == "temporal" and settings.temporal_start == "smoothed":
+            lam = settings.w_accel * fps ** 4 / settings.weights.w3d
+            xs = smooth_tracks(x.detach().cpu().double().numpy(), c.detach().cpu().double().numpy(), lam)
+            x_in = torch.as_tensor(xs).to(device=x.device, dtype=x.dtype)
         art = articulate(torch.where(valid.unsqueeze(-1), x_in, torch.full_like(x_in, float("nan"))), c,
                          body=body, keypoint_set=keypoint_set)
     ok = _ok_frames(art.status, F, body.device)
@@ -206,7 +237,7 @@ def fit_sequence(
         shape = body.mean_shape(1)
         scale = art.scale[ok].median().reshape(1)
 
-    data_x = x if smoothing != "filter" else x_in
+    data_x = x_in if smoothing == "filter" or (smoothing == "temporal" and settings.temporal_target == "filtered") else x
     w_accel = settings.w_accel if smoothing == "temporal" else 0.0
     overlap = overlap if smoothing == "temporal" else 0
     trans = torch.zeros(F, 3, dtype=body.dtype, device=body.device)
@@ -237,6 +268,10 @@ def fit_sequence(
 
     out_pose = _bridge_pose(out_pose, ok)
     trans = _bridge_linear(trans, ok)
+    if smoothing == "temporal" and settings.post_smooth > 0 and refine:
+        out_pose, trans = smooth_parameters(out_pose, trans, ok, settings.post_smooth)
+        # the bridged frames keep the documented interpolation of their smoothed neighbours
+        out_pose, trans = _bridge_pose(out_pose, ok), _bridge_linear(trans, ok)
     return _make_fit(body, keypoint_set, x, c, valid, out_pose, shape, scale, trans, art, ok, smoothing, fps,
                      iterations if refine else 0, settings, chunk_size)
 
@@ -311,6 +346,73 @@ def one_euro(x: np.ndarray, valid: np.ndarray, fps: float, min_cutoff: float = 1
         out[f] = np.where(upd, xhat, xf)
         seen |= v
     return out
+
+
+def second_difference_matrix(n: int, dtype=torch.float64, device=None) -> torch.Tensor:
+    """(n - 2, n) D with (D p)_t = p_t - 2 p_{t+1} + p_{t+2} (empty for n < 3)."""
+    D = torch.zeros(max(n - 2, 0), n, dtype=dtype, device=device)
+    i = torch.arange(max(n - 2, 0), device=device)
+    D[i, i], D[i, i + 1], D[i, i + 2] = 1.0, -2.0, 1.0
+    return D
+
+
+def smooth_tracks(x: np.ndarray, weight: np.ndarray, lam: float) -> np.ndarray:
+    """Whittaker smoother of keypoint tracks: per keypoint and axis, the y minimising
+    sum_t w_t (y_t - x_t)^2 + lam * sum_t (y_{t+1} - 2 y_t + y_{t-1})^2, i.e.
+    (W + lam D^T D) y = W x, a banded solve (O(F) per track; points with weight 0 are
+    interpolated by the smoothness term alone).
+
+    Args:
+        x: (F, K, 3) metres (any value where weight is 0); weight: (F, K) >= 0; lam: frames^4.
+    Returns:
+        (F, K, 3) float64; a track with no weight at all is returned as it came.
+    """
+    from scipy.linalg import solveh_banded
+
+    F, K = weight.shape
+    x = np.where(weight[..., None] > 0, x, 0.0).astype(np.float64)
+    out = x.copy()
+    if F < 3 or lam <= 0:
+        return out
+    # lam D^T D in upper banded storage (bandwidth 2): diagonals 0, 1, 2
+    d0 = np.full(F, 6.0)
+    d0[[0, -1]], d0[[1, -2]] = 1.0, 5.0
+    d1 = np.full(F - 1, -4.0)
+    d1[[0, -1]] = -2.0
+    d2 = np.ones(F - 2)
+    for k in range(K):
+        w = weight[:, k].astype(np.float64)
+        if not (w > 0).any():
+            continue
+        ab = np.zeros((3, F))
+        ab[2] = lam * d0 + w
+        ab[1, 1:] = lam * d1
+        ab[0, 2:] = lam * d2
+        if (w > 0).sum() < 2:  # one point fixes no line: hold it
+            out[:, k] = x[np.argmax(w > 0), k]
+            continue
+        out[:, k] = solveh_banded(ab, w[:, None] * x[:, k])
+    return out
+
+
+def smooth_parameters(pose: torch.Tensor, translation: torch.Tensor, ok: torch.Tensor, lam: float):
+    """The Whittaker smoother (`smooth_tracks`) over the fitted frames' parameters: each bone's
+    rotation as a unit quaternion (signs aligned frame to frame, renormalised after) and the
+    translation. It removes what a first-order solver leaves of frame-to-frame jitter after a
+    fixed number of steps. Frames not ok get no weight (they follow their neighbours)."""
+    F, J = pose.shape[:2]
+    q = roma.rotvec_to_unitquat(pose.detach().to("cpu", torch.float64))  # (F, J, 4)
+    # align each quaternion's sign with the previous frame's (q and -q are one rotation)
+    for f in range(1, F):
+        flip = (q[f] * q[f - 1]).sum(-1) < 0
+        q[f] = torch.where(flip[:, None], -q[f], q[f])
+    w = ok.detach().cpu().double().numpy()[:, None].repeat(J, 1)
+    qs = np.concatenate([smooth_tracks(q[..., :3].numpy(), w, lam), smooth_tracks(q[..., 3:].numpy().repeat(3, -1), w, lam)[..., :1]], -1)
+    qs = torch.as_tensor(qs)
+    qs = qs / qs.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    ts = smooth_tracks(translation.detach().cpu().double().numpy()[:, None], w[:, :1], lam)[:, 0]
+    cast = dict(dtype=pose.dtype, device=pose.device)
+    return roma.unitquat_to_rotvec(qs).to(**cast), torch.as_tensor(ts).to(**cast)
 
 
 def _subset(ok: torch.Tensor, counts: torch.Tensor, n: int) -> torch.Tensor:
@@ -414,7 +516,24 @@ def _solve_chunk(body, keypoint_set, x, c, valid, ok, pose0, u, cam, shape, scal
     R0 = roma.rotvec_to_rotmat(pose0)
     S, s = shape.expand(B, -1), scale.expand(B)
     w_frames = w_accel * fps ** 4  # (m/s^2)^2 -> (m/frame^2)^2
-    for _ in range(iterations):
+    # Adam's steps are about lr in size whatever the gradient, so at a constant rate its last
+    # iterates jitter by ~lr about the optimum in every frame independently: exactly the
+    # frame-to-frame noise the smoothing removes. The rate decays (cosine) to settle them.
+    base = [g["lr"] for g in opt.param_groups]
+    precondition = None
+    if w_frames > 0 and B >= 3 and settings.precondition:
+        # Sobolev gradients: the acceleration term couples neighbouring frames, which a
+        # first-order solver only propagates a frame per step; applying (I + mu D^T D)^-1 along
+        # time to the gradients moves whole stretches of the clip at once and keeps the steps
+        # smooth in time (mu: the coupling's own ratio to the data term)
+        D = second_difference_matrix(B, dtype=x.dtype, device=x.device)
+        mu = w_frames / settings.weights.w3d
+        precondition = torch.linalg.inv(torch.eye(B, dtype=x.dtype, device=x.device) + mu * D.T @ D)
+    for it in range(iterations):
+        if settings.lr_decay:
+            f = 0.5 * (1 + math.cos(math.pi * it / iterations))
+            for g, b in zip(opt.param_groups, base):
+                g["lr"] = b * max(f, 0.02)
         opt.zero_grad(set_to_none=True)
         pose = pose0.index_copy(1, bones, free)
         R = R0.index_copy(1, bones, roma.rotvec_to_rotmat(free))
@@ -425,7 +544,14 @@ def _solve_chunk(body, keypoint_set, x, c, valid, ok, pose0, u, cam, shape, scal
         if w_frames > 0 and B >= 3:
             acc = xh[2:] - 2 * xh[1:-1] + xh[:-2]
             total = total + w_frames * acc.square().sum()
+        if settings.w_pose_accel > 0 and B >= 3 and w_frames > 0:
+            body_bones = free[:, 1:] if int(bones[0]) == 0 else free
+            pacc = body_bones[2:] - 2 * body_bones[1:-1] + body_bones[:-2]
+            total = total + settings.w_pose_accel * fps ** 4 * pacc.square().sum()
         total.backward()
+        if precondition is not None:
+            for v in (free, trans):
+                v.grad = (precondition @ v.grad.reshape(B, -1)).reshape(v.shape)
         opt.step()
     return pose0.index_copy(1, bones, free.detach()), trans.detach()
 

@@ -24,8 +24,9 @@ Stages (each timed in `VideoResult.timings_ms`):
    smoothing ("temporal": an acceleration term in the refinement; "filter": One-Euro-filtered
    keypoints; "none": per frame), the 2D keypoints in the refinement, the short gaps inside a
    track bridged by interpolation (their status says so; they are not drawn in the overlay).
-6. render (render_video): the mesh over each frame with the photo renderer (kama.render) and a
-   side view from a camera fixed for the whole clip, written with cv2.VideoWriter (mp4v).
+6. render (render_video): the mesh over each frame with the photo renderer (kama.render, inside
+   the mesh's bounding box only) and a side view whose camera follows each track slowly at one
+   distance for the clip, written with cv2.VideoWriter (mp4v).
 
 Metrics (`VideoResult.metrics`, `--report`): per frame the reprojection (px) of the fitted
 mesh's keypoints against the 2D targets, and the 2D jitter (mean |x[k+1] - 2 x[k] + x[k-1]|
@@ -264,7 +265,7 @@ def fit_video(
         progress: tqdm bars per stage (shown on a terminal only).
         threads: torch CPU threads for the fit (restored afterwards; None keeps torch's
             setting). One thread by default, as for a photo: on a shared 2-core machine two
-            threads made the fit of Sports2D's demo (230 frames) several times slower
+            threads made the fit of Sports2D's demo (230 frames) 15 times slower
             (BENCHMARKS.md, "Video front end").
     Returns:
         VideoResult.
@@ -475,24 +476,39 @@ def video_metrics(result: VideoResult) -> dict:
 
 
 # ----------------------------------------------------------------------------------- rendering
-def side_camera(vertices: np.ndarray, size: int = SIDE_SIZE, fov_deg: float = 30.0, margin: float = 0.1,
-                coverage: float = 90.0):
-    """A side view that stays put over the clip: (rotation R (3, 3), centre c (3,), distance d,
-    Intrinsics) such that a frame's vertices v are drawn at (v - c) R^T + (0, 0, d). The view
-    looks from the original camera's right (as kama.render.render_side_view does): a quarter
-    turn about the vertical axis through c, the median of the frames' bounding-box centres; d
-    frames `coverage` percent of the frames whole (a few wild frames, e.g. a first detection
-    that is off, would otherwise shrink everyone else to a few pixels).
+def side_camera(vertices: np.ndarray, tracks=None, size: int = SIDE_SIZE, fov_deg: float = 30.0,
+                margin: float = 0.1, follow: float = 15.0, coverage: float = 95.0):
+    """A side view for a clip: (rotation R (3, 3), centres c (F, 3), distance d, Intrinsics) such
+    that frame k's vertices v are drawn at (v - c[k]) R^T + (0, 0, d). The view looks from the
+    original camera's right (as kama.render.render_side_view does): a quarter turn about the
+    vertical axis. The camera follows each track slowly: c is the frames' bounding-box centres
+    smoothed along the track (a local linear fit with Gaussian weights of `follow` frames'
+    standard deviation), so the body
+    stays in the picture while its frame-to-frame wobble (depth jitter included) shows; d, the
+    same for the whole clip, frames `coverage` percent of the frames whole (so a few wild frames
+    do not shrink everyone else).
 
-    vertices: (F, V, 3) camera-space metres of the frames to frame."""
+    vertices: (F, V, 3) camera-space metres; tracks: (F,) track ids (None: one track)."""
     v = np.asarray(vertices, dtype=np.float64)
     if v.ndim == 2:
         v = v[None]
+    F = len(v)
+    tracks = np.zeros(F, dtype=np.int64) if tracks is None else np.asarray(tracks)
     K = default_intrinsics(size, size, fov_deg)
     centres = 0.5 * (v.min(1) + v.max(1))
-    c = np.median(centres, axis=0)
+    c = centres.copy()
+    for t in np.unique(tracks):
+        idx = np.flatnonzero(tracks == t)
+        if follow > 0 and len(idx) > 2:
+            # Gaussian-weighted local linear fit: a steady drift is followed without lag (also
+            # at the track's ends), wobble faster than `follow` frames is not
+            lag = (idx[None, :] - idx[:, None]).astype(np.float64)
+            w = np.exp(-0.5 * (lag / follow) ** 2)
+            s0, s1, s2 = w.sum(1), (w * lag).sum(1), (w * lag**2).sum(1)
+            t0, t1 = w @ centres[idx], (w * lag) @ centres[idx]
+            c[idx] = (s2[:, None] * t0 - s1[:, None] * t1) / (s0 * s2 - s1**2)[:, None]
     R = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # +90 degrees about y
-    r = (v - c) @ R.T
+    r = (v - c[:, None]) @ R.T
     tan = (1.0 - margin) * (size / 2.0) / K.fx
     need = np.maximum((np.abs(r[..., 0]) / tan - r[..., 2]).max(1), (np.abs(r[..., 1]) / tan - r[..., 2]).max(1))
     need = np.maximum(need, (-r[..., 2]).max(1) + 0.1)  # in front of the near plane
@@ -556,21 +572,36 @@ class _Writer:
 
 def render_video(result: VideoResult, overlay_path, side_path, progress: bool = False, alpha: float = 0.6,
                  chunk: int = 32) -> dict:
-    """Write the overlay (the mesh over each decoded frame; missing frames plain, labelled) and
-    the side view (fixed camera, SIDE_SIZE square) as mp4v videos at the selection's frame rate.
-    Decodes the clip again (frames are not kept in memory). Returns {"overlay": n, "side": n}
-    frames written; timed into result.timings_ms["render"]."""
+    """Write the overlay (the mesh over each decoded frame; frames without a fit plain, labelled)
+    and the side view (see side_camera; SIDE_SIZE square) as mp4v videos at the selection's
+    frame rate.
+    Decodes the clip again (frames are not kept in memory), and skins the meshes `chunk` frames
+    at a time, twice (once for the side camera's framing, once to draw), so memory stays that
+    of one chunk however long the clip. Returns {"overlay": n, "side": n} frames written; timed
+    into result.timings_ms["render"]."""
     t0 = time.perf_counter()
     fit, K = result.fit, result.intrinsics
     faces = fit.body.faces
     ok = result.ok
     F = len(fit)
-    verts = np.full((F, fit.body.template_vertices.shape[-2], 3), np.nan, dtype=np.float32)
     ok_idx = np.flatnonzero(ok)
-    for s in range(0, len(ok_idx), chunk):
-        sel = ok_idx[s:s + chunk]
-        verts[sel] = fit.vertices(sel.tolist()).detach().cpu().numpy()
-    R, c, d, Kside = side_camera(verts[ok_idx])
+    chunks = [ok_idx[s:s + chunk] for s in range(0, len(ok_idx), chunk)]
+
+    def skinned(sel):
+        return fit.vertices(sel.tolist()).detach().cpu().double().numpy()
+
+    # the side camera frames each mesh's bounding box (its 8 corners: the quarter turn maps
+    # boxes to boxes, so this bounds the mesh's own extent)
+    corners = []
+    for sel in chunks:
+        v = skinned(sel)
+        lo, hi = v.min(1), v.max(1)
+        corners.append(np.stack([np.where(np.array(m, bool), hi, lo) for m in np.ndindex(2, 2, 2)], axis=1))
+    R, centres, d, Kside = side_camera(np.concatenate(corners), result.tracks[ok_idx])
+    c = np.full((F, 3), np.nan)
+    c[ok_idx] = centres
+    where = {int(k): (n, j) for n, sel in enumerate(chunks) for j, k in enumerate(sel)}
+    loaded = (None, None)
     first = int(result.frame_indices[0])
     stop = int(result.frame_indices[-1]) + 1
     overlay = _Writer(overlay_path, result.fps, (K.width, K.height))
@@ -590,8 +621,12 @@ def render_video(result: VideoResult, overlay_path, side_path, progress: bool = 
             if i != result.frame_indices[k]:
                 raise RuntimeError(f"decoding again gave frame {i}, expected {result.frame_indices[k]}")
             if ok[k]:
-                overlay.write(overlay_frame(verts[k], faces, K, rgb, alpha=alpha))
-                r = (verts[k].astype(np.float64) - c) @ R.T
+                n, j = where[k]
+                if loaded[0] != n:
+                    loaded = (n, skinned(chunks[n]))
+                v = loaded[1][j]
+                overlay.write(overlay_frame(v, faces, K, rgb, alpha=alpha))
+                r = (v - c[k]) @ R.T
                 r[:, 2] += d
                 if (r[:, 2] > 0.06).all():
                     side.write(render_mesh(r, faces, Kside, None, alpha=1.0, background=(255, 255, 255),
