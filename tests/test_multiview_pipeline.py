@@ -25,7 +25,7 @@ from kama.keypoints import get_keypoint_set  # noqa: E402
 from kama.mirror import mirror_permutation  # noqa: E402
 from kama.multiview import make_camera, write_json  # noqa: E402
 from kama.multiview.outputs import camera_nodes, glb_with_cameras  # noqa: E402
-from kama.multiview.pipeline import fit_multiview, level_frame, match_views, person_box  # noqa: E402
+from kama.multiview.pipeline import _views_to_points, fit_multiview, level_frame, match_views, person_box  # noqa: E402
 from kama.synth import random_pose  # noqa: E402
 
 PERM = mirror_permutation(get_keypoint_set("kama26").names)
@@ -120,6 +120,19 @@ def test_a_swapped_view_and_a_view_on_someone_else(truth, anny32):
     assert any("disagrees with the other views in 4 of 4" in n for n in result.notes)
     np.testing.assert_allclose(result.triangulation.points, truth, atol=1e-5)
     assert world_error_mm(result, truth) < 40
+
+
+@pytest.mark.parametrize("view", [0, 1])
+def test_two_view_swaps_keep_the_sides_of_the_other_frames(truth, view):
+    """Two views that disagree in one frame: exchanging either view's labels makes them agree;
+    the frames around decide which, so the body is not mirrored in that frame."""
+    cams = cameras(2)
+    p2, c2 = views(truth, cams)
+    p2[view, 2] = p2[view, 2][PERM]
+    und, c, swapped, tri, other = _views_to_points(p2, c2, cams, 2, 30.0)
+    assert swapped[view, 2] and swapped.sum() == 1
+    np.testing.assert_allclose(tri.points, truth, atol=1e-5)
+    assert not other.any()
 
 
 def test_glb_cameras_sit_at_the_calibrated_poses(truth, anny32):

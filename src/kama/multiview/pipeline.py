@@ -259,11 +259,37 @@ def _views_to_points(p2, c2, cameras, min_views, max_error_px):
                                         min_views=min_views, max_error_px=max_error_px)
     und_s = np.where(c_s[..., None] > 0, und_s, np.nan)
     tri = triangulate(und_s, cameras, c_s, min_views=min_views, max_error_px=max_error_px, undistort=False)
+    if len(cameras) == 2 and swapped.any():
+        flip = _temporal_sides(tri.points, swapped.any(0), perm)
+        if flip.any():
+            und_s[:, flip], c_s[:, flip] = und_s[:, flip][:, :, perm], c_s[:, flip][:, :, perm]
+            swapped[:, flip] = ~swapped[:, flip]
+            tri = triangulate(und_s, cameras, c_s, min_views=min_views, max_error_px=max_error_px, undistort=False)
     other = someone_else(tri, und_s, c_s, max_error_px)
     if other.any():
         c_s = np.where(other[..., None], 0.0, c_s)
         tri = triangulate(und_s, cameras, c_s, min_views=min_views, max_error_px=max_error_px, undistort=False)
     return und_s, c_s, swapped, tri, other
+
+
+def _temporal_sides(points: np.ndarray, changed: np.ndarray, perm) -> np.ndarray:
+    """(F,) bool: frames whose triangulated left and right should be exchanged. With two views,
+    geometry tells that their labels disagree, not which view is wrong: exchanging either makes
+    them agree, and the wrong choice mirrors the body. The frames where `resolve_swaps` changed a
+    view are compared with the nearest frame where it did not (the labelling most frames agree
+    on): the side assignment closer to that frame's points wins."""
+    F = len(points)
+    ok = np.isfinite(points).all(-1).sum(-1) >= 6
+    clean = np.flatnonzero(~changed & ok)
+    out = np.zeros(F, dtype=bool)
+    if not clean.size:
+        return out
+    for k in np.flatnonzero(changed & ok):
+        j = clean[np.argmin(np.abs(clean - k))]
+        same = np.nanmean(np.linalg.norm(points[k] - points[j], axis=-1))
+        mirrored = np.nanmean(np.linalg.norm(points[k][perm] - points[j], axis=-1))
+        out[k] = mirrored < same
+    return out
 
 
 def person_box(points: np.ndarray, cam: Camera, width: int, height: int, margin: float = 0.35):
