@@ -8,6 +8,7 @@ import io
 import json
 import math
 import pathlib
+import re
 import struct
 import sys
 
@@ -224,18 +225,12 @@ def test_bad_input_exits_2_and_writes_nothing(two_videos, case):
         match = "calibrated at 640x480"
     code, stdout, stderr = _run("multiview", "--calib", calib, *vids, "-o", out)
     assert code == 2, stderr
-    import re
-
     assert re.search(match, stderr), stderr
     assert len(stderr.strip().splitlines()) == 1
     assert not out.exists()
 
 
 # --------------------------------------------------------------------------- real capture
-def pose2sim_demo() -> pathlib.Path:
-    return pypi_data.pose2sim_demo()
-
-
 @pytest.fixture(scope="module")
 def trial2(tmp_path_factory):
     pytest.importorskip("cv2")
