@@ -1,19 +1,22 @@
 """Refinement: Adam-100 against Levenberg-Marquardt, speed and accuracy in the same run.
 
-    .venv/bin/python benchmarks/bench_refine.py [--device cpu] [--solver adam,lm] [--batch 256]
-        [--threads N] [--singles 8] [--accuracy 128] [--jacobians]
+    .venv/bin/python benchmarks/bench_refine.py [--device cpu] [--solver adam,lm-joint,lm]
+        [--batch 256] [--threads N] [--singles 8] [--accuracy 128] [--jacobians]
 
-1. Throughput at B = --batch (float32, full loss with 2D, from the articulation): seconds and
-   refined bodies per second for each solver, LM's iterations per frame, and the ratio.
-2. One body (the photo path): median milliseconds over --singles bodies for each solver.
+Solvers: "adam" (100 steps, Adam's weights), "lm" (the default: staged LM, its own weights),
+"lm-joint" (the previous LM path: one joint solve of at most 10 iterations with Adam's weights).
+
+1. Throughput at B = --batch (float32, full loss with 2D, from the articulation): wall and CPU
+   seconds, refined bodies per second (wall), LM's iterations per frame and ms per iteration.
+2. One body (the photo path): median wall and CPU milliseconds over --singles bodies.
 3. Accuracy on --accuracy random plausible bodies (ground-truth keypoints and projections), from
    the articulation and from the SMPLify3D start (mean pose), for each solver: MPVE and
-   PA-MPJPE (mm), and the objective reached (mean over bodies).
+   PA-MPJPE (mm), and each solver's own objective reached (mean over bodies).
 4. With --jacobians: the analytic keypoint Jacobian against torch.func.jacfwd of the same
    keypoint function (B = 8).
 
-The machine is shared: the load (`uptime`) is printed with the figures; the ratios measured in
-the same run are what is robust to it.
+The machine is shared: the load (`uptime`) is printed with the figures; the CPU time of the
+process (one torch thread) and the ratios measured in the same run are what is robust to it.
 """
 
 from __future__ import annotations
@@ -33,7 +36,10 @@ from common import machine  # noqa: E402
 import kama  # noqa: E402
 from kama.eval.metrics import mpve, pa_mpjpe  # noqa: E402
 from kama.keypoints import EVAL14_INDICES  # noqa: E402
-from kama.refine import perspective, refine, set_up  # noqa: E402
+from kama.refine import (  # noqa: E402
+    default_weights, initial_state, make_fit, perspective, refine, set_up, solve_lm, solver_threads,
+)
+from kama.runtime import torch_threads  # noqa: E402
 from kama.refine.terms import loss_terms  # noqa: E402
 from kama.synth import random_scene  # noqa: E402
 
@@ -59,17 +65,31 @@ def sync(device):
 
 
 def timed(fn, device):
+    """fn() and its wall and process CPU seconds."""
     sync(device)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     out = fn()
     sync(device)
-    return out, time.perf_counter() - t0
+    return out, time.perf_counter() - t0, time.process_time() - c0
+
+
+def run_solver(solver, fit, X, uv=None, cam=None, **kw):
+    """One refinement with `solver` (see the module docstring)."""
+    if solver != "lm-joint":
+        return refine(fit, X, keypoints2d=uv, camera=cam, solver=solver, **kw)
+    # the previous LM path: one joint solve, at most 10 iterations, Adam's weights
+    init, iterations = kw.pop("init", "fit"), kw.pop("iterations", 10)
+    problem = set_up(fit, X, keypoints2d=uv, camera=cam, weights=default_weights("adam"), **kw)
+    with torch_threads(solver_threads(problem.batch, problem.body.device)):
+        res = solve_lm(problem, initial_state(problem, fit, init), iterations)
+        return make_fit(problem, res.state, "refined (LM, one joint stage)",
+                        extras={"iterations": res.iterations, "converged": res.converged}, template=fit)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--solver", default="adam,lm", help="solvers to compare, comma separated")
+    ap.add_argument("--solver", default="adam,lm-joint,lm", help="solvers to compare, comma separated")
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     ap.add_argument("--singles", type=int, default=8, help="bodies timed one at a time")
@@ -88,34 +108,45 @@ def main() -> None:
     X = gt.keypoints
     fit = kama.articulate(X, body=body)
     for s in solvers:  # warm-up: plans, caches
-        refine(kama.articulate(X[:2], body=body), X[:2], keypoints2d=uv[:2], camera=cam[:2], iterations=2, solver=s)
+        run_solver(s, kama.articulate(X[:2], body=body), X[:2], uv[:2], cam[:2], iterations=2)
     speed = {}
     for s in solvers:
-        r, dt = timed(lambda: refine(fit, X, keypoints2d=uv, camera=cam, solver=s), dev)
+        r, dt, cpu = timed(lambda: run_solver(s, fit, X, uv, cam), dev)
         speed[s] = dt
         extra = ""
         if "iterations" in r.extras:
             it = r.extras["iterations"].double()
             extra = (f"; iterations per frame mean {it.mean():.1f}, median {it.median():.0f}, max {it.max():.0f}, "
-                     f"converged {r.extras['converged'].double().mean():.0%}")
-        print(f"B={args.batch}, {s}: {dt:.2f} s -> {args.batch / dt:,.0f} refined bodies/s{extra} ({load()})")
-    if "adam" in speed and "lm" in speed:
-        print(f"B={args.batch}: LM is {speed['adam'] / speed['lm']:.1f}x faster than Adam-100")
+                     f"converged {r.extras['converged'].double().mean():.0%}; {1000 * dt / it.mean():.0f} ms per iteration")
+        else:
+            extra = f"; {1000 * dt / 100:.0f} ms per step"
+        print(f"B={args.batch}, {s}: {dt:.2f} s wall, {cpu:.2f} s CPU -> {args.batch / dt:,.0f} refined bodies/s "
+              f"({args.batch / cpu:,.0f} per CPU second){extra} ({load()})", flush=True)
+    for s in solvers:
+        if s != "adam" and "adam" in speed:
+            print(f"B={args.batch}: {s} is {speed['adam'] / speed[s]:.1f}x faster than Adam-100")
 
     # 2. one body at a time
     if args.singles:
         fits = [kama.articulate(X[i : i + 1], body=body) for i in range(args.singles)]
         single = {}
         for s in solvers:
-            times = []
+            walls, cpus, its = [], [], []
             for i, f in enumerate(fits):
-                _, dt = timed(lambda: refine(f, X[i : i + 1], keypoints2d=uv[i : i + 1], camera=cam[i : i + 1], solver=s), dev)
-                times.append(dt)
-            times.sort()
-            single[s] = times[len(times) // 2]
-            print(f"B=1, {s}: {single[s] * 1000:.1f} ms (median of {len(times)}; {load()})")
-        if "adam" in single and "lm" in single:
-            print(f"B=1: LM is {single['adam'] / single['lm']:.1f}x faster than Adam-100")
+                r, dt, cpu = timed(lambda: run_solver(s, f, X[i : i + 1], uv[i : i + 1], cam[i : i + 1]), dev)
+                walls.append(dt)
+                cpus.append(cpu)
+                if "iterations" in r.extras:
+                    its.append(float(r.extras["iterations"].double().mean()))
+            walls.sort()
+            cpus.sort()
+            single[s] = walls[len(walls) // 2]
+            it = f", {sum(its) / len(its):.1f} iterations" if its else ""
+            print(f"B=1, {s}: {single[s] * 1000:.1f} ms wall, {cpus[len(cpus) // 2] * 1000:.1f} ms CPU "
+                  f"(medians of {len(walls)}{it}; {load()})", flush=True)
+        for s in solvers:
+            if s != "adam" and "adam" in single:
+                print(f"B=1: {s} is {single['adam'] / single[s]:.1f}x faster than Adam-100")
 
     # 3. accuracy on the same bodies
     if args.accuracy:
@@ -126,12 +157,13 @@ def main() -> None:
         print(f"\n| {args.accuracy} random plausible bodies, GT keypoints + projections | MPVE mm | PA-MPJPE mm | objective | LM iterations (mean / max) |")
         print("|---|---|---|---|---|")
         rows = [("articulation", fit, None)]
+        print("(objective: each solver's own, Adam's weights for the articulation and lm-joint)")
         for init in ("fit", "mean"):
             for s in solvers:
-                r = refine(fit if init == "fit" else None, X, keypoints2d=uv, camera=cam, body=body, init=init, solver=s)
-                rows.append((f"{'from the articulation' if init == 'fit' else 'SMPLify3D start (mean pose)'}, {s}", r, init))
-        problem = set_up(fit, X, keypoints2d=uv, camera=cam)
-        for label, f, _ in rows:
+                r = run_solver(s, fit if init == "fit" else None, X, uv, cam, body=body, init=init)
+                rows.append((f"{'from the articulation' if init == 'fit' else 'SMPLify3D start (mean pose)'}, {s}", r, s))
+        for label, f, s in rows:
+            problem = set_up(fit, X, keypoints2d=uv, camera=cam, weights=default_weights("adam" if s in (None, "lm-joint") else s))
             with torch.no_grad():
                 m = mpve(f.vertices(), gt.vertices, f.joints()[:, 0], gt.joints[:, 0]).mean()
                 kp = body(pose=f.pose, shape=f.shape, vertices=False).keypoints
@@ -141,7 +173,7 @@ def main() -> None:
             if "iterations" in f.extras:
                 its = f.extras["iterations"].double()
                 it = f"{its.mean():.1f} / {its.max():.0f}"
-            print(f"| {label} | {m:.1f} | {p:.1f} | {obj:.1f} | {it or '-'} |")
+            print(f"| {label} | {m:.1f} | {p:.1f} | {obj:.1f} | {it or '-'} |", flush=True)
 
     # 4. analytic Jacobian against torch.func
     if args.jacobians:
@@ -169,7 +201,7 @@ def jacobians(body, dev, B: int = 8) -> None:
 
     for name, fn in (("analytic (kinematic chain)", analytic), ("torch.func.jacfwd", autodiff)):
         fn()
-        _, dt = timed(fn, dev)
+        _, dt, _ = timed(fn, dev)
         print(f"keypoint Jacobian at B={B}, {name}: {dt * 1000:.1f} ms")
 
 

@@ -11,7 +11,7 @@ import torch
 import kama
 from kama.bodies.smpl import SMPLBody
 from kama.geometry import swing_twist_angles
-from kama.refine import initial_state, perspective, refine, set_up, solver_threads
+from kama.refine import POSE_STAGES, default_weights, initial_state, perspective, refine, set_up, solver_threads
 from kama.refine.terms import loss_terms, residuals
 from kama.synth import random_scene
 
@@ -196,11 +196,14 @@ def test_converges_on_keypoints_the_body_reaches(anny32):
     err = ref.residuals.mean(1)
     assert err.max() < 1e-3, err
     assert ref.extras["converged"].float().mean() >= 0.75
-    # with the priors the optimum moves off the exact fit, a little, and beats Adam's 100 steps
-    full = refine(fit, X, solver="lm")
+    # with the priors the optimum moves off the exact fit, a little; at Adam's weights LM's
+    # default stages reach a lower objective than Adam's 100 steps
+    weights = default_weights("adam")
+    full = refine(fit, X, solver="lm", weights=weights)
     adam = refine(fit, X, solver="adam")
-    problem = set_up(fit, X)
+    problem = set_up(fit, X, weights=weights)
     assert full.residuals.mean() < 5e-3 and full.residuals.mean() < adam.residuals.mean()
+    assert refine(fit, X).residuals.mean() < 5e-3  # LM's own weights (a stronger pose prior)
     f_lm = sum(loss_terms(problem, full.pose, full.keypoints, full.shape).values())
     f_adam = sum(loss_terms(problem, adam.pose, adam.keypoints, adam.shape).values())
     assert (f_lm <= f_adam + 1e-3).float().mean() >= 0.75, (f_lm, f_adam)
@@ -219,7 +222,7 @@ def test_lm_is_deterministic_and_reports_iterations(anny32):
     b = refine(fit, gt.keypoints, keypoints2d=uv, camera=cam, solver="lm", iterations=12)
     assert torch.equal(a.pose, b.pose) and torch.equal(a.shape, b.shape) and torch.equal(a.translation, b.translation)
     it = a.extras["iterations"]
-    assert it.shape == (4,) and ((it >= 1) & (it <= 12)).all()
+    assert it.shape == (4,) and ((it >= 1) & (it <= 12 + sum(POSE_STAGES))).all()
     assert torch.equal(a.extras["iterations"], b.extras["iterations"])
     assert "LM" in a.method
     # one frame alone gives that frame's result of the batch (frames are independent)
@@ -234,10 +237,10 @@ def test_baselines_and_held_shape_run_with_lm(anny32):
     X = body(pose=sc.pose.float(), shape=sc.shape.float(), translation=sc.translation.float(), vertices=False).keypoints
     for init in ("none", "mean"):
         r = refine(None, X, body=body, init=init, solver="lm", iterations=8)
-        assert torch.isfinite(r.pose).all() and (r.extras["iterations"] <= 8).all()
+        assert torch.isfinite(r.pose).all() and (r.extras["iterations"] <= 8 + sum(POSE_STAGES)).all()
     fit = kama.articulate(X, body=body)
     held = refine(fit, X, solver="lm", optimise_shape=False, iterations=8)
-    assert torch.equal(held.shape, fit.shape)
+    assert torch.equal(held.shape, fit.shape) and (held.extras["iterations"] <= 8).all()
     zero = refine(fit, X, solver="lm", iterations=0)
     assert torch.equal(zero.pose, fit.pose)
 

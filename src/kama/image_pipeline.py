@@ -219,7 +219,7 @@ def fit_image(
     focal: float | None = None,
     camera=None,
     refine: bool = True,
-    iterations: int = 100,
+    iterations: int | None = None,
     body="anny",
     device: str = "cpu",
     model_path: str | None = None,
@@ -305,7 +305,7 @@ def _fit_body(body, model_path, device, p3, p2, conf, K, refine, iterations, tim
 
     final = fit
     t0 = time.perf_counter()
-    if refine and iterations > 0:
+    if refine and iterations != 0:
 
         u = torch.as_tensor(np.nan_to_num(p2), dtype=dtype, device=b.device)
         final = refine_fit(fit, X, c, keypoints2d=u, camera=K, iterations=iterations)

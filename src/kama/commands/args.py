@@ -110,6 +110,6 @@ def add_out(p: argparse.ArgumentParser, default: str) -> None:
 
 def add_refine(p: argparse.ArgumentParser) -> None:
     p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
-                   help="refine the articulation with Adam and the pose/shape priors (default: on; "
+                   help="refine the articulation against the keypoints with the pose/shape priors (default: on; "
                         "--no-refine gives the closed-form articulation alone)")
-    p.add_argument("--iterations", type=non_negative_int, default=100, help="refinement iterations (default 100)")
+    p.add_argument("--iterations", type=non_negative_int, default=None, help="refinement iterations (default: the solver's, kama.refine.DEFAULT_ITERATIONS)")

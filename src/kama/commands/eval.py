@@ -18,7 +18,7 @@ log = logging.getLogger(__name__)
 
 # --quick: small enough to run inside the test suite on 2 cores (well under a minute)
 QUICK = {"size": 8, "iterations": 20, "noise": "medium", "sets": "random"}
-DEFAULTS = {"size": 200, "iterations": 100, "noise": "low,medium,high", "sets": "random,cmu"}
+DEFAULTS = {"size": 200, "iterations": None, "noise": "low,medium,high", "sets": "random,cmu"}  # None: the solver's
 
 
 def _csv(text: str) -> tuple[str, ...]:
@@ -40,7 +40,7 @@ def add_parser(sub):
                         f"noise {QUICK['noise']}, set {QUICK['sets']}); explicit options still win")
     p.add_argument("--size", type=A.positive_int, default=None, help=f"frames per test set (default {DEFAULTS['size']})")
     p.add_argument("--iterations", type=A.non_negative_int, default=None,
-                   help=f"refinement iterations (default {DEFAULTS['iterations']})")
+                   help="refinement iterations (default: the solver's, kama.refine.DEFAULT_ITERATIONS)")
     p.add_argument("--sets", default=None,
                    help=f"test sets, comma separated: random, cmu (default {DEFAULTS['sets']}; "
                         "cmu is skipped with a warning when the mocap data is not available)")

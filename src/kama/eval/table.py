@@ -38,7 +38,7 @@ from kama.eval.noise import NOISE_LEVELS, apply_noise, project_points
 from kama.eval.plots import save_plots
 from kama.io import atomic_path
 from kama.keypoints import EVAL14_INDICES, KAMA26_NAMES
-from kama.refine import RefineWeights, load_pose_prior, refine
+from kama.refine import DEFAULT_SOLVER, default_weights, load_pose_prior, refine
 from kama.runtime import machine_description
 
 log = logging.getLogger(__name__)
@@ -180,11 +180,11 @@ def run_methods(
     ts: TestSet,
     inp: NoisyInput,
     methods: list[Method],
-    iterations: int,
+    iterations: int | None,
     batch_size: int,
     pose_prior=None,
     weights=None,
-    solver: str = "adam",
+    solver: str = DEFAULT_SOLVER,
 ) -> dict[str, dict]:
     """Fit every method to one noisy input and score it (every refine row with `solver`).
 
@@ -238,7 +238,7 @@ def run_methods(
     return results
 
 
-def _warm_up(body: SkinnedBody, pose_prior, solver: str = "adam") -> None:
+def _warm_up(body: SkinnedBody, pose_prior, solver: str = DEFAULT_SOLVER) -> None:
     """One tiny call of each code path so that one-off setup (plans, caches) is not timed."""
     ts = make_test_set("random", 2, seed=12345, body=body)
     for mode in ("keep", "top-down", "local"):
@@ -255,10 +255,10 @@ class EvalConfig:
     noise: tuple[str, ...] = ("low", "medium", "high")
     size: int = 200
     seed: int = 0
-    iterations: int = 100
+    iterations: int | None = None  # None: the solver's default
     batch_size: int | None = None
     methods: tuple[str, ...] | None = None
-    solver: str = "adam"
+    solver: str = DEFAULT_SOLVER
     extra: dict = field(default_factory=dict)
 
     def levels(self) -> list[str]:
@@ -283,7 +283,7 @@ def run_table(config: EvalConfig, body: SkinnedBody | str | None = None, pose_pr
     for lvl in config.levels():
         if lvl not in NOISE_LEVELS:
             raise KeyError(f"unknown noise level {lvl!r}; available: {', '.join(NOISE_LEVELS)}")
-    if config.iterations < 0:
+    if config.iterations is not None and config.iterations < 0:
         raise ValueError(f"iterations must be >= 0, got {config.iterations}")
     batch = config.batch_size or config.size
     if batch < 1:
@@ -323,7 +323,7 @@ def run_table(config: EvalConfig, body: SkinnedBody | str | None = None, pose_pr
             "sets": list(config.sets), "noise": config.levels(), "size": config.size, "seed": config.seed,
             "iterations": config.iterations, "solver": config.solver, "batch_size": batch, "body": body.name,
             "torch_threads": torch.get_num_threads(), **config.extra,
-            "refine_weights": dataclasses.asdict(weights or RefineWeights()),
+            "refine_weights": dataclasses.asdict(weights or default_weights(config.solver)),
         },
         "prior": prior_name,
         "machine": machine_description(),
@@ -356,7 +356,7 @@ def to_markdown(res: dict) -> str:
     inp = {(r["set"], r["noise"]): r for r in res["inputs"]}
     lines = [
         f"Body {cfg['body']}, {cfg['size']} frames per set, seed {cfg['seed']}, solver {cfg.get('solver', 'adam')}, "
-        f"{cfg['iterations']} refinement iterations (LM: at most), batch {cfg['batch_size']} frames for every row, pose prior: {res['prior']}. "
+        f"{cfg['iterations'] if cfg['iterations'] is not None else 'default'} refinement iterations (LM: at most, joint stage), batch {cfg['batch_size']} frames for every row, pose prior: {res['prior']}. "
         f"Throughput on {res['machine']}.",
         "",
     ]

@@ -17,15 +17,17 @@ from kama.bodies import SkinnedBody
 from kama.errors import InputError
 from kama.fit import Fit
 from kama.refine.adam import solve_adam
-from kama.refine.lm import LMResult, solve_lm
+from kama.refine.lm import POSE_STAGES, LMResult, solve_lm, solve_staged
 from kama.refine.prior import ANNY_PRIOR_BONES, SMPL_BODY_JOINTS, GMMPosePrior
 from kama.refine.problem import (
     ALL_LOSSES,
     INITS,
+    SOLVER_WEIGHTS,
     Problem,
     RefineWeights,
     State,
     camera_tensor,
+    default_weights,
     initial_state,
     load_pose_prior,
     prior_mean_pose,
@@ -36,8 +38,13 @@ from kama.refine.terms import Residuals, loss_terms, perspective, residuals
 from kama.runtime import torch_threads
 
 SOLVERS = ("lm", "adam")
-#: iterations when none are given: Adam's fixed step count; LM's cap (frames stop on convergence)
-DEFAULT_ITERATIONS = {"adam": 100, "lm": 10}
+#: the solver when none is named: LM matches Adam-100's accuracy at several times its speed
+#: (BENCHMARKS.md, "Refinement solver")
+DEFAULT_SOLVER = "lm"
+#: iterations when none are given: Adam's fixed step count; the most iterations of LM's joint
+#: stage (kama.refine.lm.solve_staged: held-shape stages of at most POSE_STAGES around it;
+#: frames stop on convergence)
+DEFAULT_ITERATIONS = {"adam": 100, "lm": 2}
 
 
 def refine(
@@ -57,7 +64,7 @@ def refine(
     optimise_shape: bool = True,
     alignment_refresh: int = 10,
     return_history: bool = False,
-    solver: str = "adam",
+    solver: str = DEFAULT_SOLVER,
 ) -> Fit:
     """Refine a fit (or start from scratch) against 3D and optionally 2D keypoints.
 
@@ -67,9 +74,12 @@ def refine(
         confidence: (B, K) in [0, 1] or None.
         keypoints2d: (B, K, 2) pixels or None (then L2D is off).
         camera: intrinsics (Intrinsics, dict or (4,)/(B, 4) fx, fy, cx, cy), needed with 2D.
-        iterations: Adam's steps, or LM's most iterations per frame (frames stop when converged);
-            None: 100 for Adam, 10 for LM.
-        weights: RefineWeights (defaults and units: kama.refine.terms).
+        iterations: Adam's steps, or the most iterations per frame of LM's joint stage (pose and
+            shape together, between held-shape stages of at most POSE_STAGES iterations; frames
+            stop when converged; with `optimise_shape` False the one stage's most);
+            None: 100 for Adam, 2 for LM.
+        weights: RefineWeights (None: the solver's defaults, `default_weights`; units and why
+            they differ: kama.refine.terms).
         body, keypoint_set: when `fit` is None (default anny, kama26).
         losses: subset of ("2d", "3d", "pose", "shape") for the ablation.
         init: "fit" (start from `fit`), "none" (zero pose; root, scale, translation from a
@@ -82,9 +92,9 @@ def refine(
             steps (1 = every step; the final result is always exact). LM recomputes them when
             a frame's shape has moved since (kama.refine.lm).
         return_history: record the per-step mean of each term in `extras["history"]`.
-        solver: "lm" (Levenberg-Marquardt; `extras["iterations"]` and `extras["converged"]`
-            give per frame how many iterations it used and whether it met its tolerance) or
-            "adam".
+        solver: "lm" (the default: Levenberg-Marquardt, kama.refine.lm.solve_staged;
+            `extras["iterations"]` and `extras["converged"]` give per frame how many iterations
+            it used in all and whether its last stage met its tolerance) or "adam" (the paper's).
     Returns:
         A new Fit (method "refined ..."), in the body's dtype and device.
     """
@@ -96,6 +106,8 @@ def refine(
         raise InputError(f"iterations must be an int >= 0, got {iterations!r}")
     if not isinstance(alignment_refresh, int) or alignment_refresh < 1:
         raise InputError(f"alignment_refresh must be an int >= 1, got {alignment_refresh!r}")
+    if weights is None:
+        weights = default_weights(solver)
     problem = set_up(fit, keypoints, confidence, keypoints2d, camera, weights, body, keypoint_set, losses, pose_prior)
     with torch_threads(solver_threads(problem.batch, problem.body.device)):
         return _solve(problem, fit, init, iterations, solver, lr, optimise_shape, alignment_refresh, return_history)
@@ -118,10 +130,11 @@ def _solve(problem, fit, init, iterations, solver, lr, optimise_shape, alignment
     history = [] if return_history else None
     extras = {"history": history} if return_history else {}
     if solver == "lm":
-        result = solve_lm(problem, start, iterations, optimise_shape, history=history)
+        result = solve_staged(problem, start, iterations, optimise_shape, history=history)
         state = result.state
         extras.update(iterations=result.iterations, converged=result.converged)
-        label = f"LM, at most {iterations} it"
+        label = (f"LM, at most {POSE_STAGES[0]} + {iterations} + {POSE_STAGES[1]} it" if optimise_shape and iterations
+                 else f"LM, at most {iterations} it")
     else:
         state = solve_adam(problem, start, iterations, lr, optimise_shape, alignment_refresh, history)
         label = f"{iterations} it"
@@ -160,7 +173,7 @@ def make_fit(problem: Problem, state: State, method: str, extras: dict | None = 
 
 
 __all__ = [
-    "ALL_LOSSES", "ANNY_PRIOR_BONES", "DEFAULT_ITERATIONS", "INITS", "LMResult", "Residuals", "SOLVERS", "SMPL_BODY_JOINTS", "GMMPosePrior", "Problem", "RefineWeights",
-    "State", "camera_tensor", "initial_state", "load_pose_prior", "loss_terms", "make_fit", "perspective",
-    "prior_mean_pose", "procrustes_init", "refine", "residuals", "set_up", "solve_adam", "solve_lm", "solver_threads",
+    "ALL_LOSSES", "ANNY_PRIOR_BONES", "DEFAULT_ITERATIONS", "DEFAULT_SOLVER", "INITS", "LMResult", "POSE_STAGES", "Residuals", "SOLVERS", "SOLVER_WEIGHTS", "SMPL_BODY_JOINTS", "GMMPosePrior", "Problem", "RefineWeights",
+    "State", "camera_tensor", "default_weights", "initial_state", "load_pose_prior", "loss_terms", "make_fit", "perspective",
+    "prior_mean_pose", "procrustes_init", "refine", "residuals", "set_up", "solve_adam", "solve_lm", "solve_staged", "solver_threads",
 ]

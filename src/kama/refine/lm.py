@@ -158,9 +158,7 @@ class _Objective:
         self.optimise_shape = optimise_shape
         self.S = body.num_shape if optimise_shape else 0
         self.P = 3 * N + self.S + 4
-        self.pose0 = start.pose.detach()
-        self.R0 = roma.rotvec_to_rotmat(self.pose0)
-        self.shape0 = start.shape.detach()
+        self.set_start(start)
         dtype, device = body.dtype, body.device
         self.dtype, self.device = dtype, device
         pos = {b: i for i, b in enumerate(self.bone_list)}
@@ -194,6 +192,14 @@ class _Objective:
         self._buffers: dict[str, torch.Tensor] = {}
 
     # ------------------------------------------------------------------ state
+    def set_start(self, start: State) -> None:
+        """The bones that are not moved keep `start`'s rotations (and a held shape its shape);
+        the rest of the set-up depends on the problem alone, so one objective serves the stages
+        of `solve_staged`."""
+        self.pose0 = start.pose.detach()
+        self.R0 = roma.rotvec_to_rotmat(self.pose0)
+        self.shape0 = start.shape.detach()
+
     def pack(self, state: State) -> torch.Tensor:
         parts = [state.pose[:, self.bones].reshape(state.pose.shape[0], -1)]
         if self.S:
@@ -382,6 +388,22 @@ class _SubProblem:
         return self.u is not None
 
 
+def prior_mean_start(problem: Problem, start: State) -> State:
+    """The start with a shape at the body's neutral value (no shape estimate, e.g. the
+    articulation's) moved to the shape prior's mean (within the shape bounds): for anny a far
+    better basin than the neutral 0.5 (age 0.8 there). The other frames are kept."""
+    body = problem.body
+    neutral = (start.shape == body.shape_mean.to(start.shape)).all(1)
+    if not neutral.any():
+        return start
+    mean = problem.shape_mean.to(start.shape)
+    if body.shape_bounds is not None:
+        bounds = body.shape_bounds.to(mean)
+        mean = torch.maximum(torch.minimum(mean, bounds[:, 1]), bounds[:, 0])
+    shape = torch.where(neutral[:, None], mean.expand_as(start.shape), start.shape)
+    return State(start.pose, shape, start.scale, start.translation)
+
+
 def solve_lm(
     problem: Problem,
     start: State,
@@ -392,6 +414,7 @@ def solve_lm(
     shape_refresh: float = 0.1,
     damping: float = 1e-3,
     history: list | None = None,
+    objective: _Objective | None = None,
 ) -> LMResult:
     """Levenberg-Marquardt from `start` for at most `iterations` trial steps per frame.
 
@@ -404,22 +427,19 @@ def solve_lm(
         `shape_tolerance` away (the frame then iterates on; module docstring).
     damping: the initial damping, relative to the diagonal of J^T J.
     history: if a list, the mean of each term over the frames is appended after every iteration.
+    objective: an _Objective of this problem with the same `optimise_shape` to reuse.
     """
-    obj = _Objective(problem, start, optimise_shape)
+    if objective is None:
+        obj = _Objective(problem, start, optimise_shape)
+    else:
+        obj = objective
+        obj.set_start(start)
     B, P, S = problem.batch, obj.P, obj.S
     device = obj.device
     theta = obj.pack(start)
     i0 = 3 * obj.N
     if S:
-        # a start at the body's neutral shape (no shape estimate, e.g. the articulation's) is
-        # moved to the shape prior's mean: a far better basin than anny's 0.5 (age 0.8 there)
-        body = problem.body
-        neutral = (start.shape == body.shape_mean.to(start.shape)).all(1)
-        if neutral.any():
-            mean = problem.shape_mean.to(theta)
-            if body.shape_bounds is not None:
-                mean = torch.maximum(torch.minimum(mean, body.shape_bounds[:, 1].to(mean)), body.shape_bounds[:, 0].to(mean))
-            theta[neutral, i0 : i0 + S] = mean
+        theta[:, i0 : i0 + S] = prior_mean_start(problem, start).shape.to(theta)
     shape_of = (lambda t: t[:, i0 : i0 + S]) if S else None
     model = obj.shape_model(obj.unpack(theta)[1], rates=False)
     # a shape-dependent model (alignments, or non-linear blend coefficients) needs refreshing
@@ -549,4 +569,51 @@ def solve_lm(
     return LMResult(obj.state(theta), used, converged, f)
 
 
-__all__ = ["LMResult", "left_jacobian", "solve_lm", "swing_twist_jacobian"]
+
+
+#: the held-shape stages around the joint one: (iterations before, iterations after)
+POSE_STAGES = (4, 2)
+
+
+def solve_staged(
+    problem: Problem,
+    start: State,
+    iterations: int = 2,
+    optimise_shape: bool = True,
+    pose_stages: tuple[int, int] = POSE_STAGES,
+    history: list | None = None,
+    **options,
+) -> LMResult:
+    """Levenberg-Marquardt in three stages: pose, scale and translation with the shape held
+    (at most pose_stages[0] iterations), then everything (at most `iterations`), then the pose
+    again with the shape held (at most pose_stages[1]). With `optimise_shape` False, one stage
+    of at most `iterations`.
+
+    Why: the shape makes an iteration several times dearer (the shape tangents, anny's bone
+    alignments and their rates, refreshed as the shape moves) and LM's convergence slow (anny's
+    blend weights are piecewise linear: the Gauss-Newton model changes at their kinks and at
+    the bounds); with the shape held LM converges in 3-4 iterations. The first stage brings the
+    pose near its optimum for the start's shape, the joint stage moves the shape (and the pose
+    with it), the last one lets the pose follow the shape's final step. The stages are
+    measured against a single joint solve in BENCHMARKS.md ("Refinement solver").
+
+    Returns the last stage's result (`converged`: whether it met its tolerance), with
+    `iterations` the trial steps of all stages (`options`: solve_lm's).
+    """
+    if not optimise_shape or iterations == 0:
+        return solve_lm(problem, start, iterations, optimise_shape, history=history, **options)
+    state = prior_mean_start(problem, start)
+    used, result = None, None
+    objectives = {}
+    for n, shape in ((pose_stages[0], False), (iterations, True), (pose_stages[1], False)):
+        if n == 0:
+            continue
+        if shape not in objectives:
+            objectives[shape] = _Objective(problem, state, shape)
+        result = solve_lm(problem, state, n, optimise_shape=shape, history=history, objective=objectives[shape], **options)
+        state = result.state
+        used = result.iterations if used is None else used + result.iterations
+    return LMResult(state, used, result.converged, result.objective)
+
+
+__all__ = ["LMResult", "POSE_STAGES", "left_jacobian", "prior_mean_start", "solve_lm", "solve_staged", "swing_twist_jacobian"]

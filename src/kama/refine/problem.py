@@ -45,6 +45,15 @@ class RefineWeights:
         return cls(w2d=1.0, w3d=500.0, w_pose=5.0, w_shape=4.78)
 
 
+#: each solver's default weights (why they differ: kama.refine.terms)
+SOLVER_WEIGHTS = {"adam": RefineWeights(), "lm": RefineWeights(w_pose=4.0)}
+
+
+def default_weights(solver: str) -> RefineWeights:
+    """The weights a refinement with `solver` uses when none are given."""
+    return SOLVER_WEIGHTS[solver]
+
+
 @dataclass
 class Problem:
     """One batched refinement problem (B frames, K keypoints, body dtype/device).
@@ -249,6 +258,7 @@ def initial_state(problem: Problem, fit: Fit | None, init: str = "fit") -> State
 
 
 __all__ = [
-    "ALL_LOSSES", "F_REF", "INITS", "Problem", "RefineWeights", "State", "camera_tensor", "initial_state",
+    "ALL_LOSSES", "F_REF", "INITS", "SOLVER_WEIGHTS", "Problem", "RefineWeights", "State", "camera_tensor",
+    "default_weights", "initial_state",
     "load_pose_prior", "prior_mean_pose", "procrustes_init", "set_up",
 ]
