@@ -68,6 +68,26 @@ def left_jacobian(rotvec: torch.Tensor) -> torch.Tensor:
     return eye + a * K + b * (K @ K)
 
 
+def _cholesky3(M: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) symmetric positive semi-definite -> (..., 3, 3) lower L with L L^T = M, in
+    closed form (a zero pivot, e.g. a keypoint seen only in 2D or not at all, gives a zero
+    column)."""
+    m00, m10, m11 = M[..., 0, 0], M[..., 1, 0], M[..., 1, 1]
+    m20, m21, m22 = M[..., 2, 0], M[..., 2, 1], M[..., 2, 2]
+
+    def inverse(x):
+        return torch.where(x > 0, 1.0 / torch.where(x > 0, x, torch.ones_like(x)), torch.zeros_like(x))
+
+    l00 = m00.clamp_min(0).sqrt()
+    i0 = inverse(l00)
+    l10, l20 = m10 * i0, m20 * i0
+    l11 = (m11 - l10 * l10).clamp_min(0).sqrt()
+    l21 = (m21 - l20 * l10) * inverse(l11)
+    l22 = (m22 - l20 * l20 - l21 * l21).clamp_min(0).sqrt()
+    o = torch.zeros_like(l00)
+    return torch.stack([l00, o, o, l10, l11, o, l20, l21, l22], -1).view(*M.shape)
+
+
 _C1 = [1, 2, 0]  # a x b = a[C1] b[C2] - a[C2] b[C1]
 _C2 = [2, 0, 1]
 
@@ -268,31 +288,32 @@ class _Objective:
         Jx[..., -4] = skp
         Jx[..., -3:] = self.eye3
 
-        # residual rows: 3 per keypoint in 3D, 2 in 2D (projection's derivative times Jx)
+        # the data rows: 3 per keypoint in 3D (sqrt(w3d c) Jx), 2 in 2D (A Jx, A the weighted
+        # projection's derivative). Their J^T J is sum_k Jx_k^T M_k Jx_k with the 3 x 3
+        # M_k = w3d c_k I + A_k^T A_k, formed as (L_k^T Jx_k)^T (L_k^T Jx_k), L_k M_k's Cholesky
+        # factor: 3 rows per keypoint instead of 5; J^T r = sum_k Jx_k^T q_k with
+        # q_k = sqrt(w3d c_k) r3_k + A_k^T r2_k
         res = keypoint_residuals(sub, xh)
         terms = {k: v.square().sum((1, 2)).double() for k, v in res.items()}
-        n3, n2 = (3 if "3d" in res else 0), (2 if "2d" in res else 0)
-        Jd = self._buffer("Jd", (b, K, n3 + n2, P))
-        r_parts = []
-        if n3:
-            torch.mul(Jx, (p.weights.w3d * sub.c).sqrt()[..., None, None], out=Jd[:, :, :3])
-            r_parts.append(res["3d"])
-        if n2:
+        M = xh.new_zeros(b, K, 3, 3)
+        q = xh.new_zeros(b, K, 3)
+        if "3d" in res:
+            M.diagonal(dim1=-2, dim2=-1).add_((p.weights.w3d * sub.c).unsqueeze(-1))
+            q += (p.weights.w3d * sub.c).sqrt().unsqueeze(-1) * res["3d"]
+        if "2d" in res:
             z = xh[..., 2]
             inv = 1.0 / z.clamp_min(_MIN_DEPTH)
             w2 = (p.weights.w2d * sub.c2).sqrt() * sub.pix_scale.view(b, 1)
             fxy = (w2 * inv).unsqueeze(-1) * sub.cam[:, None, :2]  # (b, K, 2) weighted d u / d (x, y)
             dz = -fxy * xh[..., :2] * (inv * (z >= _MIN_DEPTH)).unsqueeze(-1)  # weighted d u / d z
-            for i in range(2):
-                row = Jd[:, :, n3 + i]
-                torch.mul(Jx[:, :, i], fxy[..., i : i + 1], out=row)
-                row.addcmul_(Jx[:, :, 2], dz[..., i : i + 1])
-            r_parts.append(res["2d"])
-        Jf = Jd.view(b, K * (n3 + n2), P)
-        rd = torch.cat(r_parts, -1).reshape(b, -1, 1)
-        Jt = Jf.transpose(1, 2)
-        H = Jt @ Jf
-        g = (Jt @ rd).squeeze(-1)
+            A = xh.new_zeros(b, K, 2, 3)
+            A[..., 0, 0], A[..., 1, 1], A[..., :, 2] = fxy[..., 0], fxy[..., 1], dz
+            M += A.transpose(-1, -2) @ A
+            q += (A.transpose(-1, -2) @ res["2d"].unsqueeze(-1)).squeeze(-1)
+        Jw = torch.matmul(_cholesky3(M).transpose(-1, -2), Jx, out=self._buffer("Jw", (b, K, 3, P)))
+        Jf = Jw.view(b, 3 * K, P)
+        H = Jf.transpose(1, 2) @ Jf
+        g = (Jx.view(b, 3 * K, P).transpose(1, 2) @ q.view(b, 3 * K, 1)).squeeze(-1)
         sq = sum(terms.values())
         const = torch.zeros_like(sq)
 
