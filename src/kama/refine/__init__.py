@@ -45,6 +45,9 @@ DEFAULT_SOLVER = "lm"
 #: stage (kama.refine.lm.solve_staged: held-shape stages of at most POSE_STAGES around it;
 #: frames stop on convergence)
 DEFAULT_ITERATIONS = {"adam": 100, "lm": 2}
+#: LM's joint stage from the baselines' starts (init "none" / "mean": zero or mean pose, far
+#: from the optimum, where 2 iterations leave them short: BENCHMARKS.md, "Refinement solver")
+FAR_START_ITERATIONS = 10
 
 
 def refine(
@@ -77,7 +80,7 @@ def refine(
         iterations: Adam's steps, or the most iterations per frame of LM's joint stage (pose and
             shape together, between held-shape stages of at most POSE_STAGES iterations; frames
             stop when converged; with `optimise_shape` False the one stage's most);
-            None: 100 for Adam, 2 for LM.
+            None: 100 for Adam; for LM 2, or FAR_START_ITERATIONS (10) from init "none" / "mean".
         weights: RefineWeights (None: the solver's defaults, `default_weights`; units and why
             they differ: kama.refine.terms).
         body, keypoint_set: when `fit` is None (default anny, kama26).
@@ -101,7 +104,7 @@ def refine(
     if solver not in SOLVERS:
         raise InputError(f"solver must be one of {', '.join(map(repr, SOLVERS))}, got {solver!r}")
     if iterations is None:
-        iterations = DEFAULT_ITERATIONS[solver]
+        iterations = FAR_START_ITERATIONS if solver == "lm" and init != "fit" else DEFAULT_ITERATIONS[solver]
     if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
         raise InputError(f"iterations must be an int >= 0, got {iterations!r}")
     if not isinstance(alignment_refresh, int) or alignment_refresh < 1:
@@ -173,7 +176,7 @@ def make_fit(problem: Problem, state: State, method: str, extras: dict | None = 
 
 
 __all__ = [
-    "ALL_LOSSES", "ANNY_PRIOR_BONES", "DEFAULT_ITERATIONS", "DEFAULT_SOLVER", "INITS", "LMResult", "POSE_STAGES", "Residuals", "SOLVERS", "SOLVER_WEIGHTS", "SMPL_BODY_JOINTS", "GMMPosePrior", "Problem", "RefineWeights",
+    "ALL_LOSSES", "ANNY_PRIOR_BONES", "DEFAULT_ITERATIONS", "DEFAULT_SOLVER", "FAR_START_ITERATIONS", "INITS", "LMResult", "POSE_STAGES", "Residuals", "SOLVERS", "SOLVER_WEIGHTS", "SMPL_BODY_JOINTS", "GMMPosePrior", "Problem", "RefineWeights",
     "State", "camera_tensor", "default_weights", "initial_state", "load_pose_prior", "loss_terms", "make_fit", "perspective",
     "prior_mean_pose", "procrustes_init", "refine", "residuals", "set_up", "solve_adam", "solve_lm", "solve_staged", "solver_threads",
 ]

@@ -29,7 +29,11 @@ shape. The result is a stationary point of the true objective, A following the s
 Adam's fixed point with A held.
 
 A start at the body's neutral shape (the articulation's) is moved to the shape prior's mean
-before the first iteration (module `solve_lm`); the objective is unchanged.
+before the first iteration (`prior_mean_start`); the objective is unchanged.
+
+`solve_staged` (what `kama.refine.refine` runs) wraps `solve_lm` in three stages: the pose with
+the shape held, then everything, then the pose again; a held-shape iteration is several times
+cheaper and converges in a few steps, the shape is what makes the joint problem slow.
 """
 
 from __future__ import annotations

@@ -16,6 +16,20 @@ cost as much as a 0.22 px reprojection error, and the prior would outweigh both 
 defaults (w2d 1, w3d 2e4, w_pose 0.5 with joint limits at 1000, w_shape 0.5) were chosen by a
 sweep on synthetic anny bodies with ground-truth and "medium"-noise keypoints (BENCHMARKS.md,
 "Refinement"); `RefineWeights.paper()` gives the literal numbers for the ablation.
+
+Those are Adam's defaults. LM (kama.refine.lm, the default solver) has its own
+(`kama.refine.problem.SOLVER_WEIGHTS`): the same except w_pose = 4. Adam's 100 steps stop well
+short of the objective's minimum (at 400 steps it reaches LM's objective and accuracy), and that
+early stop holds the pose near the articulation's start like a prior would; LM goes (nearly) to
+the minimum, which with Adam's weights fits the noise: 2-3 mm MPVE worse than Adam-100 at
+"medium" noise on both test sets. A stronger pose prior takes the early stop's place. Sweep of
+w_pose with LM (benchmarks/sweep_refine_weights.py --solver lm, BENCHMARKS.md "Refinement
+solver"; 48 bodies, random set, one joint LM stage of 10 iterations): 0.5 -> 2 -> 4 -> 6 moves
+LM's MPVE at medium noise from 2.4 mm worse than Adam-100 to 1.0 / 2.4 / 4.1 mm better, while on
+ground truth its lead over Adam shrinks from 5.0 mm to 4.1 / 3.3 / 2.6 (on cmu at 6 it falls
+0.4 mm behind there). 4 matched or beat Adam-100 on both sets and at every noise level (gt, low,
+medium, high) on a second draw (96 bodies per set, seed 1) with the staged solver as shipped.
+The other weights changed LM's errors by less or made them worse (w_shape, w3d, w2d, limit_weight: same sweep).
 """
 
 from __future__ import annotations
