@@ -13,6 +13,8 @@ The first row is always Adam-100 at Adam's defaults (the reference the rule comp
 
 --variants adam: the one-at-a-time rows around Adam's defaults (with Adam's lr);
 --variants lm: rows around the LM defaults (the weights a converged solver needs).
+--stages 4:2:2,0:10:0: instead, LM at its default weights with these stages (held-shape
+iterations before : joint iterations : held-shape iterations after; kama.refine.lm.solve_staged).
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from common import machine  # noqa: E402
 import kama  # noqa: E402
 from kama.eval.data import make_test_set  # noqa: E402
 from kama.eval.table import noisy_input, score  # noqa: E402
-from kama.refine import RefineWeights, default_weights, refine  # noqa: E402
+from kama.refine import RefineWeights, default_weights, initial_state, refine, set_up, solve_staged  # noqa: E402
 
 DEFAULT_LR = 0.02
 # (label, weight overrides, lr): one setting off its default per row
@@ -84,6 +86,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--twist", default="hinge", help="the articulation variant refined from (hinge, top-down, local)")
     ap.add_argument("--only", default=None, help="only the rows whose labels are listed (comma separated)")
+    ap.add_argument("--stages", default=None, help="LM stage variants before:joint:after, comma separated")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     print(f"machine: {machine()}")
@@ -114,10 +117,23 @@ def main() -> None:
         else:
             w = dataclasses.replace(base, **overrides)
         rows.append((args.solver, label, w, lr or DEFAULT_LR))
+    if args.stages:
+        rows = rows[:1] + [("lm", f"stages {st}", default_weights("lm"), None) for st in args.stages.split(",")]
     for solver, label, weights, lr in rows:
         cells, its = [], []
         t0 = time.perf_counter()
         for _, ts, inp, start in cases:
+            if label.startswith("stages "):
+                before, joint, after = map(int, label[7:].split(":"))
+                problem = set_up(start, inp.keypoints3d, inp.confidence, keypoints2d=inp.keypoints2d, camera=ts.camera,
+                                 weights=weights)
+                with torch.no_grad():
+                    r = solve_staged(problem, initial_state(problem, start), joint, pose_stages=(before, after))
+                st = r.state
+                s = score(body, st.pose, st.shape, st.scale, st.translation, ts)
+                cells.append(f"{s['mpve'].mean():.1f} / {s['pa_mpjpe'].mean():.1f}")
+                its.append(r.iterations.double().mean().item())
+                continue
             fit = refine(start, inp.keypoints3d, inp.confidence, keypoints2d=inp.keypoints2d, camera=ts.camera,
                          iterations=args.iterations if solver == args.solver else None, weights=weights, lr=lr,
                          solver=solver)
