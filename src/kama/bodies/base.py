@@ -161,7 +161,7 @@ def forward_derivative(fn, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]
     for d in D:
         n *= d
     eye = torch.eye(n, dtype=x.dtype, device=x.device).view(n, 1, *D)
-    rep = x.detach().unsqueeze(0).expand(n, *x.shape).reshape(n * B, *D)
+    rep = x.detach().unsqueeze(0).expand(n, *x.shape).reshape(n * B, *D).contiguous()  # B = 1: no stride-0 view
     with fwAD.dual_level():
         y = fwAD.unpack_dual(fn(fwAD.make_dual(rep, eye.expand(n, B, *D).reshape(n * B, *D))))
         value, tangent = y.primal, y.tangent

@@ -38,9 +38,19 @@ from kama.refine.terms import Residuals, loss_terms, perspective, residuals
 from kama.runtime import torch_threads
 
 SOLVERS = ("lm", "adam")
-#: the solver when none is named: LM matches Adam-100's accuracy at several times its speed
-#: (BENCHMARKS.md, "Refinement solver")
+#: the solver when none is named: LM matches Adam-100's accuracy on anny at several times its
+#: speed (BENCHMARKS.md, "Refinement solver")
 DEFAULT_SOLVER = "lm"
+#: bodies whose LM weights were swept against Adam-100; the others (the SMPL family) default to
+#: Adam: on the synthetic SMPL-H test scene (tests/test_smpl_refine.py, 8 bodies, 20 mm noise, 50
+#: iterations) LM fits the keypoints closer (18 against 22 mm) but its vertices are worse (MPVE
+#: 56-58 against 45 mm, with Adam's weights or LM's): the betas follow the noise
+LM_BODIES = ("anny",)
+
+
+def default_solver(body: SkinnedBody) -> str:
+    """The solver a refinement of `body` uses when none is named."""
+    return DEFAULT_SOLVER if body.name in LM_BODIES else "adam"
 #: iterations when none are given: Adam's fixed step count; the most iterations of LM's joint
 #: stage (kama.refine.lm.solve_staged: held-shape stages of at most POSE_STAGES around it;
 #: frames stop on convergence)
@@ -67,7 +77,7 @@ def refine(
     optimise_shape: bool = True,
     alignment_refresh: int = 10,
     return_history: bool = False,
-    solver: str = DEFAULT_SOLVER,
+    solver: str | None = None,
 ) -> Fit:
     """Refine a fit (or start from scratch) against 3D and optionally 2D keypoints.
 
@@ -95,23 +105,26 @@ def refine(
             steps (1 = every step; the final result is always exact). LM recomputes them when
             a frame's shape has moved since (kama.refine.lm).
         return_history: record the per-step mean of each term in `extras["history"]`.
-        solver: "lm" (the default: Levenberg-Marquardt, kama.refine.lm.solve_staged;
+        solver: None (`default_solver(body)`: "lm" for anny, "adam" for the SMPL family),
+            "lm" (Levenberg-Marquardt, kama.refine.lm.solve_staged;
             `extras["iterations"]` and `extras["converged"]` give per frame how many iterations
             it used in all and whether its last stage met its tolerance) or "adam" (the paper's).
     Returns:
         A new Fit (method "refined ..."), in the body's dtype and device.
     """
-    if solver not in SOLVERS:
+    if solver is not None and solver not in SOLVERS:
         raise InputError(f"solver must be one of {', '.join(map(repr, SOLVERS))}, got {solver!r}")
-    if iterations is None:
-        iterations = FAR_START_ITERATIONS if solver == "lm" and init != "fit" else DEFAULT_ITERATIONS[solver]
-    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
+    if iterations is not None and (isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0):
         raise InputError(f"iterations must be an int >= 0, got {iterations!r}")
     if not isinstance(alignment_refresh, int) or alignment_refresh < 1:
         raise InputError(f"alignment_refresh must be an int >= 1, got {alignment_refresh!r}")
-    if weights is None:
-        weights = default_weights(solver)
     problem = set_up(fit, keypoints, confidence, keypoints2d, camera, weights, body, keypoint_set, losses, pose_prior)
+    if solver is None:
+        solver = default_solver(problem.body)
+    if weights is None:
+        problem.weights = default_weights(solver)
+    if iterations is None:
+        iterations = FAR_START_ITERATIONS if solver == "lm" and init != "fit" else DEFAULT_ITERATIONS[solver]
     with torch_threads(solver_threads(problem.batch, problem.body.device)):
         return _solve(problem, fit, init, iterations, solver, lr, optimise_shape, alignment_refresh, return_history)
 
@@ -136,8 +149,9 @@ def _solve(problem, fit, init, iterations, solver, lr, optimise_shape, alignment
         result = solve_staged(problem, start, iterations, optimise_shape, history=history)
         state = result.state
         extras.update(iterations=result.iterations, converged=result.converged)
-        label = (f"LM, at most {POSE_STAGES[0]} + {iterations} + {POSE_STAGES[1]} it" if optimise_shape and iterations
-                 else f"LM, at most {iterations} it")
+        label = f"LM, at most {iterations} it"
+        if optimise_shape and iterations:
+            label += f" joint, {POSE_STAGES[0]} + {POSE_STAGES[1]} with the shape held"
     else:
         state = solve_adam(problem, start, iterations, lr, optimise_shape, alignment_refresh, history)
         label = f"{iterations} it"
@@ -176,7 +190,7 @@ def make_fit(problem: Problem, state: State, method: str, extras: dict | None = 
 
 
 __all__ = [
-    "ALL_LOSSES", "ANNY_PRIOR_BONES", "DEFAULT_ITERATIONS", "DEFAULT_SOLVER", "FAR_START_ITERATIONS", "INITS", "LMResult", "POSE_STAGES", "Residuals", "SOLVERS", "SOLVER_WEIGHTS", "SMPL_BODY_JOINTS", "GMMPosePrior", "Problem", "RefineWeights",
-    "State", "camera_tensor", "default_weights", "initial_state", "load_pose_prior", "loss_terms", "make_fit", "perspective",
+    "ALL_LOSSES", "ANNY_PRIOR_BONES", "DEFAULT_ITERATIONS", "DEFAULT_SOLVER", "FAR_START_ITERATIONS", "LM_BODIES", "INITS", "LMResult", "POSE_STAGES", "Residuals", "SOLVERS", "SOLVER_WEIGHTS", "SMPL_BODY_JOINTS", "GMMPosePrior", "Problem", "RefineWeights",
+    "State", "camera_tensor", "default_solver", "default_weights", "initial_state", "load_pose_prior", "loss_terms", "make_fit", "perspective",
     "prior_mean_pose", "procrustes_init", "refine", "residuals", "set_up", "solve_adam", "solve_lm", "solve_staged", "solver_threads",
 ]

@@ -286,7 +286,7 @@ class _Objective:
             torch.mul(v[..., x2 : x2 + 1], W[..., x1, :], out=Jp[:, :, x])
             Jp[:, :, x].addcmul_(v[..., x1 : x1 + 1], W[..., x2, :], value=-1.0)
         if kj.rotation_extra is not None:
-            Jp += s.unsqueeze(-1) * torch.einsum("bkxnj,bnji->bkxni", kj.rotation_extra, W.squeeze(1))
+            Jp += s.view(b, 1, 1, 1, 1) * torch.einsum("bkxnj,bnji->bkxni", kj.rotation_extra, W.squeeze(1))
         if self.S:
             Jx[..., 3 * N : 3 * N + self.S] = s.unsqueeze(-1) * kj.shape
         Jx[..., -4] = skp
