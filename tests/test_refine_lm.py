@@ -219,7 +219,8 @@ def test_converges_on_keypoints_the_body_reaches(anny32):
     adam = refine(fit, X, solver="adam")
     problem = set_up(fit, X, weights=weights)
     assert full.residuals.mean() < 5e-3 and full.residuals.mean() < adam.residuals.mean()
-    assert refine(fit, X).residuals.mean() < 5e-3  # LM's own weights (a stronger pose prior)
+    default = refine(fit, X)  # anny's default: LM with its own weights (a stronger pose prior)
+    assert "LM" in default.method and default.residuals.mean() < 5e-3
     f_lm = sum(loss_terms(problem, full.pose, full.keypoints, full.shape).values())
     f_adam = sum(loss_terms(problem, adam.pose, adam.keypoints, adam.shape).values())
     assert (f_lm <= f_adam + 1e-3).float().mean() >= 0.75, (f_lm, f_adam)
