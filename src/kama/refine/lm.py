@@ -29,7 +29,11 @@ shape. The result is a stationary point of the true objective, A following the s
 Adam's fixed point with A held.
 
 A start at the body's neutral shape (the articulation's) is moved to the shape prior's mean
-before the first iteration (module `solve_lm`); the objective is unchanged.
+before the first iteration (`prior_mean_start`); the objective is unchanged.
+
+`solve_staged` (what `kama.refine.refine` runs) wraps `solve_lm` in three stages: the pose with
+the shape held, then everything, then the pose again; a held-shape iteration is several times
+cheaper and converges in a few steps, the shape is what makes the joint problem slow.
 """
 
 from __future__ import annotations
@@ -66,6 +70,26 @@ def left_jacobian(rotvec: torch.Tensor) -> torch.Tensor:
     K = _hat(rotvec)
     eye = torch.eye(3, dtype=rotvec.dtype, device=rotvec.device)
     return eye + a * K + b * (K @ K)
+
+
+def _cholesky3(M: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) symmetric positive semi-definite -> (..., 3, 3) lower L with L L^T = M, in
+    closed form (a zero pivot, e.g. a keypoint seen only in 2D or not at all, gives a zero
+    column)."""
+    m00, m10, m11 = M[..., 0, 0], M[..., 1, 0], M[..., 1, 1]
+    m20, m21, m22 = M[..., 2, 0], M[..., 2, 1], M[..., 2, 2]
+
+    def inverse(x):
+        return torch.where(x > 0, 1.0 / torch.where(x > 0, x, torch.ones_like(x)), torch.zeros_like(x))
+
+    l00 = m00.clamp_min(0).sqrt()
+    i0 = inverse(l00)
+    l10, l20 = m10 * i0, m20 * i0
+    l11 = (m11 - l10 * l10).clamp_min(0).sqrt()
+    l21 = (m21 - l20 * l10) * inverse(l11)
+    l22 = (m22 - l20 * l20 - l21 * l21).clamp_min(0).sqrt()
+    o = torch.zeros_like(l00)
+    return torch.stack([l00, o, o, l10, l11, o, l20, l21, l22], -1).view(*M.shape)
 
 
 _C1 = [1, 2, 0]  # a x b = a[C1] b[C2] - a[C2] b[C1]
@@ -158,9 +182,7 @@ class _Objective:
         self.optimise_shape = optimise_shape
         self.S = body.num_shape if optimise_shape else 0
         self.P = 3 * N + self.S + 4
-        self.pose0 = start.pose.detach()
-        self.R0 = roma.rotvec_to_rotmat(self.pose0)
-        self.shape0 = start.shape.detach()
+        self.set_start(start)
         dtype, device = body.dtype, body.device
         self.dtype, self.device = dtype, device
         pos = {b: i for i, b in enumerate(self.bone_list)}
@@ -194,6 +216,14 @@ class _Objective:
         self._buffers: dict[str, torch.Tensor] = {}
 
     # ------------------------------------------------------------------ state
+    def set_start(self, start: State) -> None:
+        """The bones that are not moved keep `start`'s rotations (and a held shape its shape);
+        the rest of the set-up depends on the problem alone, so one objective serves the stages
+        of `solve_staged`."""
+        self.pose0 = start.pose.detach()
+        self.R0 = roma.rotvec_to_rotmat(self.pose0)
+        self.shape0 = start.shape.detach()
+
     def pack(self, state: State) -> torch.Tensor:
         parts = [state.pose[:, self.bones].reshape(state.pose.shape[0], -1)]
         if self.S:
@@ -256,37 +286,38 @@ class _Objective:
             torch.mul(v[..., x2 : x2 + 1], W[..., x1, :], out=Jp[:, :, x])
             Jp[:, :, x].addcmul_(v[..., x1 : x1 + 1], W[..., x2, :], value=-1.0)
         if kj.rotation_extra is not None:
-            Jp += s.unsqueeze(-1) * torch.einsum("bkxnj,bnji->bkxni", kj.rotation_extra, W.squeeze(1))
+            Jp += s.view(b, 1, 1, 1, 1) * torch.einsum("bkxnj,bnji->bkxni", kj.rotation_extra, W.squeeze(1))
         if self.S:
             Jx[..., 3 * N : 3 * N + self.S] = s.unsqueeze(-1) * kj.shape
         Jx[..., -4] = skp
         Jx[..., -3:] = self.eye3
 
-        # residual rows: 3 per keypoint in 3D, 2 in 2D (projection's derivative times Jx)
+        # the data rows: 3 per keypoint in 3D (sqrt(w3d c) Jx), 2 in 2D (A Jx, A the weighted
+        # projection's derivative). Their J^T J is sum_k Jx_k^T M_k Jx_k with the 3 x 3
+        # M_k = w3d c_k I + A_k^T A_k, formed as (L_k^T Jx_k)^T (L_k^T Jx_k), L_k M_k's Cholesky
+        # factor: 3 rows per keypoint instead of 5; J^T r = sum_k Jx_k^T q_k with
+        # q_k = sqrt(w3d c_k) r3_k + A_k^T r2_k
         res = keypoint_residuals(sub, xh)
         terms = {k: v.square().sum((1, 2)).double() for k, v in res.items()}
-        n3, n2 = (3 if "3d" in res else 0), (2 if "2d" in res else 0)
-        Jd = self._buffer("Jd", (b, K, n3 + n2, P))
-        r_parts = []
-        if n3:
-            torch.mul(Jx, (p.weights.w3d * sub.c).sqrt()[..., None, None], out=Jd[:, :, :3])
-            r_parts.append(res["3d"])
-        if n2:
+        M = xh.new_zeros(b, K, 3, 3)
+        q = xh.new_zeros(b, K, 3)
+        if "3d" in res:
+            M.diagonal(dim1=-2, dim2=-1).add_((p.weights.w3d * sub.c).unsqueeze(-1))
+            q += (p.weights.w3d * sub.c).sqrt().unsqueeze(-1) * res["3d"]
+        if "2d" in res:
             z = xh[..., 2]
             inv = 1.0 / z.clamp_min(_MIN_DEPTH)
             w2 = (p.weights.w2d * sub.c2).sqrt() * sub.pix_scale.view(b, 1)
             fxy = (w2 * inv).unsqueeze(-1) * sub.cam[:, None, :2]  # (b, K, 2) weighted d u / d (x, y)
             dz = -fxy * xh[..., :2] * (inv * (z >= _MIN_DEPTH)).unsqueeze(-1)  # weighted d u / d z
-            for i in range(2):
-                row = Jd[:, :, n3 + i]
-                torch.mul(Jx[:, :, i], fxy[..., i : i + 1], out=row)
-                row.addcmul_(Jx[:, :, 2], dz[..., i : i + 1])
-            r_parts.append(res["2d"])
-        Jf = Jd.view(b, K * (n3 + n2), P)
-        rd = torch.cat(r_parts, -1).reshape(b, -1, 1)
-        Jt = Jf.transpose(1, 2)
-        H = Jt @ Jf
-        g = (Jt @ rd).squeeze(-1)
+            A = xh.new_zeros(b, K, 2, 3)
+            A[..., 0, 0], A[..., 1, 1], A[..., :, 2] = fxy[..., 0], fxy[..., 1], dz
+            M += A.transpose(-1, -2) @ A
+            q += (A.transpose(-1, -2) @ res["2d"].unsqueeze(-1)).squeeze(-1)
+        Jw = torch.matmul(_cholesky3(M).transpose(-1, -2), Jx, out=self._buffer("Jw", (b, K, 3, P)))
+        Jf = Jw.view(b, 3 * K, P)
+        H = Jf.transpose(1, 2) @ Jf
+        g = (Jx.view(b, 3 * K, P).transpose(1, 2) @ q.view(b, 3 * K, 1)).squeeze(-1)
         sq = sum(terms.values())
         const = torch.zeros_like(sq)
 
@@ -382,6 +413,22 @@ class _SubProblem:
         return self.u is not None
 
 
+def prior_mean_start(problem: Problem, start: State) -> State:
+    """The start with a shape at the body's neutral value (no shape estimate, e.g. the
+    articulation's) moved to the shape prior's mean (within the shape bounds): for anny a far
+    better basin than the neutral 0.5 (age 0.8 there). The other frames are kept."""
+    body = problem.body
+    neutral = (start.shape == body.shape_mean.to(start.shape)).all(1)
+    if not neutral.any():
+        return start
+    mean = problem.shape_mean.to(start.shape)
+    if body.shape_bounds is not None:
+        bounds = body.shape_bounds.to(mean)
+        mean = torch.maximum(torch.minimum(mean, bounds[:, 1]), bounds[:, 0])
+    shape = torch.where(neutral[:, None], mean.expand_as(start.shape), start.shape)
+    return State(start.pose, shape, start.scale, start.translation)
+
+
 def solve_lm(
     problem: Problem,
     start: State,
@@ -392,6 +439,7 @@ def solve_lm(
     shape_refresh: float = 0.1,
     damping: float = 1e-3,
     history: list | None = None,
+    objective: _Objective | None = None,
 ) -> LMResult:
     """Levenberg-Marquardt from `start` for at most `iterations` trial steps per frame.
 
@@ -404,22 +452,19 @@ def solve_lm(
         `shape_tolerance` away (the frame then iterates on; module docstring).
     damping: the initial damping, relative to the diagonal of J^T J.
     history: if a list, the mean of each term over the frames is appended after every iteration.
+    objective: an _Objective of this problem with the same `optimise_shape` to reuse.
     """
-    obj = _Objective(problem, start, optimise_shape)
+    if objective is None:
+        obj = _Objective(problem, start, optimise_shape)
+    else:
+        obj = objective
+        obj.set_start(start)
     B, P, S = problem.batch, obj.P, obj.S
     device = obj.device
     theta = obj.pack(start)
     i0 = 3 * obj.N
     if S:
-        # a start at the body's neutral shape (no shape estimate, e.g. the articulation's) is
-        # moved to the shape prior's mean: a far better basin than anny's 0.5 (age 0.8 there)
-        body = problem.body
-        neutral = (start.shape == body.shape_mean.to(start.shape)).all(1)
-        if neutral.any():
-            mean = problem.shape_mean.to(theta)
-            if body.shape_bounds is not None:
-                mean = torch.maximum(torch.minimum(mean, body.shape_bounds[:, 1].to(mean)), body.shape_bounds[:, 0].to(mean))
-            theta[neutral, i0 : i0 + S] = mean
+        theta[:, i0 : i0 + S] = prior_mean_start(problem, start).shape.to(theta)
     shape_of = (lambda t: t[:, i0 : i0 + S]) if S else None
     model = obj.shape_model(obj.unpack(theta)[1], rates=False)
     # a shape-dependent model (alignments, or non-linear blend coefficients) needs refreshing
@@ -549,4 +594,51 @@ def solve_lm(
     return LMResult(obj.state(theta), used, converged, f)
 
 
-__all__ = ["LMResult", "left_jacobian", "solve_lm", "swing_twist_jacobian"]
+
+
+#: the held-shape stages around the joint one: (iterations before, iterations after)
+POSE_STAGES = (4, 2)
+
+
+def solve_staged(
+    problem: Problem,
+    start: State,
+    iterations: int = 2,
+    optimise_shape: bool = True,
+    pose_stages: tuple[int, int] = POSE_STAGES,
+    history: list | None = None,
+    **options,
+) -> LMResult:
+    """Levenberg-Marquardt in three stages: pose, scale and translation with the shape held
+    (at most pose_stages[0] iterations), then everything (at most `iterations`), then the pose
+    again with the shape held (at most pose_stages[1]). With `optimise_shape` False, one stage
+    of at most `iterations`.
+
+    Why: the shape makes an iteration several times dearer (the shape tangents, anny's bone
+    alignments and their rates, refreshed as the shape moves) and LM's convergence slow (anny's
+    blend weights are piecewise linear: the Gauss-Newton model changes at their kinks and at
+    the bounds); with the shape held LM converges in 3-4 iterations. The first stage brings the
+    pose near its optimum for the start's shape, the joint stage moves the shape (and the pose
+    with it), the last one lets the pose follow the shape's final step. The stages are
+    measured against a single joint solve in BENCHMARKS.md ("Refinement solver").
+
+    Returns the last stage's result (`converged`: whether it met its tolerance), with
+    `iterations` the trial steps of all stages (`options`: solve_lm's).
+    """
+    if not optimise_shape or iterations == 0:
+        return solve_lm(problem, start, iterations, optimise_shape, history=history, **options)
+    state = prior_mean_start(problem, start)
+    used, result = None, None
+    objectives = {}
+    for n, shape in ((pose_stages[0], False), (iterations, True), (pose_stages[1], False)):
+        if n == 0:
+            continue
+        if shape not in objectives:
+            objectives[shape] = _Objective(problem, state, shape)
+        result = solve_lm(problem, state, n, optimise_shape=shape, history=history, objective=objectives[shape], **options)
+        state = result.state
+        used = result.iterations if used is None else used + result.iterations
+    return LMResult(state, used, result.converged, result.objective)
+
+
+__all__ = ["LMResult", "POSE_STAGES", "left_jacobian", "prior_mean_start", "solve_lm", "solve_staged", "swing_twist_jacobian"]
