@@ -459,7 +459,7 @@ def fit_people(
     focal: float | None = None,
     camera=None,
     refine: bool = True,
-    iterations: int = 100,
+    iterations: int | None = None,
     body="anny",
     device: str = "cpu",
     model_path: str | None = None,

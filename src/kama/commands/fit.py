@@ -42,7 +42,7 @@ from kama.io.keypoint_chunks import open_keypoints
 from kama.io.params import FitWriter, load_params, write_json
 from kama.io.staging import check_output_folder, staged_folder
 from kama.keypoints import keypoint_sets
-from kama.refine import DEFAULT_ITERATIONS, refine
+from kama.refine import refine
 from kama.sequence import DEFAULT_ITERATIONS as SEQUENCE_ITERATIONS, SMOOTHINGS, fit_sequence
 
 MAX_JSON_FRAMES = 1000  # params.json beside params.npz up to this many frames
@@ -193,10 +193,11 @@ def _fit_all(args, source, body, kset, n_mesh, tmp: pathlib.Path) -> dict:
     return stats
 
 
-def _iterations(args) -> int:
+def _iterations(args) -> int | None:
+    """--iterations, else the sequence fit's steps per chunk, else None (the solver's own default)."""
     if args.iterations is not None:
         return args.iterations
-    return SEQUENCE_ITERATIONS[args.smoothing] if args.sequence else DEFAULT_ITERATIONS["adam"]
+    return SEQUENCE_ITERATIONS[args.smoothing] if args.sequence else None
 
 
 def _fit_sequence(args, source, body, kset, n_mesh, tmp: pathlib.Path) -> dict:
