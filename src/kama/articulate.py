@@ -251,6 +251,7 @@ def articulate(
     remove_twist: bool = True,
     twist: TwistMode = "hinge",
     chunk_size: int = 16384,
+    shape=None,
 ) -> Fit:
     """Closed-form fit of a body to 3D keypoints (KAMA section 2).
 
@@ -269,8 +270,12 @@ def articulate(
             twist about any limb: the paper's removal, recomputed against final parents) or
             "local" (the paper's literal order). BENCHMARKS.md compares them.
         chunk_size: frames per batch; longer inputs are processed chunk by chunk.
+        shape: None (the body's mean shape) or the body's shape parameters, (S,) for every
+            frame or (B, S) per frame: the articulation then uses that body's rest keypoints,
+            bone alignments and keypoint moments. Frames sharing a shape share that work (the
+            mean shape's is computed once per body).
     Returns:
-        Fit with pose (B, J, 3), shape (B, S) (the mean), scale (B,), translation (B, 3),
+        Fit with pose (B, J, 3), shape (B, S) (the given shape, else the mean), scale (B,), translation (B, 3),
         keypoints (B, K, 3) of the fitted body, residuals (B, K) (metres; NaN where missing),
         and status: None when every frame was fitted, else one string per frame, "ok" or
         "failed: <reason>". A frame fails when it has fewer than MIN_VALID_KEYPOINTS (3) valid
@@ -284,7 +289,8 @@ def articulate(
         InputError: keypoints not (B, K, 3) real numbers, no frames, an infinite value, a
             coordinate beyond MAX_COORDINATE_M (1e5 m), a frame spanning more than MAX_SPAN_M
             (4 m: wrong units), confidences outside [0, 1] or NaN, no valid keypoint in any
-            frame, or a bad `twist` / `chunk_size`.
+            frame, a bad `twist` / `chunk_size`, or a shape that is not (S,) / (B, S) finite
+            real numbers.
         KeyError: an unknown keypoint set.
     """
     body = load_body() if body is None else load_body(body) if isinstance(body, str) else body
@@ -297,10 +303,12 @@ def articulate(
     x, c, valid = prepare_keypoints(keypoints, confidence, kp.num_keypoints, body)
     plan = _plan(body, keypoint_set)
     B = x.shape[0]
+    shape_t = None if shape is None else prepare_shape(shape, B, body)
     parts, problems = [], []
     for start in range(0, B, chunk_size):
         sl = slice(start, start + chunk_size)
-        *part, why = _articulate_chunk(body, plan, keypoint_set, x[sl], c[sl], valid[sl], mode)
+        rest, terms = _rest_for(body, plan, keypoint_set, None if shape_t is None else shape_t[sl])
+        *part, why = _articulate_chunk(body, plan, keypoint_set, x[sl], c[sl], valid[sl], mode, rest, terms)
         parts.append(part)
         problems.extend((start + i, reason) for i, reason in why)
     if len(parts) == 1:
@@ -320,7 +328,7 @@ def articulate(
         body=body,
         keypoint_set=keypoint_set,
         pose=pose,
-        shape=body.mean_shape(B),
+        shape=body.mean_shape(B) if shape_t is None else shape_t.expand(B, -1).clone(),
         scale=scale,
         translation=trans,
         keypoints=fitted,
@@ -331,6 +339,37 @@ def articulate(
         twist=mode,
         status=status,
     )
+
+
+def prepare_shape(shape, batch_size: int, body: SkinnedBody) -> torch.Tensor:
+    """Validate shape parameters for `articulate`: (1, S) or (B, S) in the body's dtype and device."""
+    s = _as_real_tensor(shape, "shape")
+    S = body.num_shape
+    if s.dim() == 1:
+        s = s.unsqueeze(0)
+    if s.dim() != 2 or s.shape[1] != S or s.shape[0] not in (1, batch_size):
+        raise InputError(f"shape must be ({S},) or (B, {S}) with B = {batch_size}, got {tuple(s.shape)}")
+    if not torch.isfinite(s).all():
+        f = int(torch.nonzero(~torch.isfinite(s).all(1))[0])
+        raise InputError(f"shape has a non-finite value in row {f}")
+    return s.to(device=body.device, dtype=body.dtype)
+
+
+def _rest_for(body: SkinnedBody, plan: _Plan, keypoint_set: str, shape: torch.Tensor | None):
+    """Rest keypoints (Bs, K, 3) and reduced-model terms (None for the mean shape) of the frames'
+    shapes; Bs is 1 when every frame has the same body. Distinct shapes are computed once."""
+    if shape is None:
+        return plan.rest.unsqueeze(0), None
+    with torch.no_grad():
+        uniq, inverse = (shape, None) if shape.shape[0] == 1 else torch.unique(shape, dim=0, return_inverse=True)
+        if uniq.shape[0] == 1:
+            inverse = None
+        e, beta, h0 = body.reduced_shape_terms(plan.active, uniq, keypoint_set)
+        eye = torch.eye(3, dtype=body.dtype, device=body.device).expand(uniq.shape[0], len(plan.active), 3, 3)
+        rest = body.reduced_keypoints(plan.active, eye, keypoint_set, terms=(e, beta, h0))
+    if inverse is not None:
+        rest, e, beta, h0 = rest[inverse], e[inverse], beta[inverse], h0[inverse]
+    return rest, (e, beta, h0)
 
 
 @dataclass
@@ -346,7 +385,7 @@ class _Level:
     multi_parent: torch.Tensor  # (n2,)
     hinge_pos: torch.Tensor  # (nh,) positions in one_k of keypoints heading a hinge limb
     hinge_grandchild: torch.Tensor  # (nh,) the keypoint past the hinge (wrist, ankle)
-    hinge_axis: torch.Tensor  # (nh, 3) the hinge axis at rest (zero pose), unit
+    hinge_bend: torch.Tensor  # (nh, 3) the direction each hinge bends its bone toward (rest frame)
 
 
 def _levels(plan: _Plan, K: int) -> list[_Level]:
@@ -369,19 +408,16 @@ def _levels(plan: _Plan, K: int) -> list[_Level]:
             nbr.append(row + [K] * (width - len(row)))
             kids.append([i >= len(row) - len(plan.children[k]) and i < len(row) for i in range(width)])
         par = lambda k: plan.parents[k] if plan.parents[k] >= 0 else K  # noqa: E731
-        hpos, hgc, haxis = [], [], []
+        hpos, hgc, hbend = [], [], []
         for i, k in enumerate(one):
             if k in plan.hinges:
                 child, bend = plan.hinges[k]
                 grandchildren = plan.children[child]
                 if len(grandchildren) != 1:
                     continue
-                bone = plan.rest[child] - plan.rest[k]
-                bend = torch.as_tensor(bend, dtype=bone.dtype)
-                axis = torch.linalg.cross(bone, bend)  # flexion turns the next bone toward `bend`
                 hpos.append(i)
                 hgc.append(grandchildren[0])
-                haxis.append(axis / axis.norm())
+                hbend.append(bend)  # flexion turns the next bone toward it: axis = bone x bend
         levels.append(
             _Level(
                 one_k=torch.tensor(one, dtype=torch.long),
@@ -393,7 +429,7 @@ def _levels(plan: _Plan, K: int) -> list[_Level]:
                 multi_parent=torch.tensor([par(k) for k in multi], dtype=torch.long),
                 hinge_pos=torch.tensor(hpos, dtype=torch.long),
                 hinge_grandchild=torch.tensor(hgc, dtype=torch.long),
-                hinge_axis=torch.stack(haxis) if haxis else torch.zeros(0, 3),
+                hinge_bend=torch.tensor(hbend, dtype=torch.float64).reshape(-1, 3),
             )
         )
     plan._level_cache = levels
@@ -401,7 +437,7 @@ def _levels(plan: _Plan, K: int) -> list[_Level]:
 
 
 @torch.no_grad()
-def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode):
+def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode, rest, terms=None):
     """One batch of frames. The tree is walked depth by depth; all keypoints of a depth that
     follow the same rule are computed together (a handful of batched operations per depth)."""
     B, K = c.shape
@@ -409,8 +445,8 @@ def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode):
     # a padding slot K: the identity rotation for roots' parents, a weightless dummy point
     pad = lambda t, v: torch.cat([t, torch.full_like(t[:, :1], v)], 1)  # noqa: E731
     xp, cp, vp = pad(x, 0.0), pad(c, 0.0), pad(valid, False)
-    rest = plan.rest.to(device=device, dtype=dtype)
-    rest = torch.cat([rest, torch.zeros_like(rest[:1])])
+    rest = rest.to(device=device, dtype=dtype)  # (B or 1, K, 3)
+    rest = torch.cat([rest, torch.zeros_like(rest[:, :1])], 1)
     eye = torch.eye(3, dtype=dtype, device=device)
     G_final = eye.repeat(B, K + 1, 1, 1)  # twist-free global rotations
     G_raw = G_final.clone()  # raw estimates (twist="local")
@@ -420,25 +456,25 @@ def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode):
         if len(lev.one_k):
             k, ch, p = lev.one_k.to(device), lev.one_child.to(device), lev.one_parent.to(device)
             ok = vp[:, k] & vp[:, ch]
-            v_rest = (rest[ch] - rest[k]).expand(B, -1, 3)
+            v_rest = (rest[:, ch] - rest[:, k]).expand(B, -1, 3)
             one_mode = "top-down" if mode == "hinge" else mode
             R_loc, G, G_r = _one_child(one_mode, v_rest, xp[:, ch] - xp[:, k], ok, G_final[:, p], G_raw[:, p])
             if mode == "hinge" and len(lev.hinge_pos):
-                R_loc, G = _hinge_twist(lev, R_loc, G, G_final[:, p], v_rest, xp, vp, k, ch, device, dtype)
+                R_loc, G = _hinge_twist(lev, R_loc, G, G_final[:, p], v_rest, xp, vp, k, ch, device, dtype, rest)
                 G_r = G
             G_final[:, k], G_raw[:, k], L[:, k] = G, G_r, R_loc
         if len(lev.multi_k):
             k, nbr, p = lev.multi_k.to(device), lev.multi_nbr.to(device), lev.multi_parent.to(device)
             kids = lev.multi_kids.to(device)
             Gp, Gp_raw = G_final[:, p], G_raw[:, p]
-            theta, rank_ok = weighted_kabsch(rest[nbr].expand(B, -1, -1, 3), xp[:, nbr], cp[:, nbr])
+            theta, rank_ok = weighted_kabsch(rest[:, nbr].expand(B, -1, -1, 3), xp[:, nbr], cp[:, nbr])
             G, G_r = theta, theta
             if not rank_ok.all():
                 # where the neighbourhood does not fix a rotation: one-child rule on the mean child
                 wk = cp[:, nbr] * kids * vp[:, k].unsqueeze(-1)
                 wsum = wk.sum(-1, keepdim=True)
                 v_obs = ((xp[:, nbr] - xp[:, k].unsqueeze(2)) * wk.unsqueeze(-1)).sum(2) / wsum.clamp_min(1e-12)
-                v_rest = ((rest[nbr] - rest[k].unsqueeze(1)).unsqueeze(0) * wk.unsqueeze(-1)).sum(2) / wsum.clamp_min(1e-12)
+                v_rest = ((rest[:, nbr] - rest[:, k].unsqueeze(2)) * wk.unsqueeze(-1)).sum(2) / wsum.clamp_min(1e-12)
                 one_mode = mode if mode != "local" else "top-down"
                 _, G1, G1r = _one_child(one_mode, v_rest, v_obs, wsum.squeeze(-1) > 0, Gp, Gp_raw)
                 use_k = rank_ok[..., None, None]
@@ -453,14 +489,14 @@ def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode):
     pose = torch.zeros(B, body.num_joints, 3, dtype=dtype, device=device)
     pose[:, bones] = frac.unsqueeze(-1) * rv
     R_act = roma.rotvec_to_rotmat(pose[:, plan.active])
-    model_kp = body.reduced_keypoints(plan.active, R_act, keypoint_set)
+    model_kp = body.reduced_keypoints(plan.active, R_act, keypoint_set, terms=terms)
     scale, trans = similarity_fit(model_kp, x, c)
     problems = _frame_problems(x, valid, scale)
     if problems:
         # refused frames: the rest body at its own size over the observed points' centroid
         bad = torch.zeros(B, dtype=torch.bool, device=device)
         bad[[i for i, _ in problems]] = True
-        rest_kp = rest[:K].expand(B, K, 3)
+        rest_kp = rest[:, :K].expand(B, K, 3)
         w = c / c.sum(1, keepdim=True).clamp_min(MIN_CONFIDENCE)
         t_rest = ((x - rest_kp) * w.unsqueeze(-1)).sum(1)
         pose = torch.where(bad.view(B, 1, 1), torch.zeros_like(pose), pose)
@@ -507,7 +543,7 @@ def _frame_problems(x, valid, scale) -> list[tuple[int, str]]:
     return problems
 
 
-def _hinge_twist(lev, R_loc, G, Gp, v_rest, xp, vp, k, ch, device, dtype, min_bend_deg=15.0, max_twist_deg=120.0):
+def _hinge_twist(lev, R_loc, G, Gp, v_rest, xp, vp, k, ch, device, dtype, rest, min_bend_deg=15.0, max_twist_deg=120.0):
     """Twist the limbs that head a hinge (upper arm, thigh) so the hinge (elbow, knee) bends
     about its own axis.
 
@@ -520,7 +556,9 @@ def _hinge_twist(lev, R_loc, G, Gp, v_rest, xp, vp, k, ch, device, dtype, min_be
     """
     pos = lev.hinge_pos.to(device)
     kk, cc, gg = k[pos], ch[pos], lev.hinge_grandchild.to(device)
-    axis_rest = lev.hinge_axis.to(device=device, dtype=dtype)
+    bone = rest[:, cc] - rest[:, kk]  # the hinge axes of the frames' own rest bodies
+    axis_rest = torch.linalg.cross(bone, lev.hinge_bend.to(device=device, dtype=dtype).expand_as(bone))
+    axis_rest = axis_rest / axis_rest.norm(dim=-1, keepdim=True)
     Gh = G[:, pos]
     a = (Gh @ axis_rest.unsqueeze(-1)).squeeze(-1)  # hinge axis after the swing (world)
     b = (Gh @ v_rest[:, pos].unsqueeze(-1)).squeeze(-1)

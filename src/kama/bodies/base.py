@@ -618,7 +618,9 @@ class SkinnedBody(torch.nn.Module):
         return max(sizes) if sizes else 1
 
     # ------------------------------------------------- reduced keypoint model
-    def reduced_keypoints(self, active: Sequence[int], rotations: torch.Tensor, keypoint_set: str = "kama26") -> torch.Tensor:
+    def reduced_keypoints(
+        self, active: Sequence[int], rotations: torch.Tensor, keypoint_set: str = "kama26", terms=None
+    ) -> torch.Tensor:
         """Keypoints of the mean-shape body when only the `active` bones rotate (exact).
 
         Every other bone keeps zero rotation, so it moves rigidly with its nearest active
@@ -629,6 +631,8 @@ class SkinnedBody(torch.nn.Module):
         Args:
             active: bone indices that rotate (the root is always included).
             rotations: (B, len(active), 3, 3) their parent-relative rotations, in `active` order.
+            terms: None for the mean shape, or `reduced_shape_terms(active, shape, keypoint_set)`
+                of B (or 1) shapes: the same reduction for those shapes.
         Returns:
             (B, K, 3) keypoints (before scale and translation).
         """
@@ -636,6 +640,9 @@ class SkinnedBody(torch.nn.Module):
         order, qpos, e, alpha, beta, h0, pos_of = plan
         B = rotations.shape[0]
         R = rotations[:, pos_of]  # into the plan's topological order
+        if terms is not None:
+            e, beta, h0 = terms  # (B, A, 3), (B, K, A, 3), (B, 3)
+            e = e.transpose(0, 1)  # (A, B, 3): e[i] broadcasts over the batch as above
         G = [None] * len(order)
         P = [None] * len(order)
         for i in range(len(order)):
@@ -648,9 +655,85 @@ class SkinnedBody(torch.nn.Module):
                 P[i] = P[q] + (G[q] @ e[i].unsqueeze(-1)).squeeze(-1)
         Gs = torch.stack(G, 1)  # (B, A, 3, 3)
         Ps = torch.stack(P, 1)  # (B, A, 3)
+        if terms is not None:
+            return alpha @ Ps + torch.einsum("baxy,bkay->bkx", Gs, beta.expand(B, -1, -1, -1))
         # sum_a alpha_ka P_a + G_a beta_ka, as two matrix products
         rotated = Gs.permute(0, 2, 1, 3).reshape(B, 3, -1) @ beta.permute(1, 2, 0).reshape(-1, beta.shape[0])
         return alpha @ Ps + rotated.transpose(1, 2)
+
+    def reduced_shape_terms(self, active: Sequence[int], shape: torch.Tensor, keypoint_set: str = "kama26"):
+        """The shape-dependent parts (e, beta, h0) of `reduced_keypoints`' plan for (B, S) shapes.
+
+        The same folding as for the mean shape (`_reduced_plan`), batched: with each shape's rest
+        joints h, bone alignments A and keypoint moments m, a passive bone c moves with its
+        nearest active ancestor q(c), offset by e_c (the sum of A_off d along the path q -> c), and
+        its moments fold into q's: beta_kq += a_kc e_c + A_c m_kc. Returns e (B, A, 3), beta
+        (B, K, A, 3) and h0 (B, 3), A the active bones in the plan's order.
+        """
+        order = self._reduced_plan(tuple(int(a) for a in active), keypoint_set)[0]
+        sp = self._reduced_shape_plan(tuple(int(a) for a in active), keypoint_set)
+        coeffs, h, A = self.shape_state(shape)
+        B, J = h.shape[:2]
+        if A is None:
+            A = torch.eye(3, dtype=h.dtype, device=h.device).expand(B, J, 3, 3)
+        A_off = A
+        if self.root_offsets_unaligned:
+            A_off = torch.cat([torch.eye(3, dtype=h.dtype, device=h.device).expand(B, 1, 3, 3), A[:, 1:]], 1)
+        par = self._parent_index
+        d = (A_off[:, par] @ (h - h[:, par]).unsqueeze(-1)).squeeze(-1)  # (B, J, 3); d_0 = 0
+        e_all = torch.einsum("cj,bjd->bcd", sp["path"], d)  # (B, J, 3)
+        n_act = len(order)
+        K = sp["K"]
+        beta = torch.einsum("kic,bcd->bkid", sp["a_passive"], e_all)  # (B, K, A, 3)
+        if sp["moments"] is not None:
+            k, c, a, slot = sp["moments"]
+            mom = self._moments[keypoint_set]
+            n = mom["n0"] + torch.einsum("bc,cpd->bpd", coeffs, mom["nS"])  # (B, P, 3)
+            local = n - a[:, None] * h[:, c]
+            Am = (A[:, c] @ local.unsqueeze(-1)).squeeze(-1)  # (B, P, 3)
+            beta = beta.reshape(B, K * n_act, 3).index_add(1, slot, Am).view(B, K, n_act, 3)
+        return e_all[:, sp["order"]], beta, h[:, 0]
+
+    def _reduced_shape_plan(self, active: tuple, keypoint_set: str) -> dict:
+        """Shape-independent index data for `reduced_shape_terms`."""
+        cache = self.__dict__.setdefault("_reduced_plans", {})
+        key = ("shape", active, keypoint_set, self.dtype, str(self.device))
+        if key in cache:
+            return cache[key]
+        J = self.num_joints
+        act = set(active) | {0}
+        order = [j for j in range(J) if j in act]
+        pos = {j: i for i, j in enumerate(order)}
+        group = [0] * J  # the active bone each bone moves with
+        path = torch.zeros(J, J, dtype=torch.float64)  # e_c = sum_j path[c, j] d_j
+        for c in range(J):
+            group[c] = c if c in act else group[self.parents[c]]
+            if c == 0:
+                continue
+            path[c, c] = 1.0
+            p = self.parents[c]
+            if p not in act:
+                path[c] += path[p]
+        K = len(get_keypoint_set(keypoint_set).names)
+        a = torch.zeros(K, J, dtype=torch.float64)
+        moments = None
+        if keypoint_set in self._joint_sets:
+            a[torch.arange(K), self._joint_sets[keypoint_set].cpu()] = 1.0
+        else:
+            mom = self._moments[keypoint_set]
+            k, c = mom["k"].cpu(), mom["c"].cpu()
+            a[k, c] = mom["a"].double().cpu()
+            slot = k * len(order) + torch.tensor([pos[group[int(j)]] for j in c], dtype=torch.long)
+            moments = (mom["k"], mom["c"], mom["a"], slot.to(self.device))
+        a_passive = torch.zeros(K, len(order), J, dtype=torch.float64)
+        for c in range(J):
+            if c not in act:
+                a_passive[:, pos[group[c]], c] = a[:, c]
+        cast = dict(dtype=self.dtype, device=self.device)
+        plan = {"path": path.to(**cast), "a_passive": a_passive.to(**cast), "moments": moments, "K": K,
+                "order": torch.tensor(order, dtype=torch.long, device=self.device)}
+        cache[key] = plan
+        return plan
 
     def _reduced_plan(self, active: tuple, keypoint_set: str):
         cache = self.__dict__.setdefault("_reduced_plans", {})
