@@ -82,6 +82,13 @@ class _Plan:
 
     def drive_index(self, device, dtype):
         """(source keypoint, bone, fraction) of every driven bone, as tensors."""
+        cache = self.__dict__.setdefault("_drive_cache", {})
+        key = (str(device), dtype)
+        if key not in cache:
+            cache[key] = self._drive_index(device, dtype)
+        return cache[key]
+
+    def _drive_index(self, device, dtype):
         rows = [(k, b, f) for k, entries in self.drives.items() for b, f in entries]
         return (
             torch.tensor([r[0] for r in rows], dtype=torch.long, device=device),
@@ -438,8 +445,25 @@ def _levels(plan: _Plan, K: int) -> list[_Level]:
 
 @torch.no_grad()
 def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode, rest, terms=None):
-    """One batch of frames. The tree is walked depth by depth; all keypoints of a depth that
-    follow the same rule are computed together (a handful of batched operations per depth)."""
+    """One batch of frames: local rotations of the driving keypoints, then the body's pose,
+    keypoints, scale and translation. "hinge" and "top-down" take the fused walk
+    (`_walk_fast`); its frames whose neighbourhoods do not fix a rotation, and the other
+    variants, take the general one (`_walk`), which the fused walk reproduces."""
+    src = plan.drive_index(x.device, x.dtype)[0]
+    if _FAST_WALK and mode in ("hinge", "top-down"):
+        L_src, redo = _walk_fast(plan, x, c, valid, mode, rest)
+        if redo is not None:
+            sub = rest if rest.shape[0] == 1 else rest[redo]
+            L_src[redo] = _walk(plan, x[redo], c[redo], valid[redo], mode, sub)[:, src]
+    else:
+        L_src = _walk(plan, x, c, valid, mode, rest)[:, src]
+    return _finish(body, plan, keypoint_set, x, c, valid, L_src, rest, terms)
+
+
+def _walk(plan: _Plan, x, c, valid, mode, rest):
+    """Local rotations (B, K + 1, 3, 3) of every keypoint (slot K: padding). The tree is walked
+    depth by depth; all keypoints of a depth that follow the same rule are computed together
+    (a handful of batched operations per depth)."""
     B, K = c.shape
     dtype, device = x.dtype, x.device
     # a padding slot K: the identity rotation for roots' parents, a weightless dummy point
@@ -481,14 +505,88 @@ def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode, rest, 
                 G, G_r = torch.where(use_k, theta, G1), torch.where(use_k, theta, G1r)
             G_final[:, k], G_raw[:, k] = G, G_r
             L[:, k] = Gp.transpose(-1, -2) @ G
+    return L
 
+
+def _walk_fast(plan: _Plan, x, c, valid, mode, rest):
+    """`_walk` for "hinge" and "top-down", fused: a multi-child keypoint's rotation is the
+    Kabsch fit of its own neighbourhood and depends on no other estimate, so all of them are
+    computed in one batched call up front; only the one-child keypoints (the limbs) follow the
+    tree, one batched step per depth. Returns the local rotations of the driving keypoints
+    (B, n, 3, 3) and the frames (index tensor, or None) where a neighbourhood did not fix a
+    rotation, which `_walk` redoes with its fallback."""
+    B, K = c.shape
+    dtype, device = x.dtype, x.device
+    fp = _fast_plan(plan, K, device)
+    xp = torch.cat([x, x.new_zeros(B, 1, 3)], 1)
+    cp = torch.cat([c, c.new_zeros(B, 1)], 1)
+    vp = torch.cat([valid, valid.new_zeros(B, 1)], 1)
+    rest = rest.to(device=device, dtype=dtype)
+    rest = torch.cat([rest, rest.new_zeros(rest.shape[0], 1, 3)], 1)
+    nbr = fp["multi_nbr"]
+    kabsch = _kabsch if B * nbr.shape[0] >= _KABSCH_MIN_BATCH else weighted_kabsch
+    theta, rank_ok = kabsch(rest[:, nbr].expand(B, -1, -1, -1), xp[:, nbr], cp[:, nbr])
+    G = torch.eye(3, dtype=dtype, device=device).repeat(B, K + 1, 1, 1)
+    G[:, fp["multi_k"]] = theta
+    for lev, (k, ch, p) in zip(fp["levels"], fp["one"]):
+        Gp = G[:, p]
+        v_rest = (rest[:, ch] - rest[:, k]).expand(B, -1, 3)
+        v_obs = (Gp.transpose(-1, -2) @ (xp[:, ch] - xp[:, k]).unsqueeze(-1)).squeeze(-1)
+        R_loc = _minimal_rotation(v_rest, v_obs)
+        ok = (vp[:, k] & vp[:, ch])[..., None, None]
+        R_loc = torch.where(ok, R_loc, torch.eye(3, dtype=dtype, device=device))
+        if mode == "hinge" and len(lev.hinge_pos):
+            R_loc, Gk = _hinge_twist(lev, R_loc, Gp @ R_loc, Gp, v_rest, xp, vp, k, ch, device, dtype, rest)
+        else:
+            Gk = Gp @ R_loc
+        G[:, k] = Gk
+    L_src = G[:, fp["src_parent"]].transpose(-1, -2) @ G[:, fp["src"]]
+    if fp["src_leaf"] is not None:  # keypoints without children keep no rotation of their own
+        L_src = torch.where(fp["src_leaf"], torch.eye(3, dtype=dtype, device=device), L_src)
+    L_src = L_src[:, fp["src_row"]]
+    redo = None if bool(rank_ok.all()) else torch.nonzero(~rank_ok.all(1)).squeeze(1)
+    return L_src, redo
+
+
+def _fast_plan(plan: _Plan, K: int, device) -> dict:
+    """Index tensors of `_walk_fast` (per plan and device, computed once)."""
+    cache = plan.__dict__.setdefault("_fast_cache", {})
+    key = str(device)
+    if key not in cache:
+        levels = [lev for lev in _levels(plan, K) if len(lev.one_k)]
+        multi = [lev for lev in _levels(plan, K) if len(lev.multi_k)]
+        src, src_row = torch.unique(plan.drive_index(device, torch.float64)[0], return_inverse=True)
+        parent = torch.tensor([p if p >= 0 else K for p in plan.parents] + [K], dtype=torch.long)
+        leaf = torch.tensor([not plan.children[k] for k in src.tolist()])
+        cache[key] = {
+            "multi_k": torch.cat([lev.multi_k for lev in multi]).to(device),
+            "multi_nbr": torch.cat([_pad_columns(lev.multi_nbr, K, max(m.multi_nbr.shape[1] for m in multi)) for lev in multi]).to(device),
+            "levels": levels,
+            "one": [(lev.one_k.to(device), lev.one_child.to(device), lev.one_parent.to(device)) for lev in levels],
+            "src": src,
+            "src_row": src_row,
+            "src_parent": parent.to(device)[src],
+            "src_leaf": leaf[:, None, None].to(device) if leaf.any() else None,
+        }
+    return cache[key]
+
+
+def _pad_columns(index: torch.Tensor, fill: int, width: int) -> torch.Tensor:
+    return torch.cat([index, index.new_full((index.shape[0], width - index.shape[1]), fill)], 1)
+
+
+def _finish(body, plan: _Plan, keypoint_set, x, c, valid, L_src, rest, terms):
+    """Local rotations of the driving keypoints (B, n, 3, 3) -> pose, scale, translation,
+    fitted keypoints and the refused frames."""
+    B, K = c.shape
+    dtype, device = x.dtype, x.device
     # local rotations -> body bones; only the driven bones rotate, so the body's keypoints come
     # from its reduced model over those bones (exact, see SkinnedBody.reduced_keypoints)
-    src, bones, frac = plan.drive_index(device, dtype)
-    rv = roma.rotmat_to_rotvec(L[:, src])  # (B, n, 3)
+    _, bones, frac = plan.drive_index(device, dtype)
+    rv = _rotmat_to_rotvec(L_src)  # (B, n, 3)
     pose = torch.zeros(B, body.num_joints, 3, dtype=dtype, device=device)
     pose[:, bones] = frac.unsqueeze(-1) * rv
-    R_act = roma.rotvec_to_rotmat(pose[:, plan.active])
+    R_act = _rotvec_to_rotmat(pose[:, plan.active])
     model_kp = body.reduced_keypoints(plan.active, R_act, keypoint_set, terms=terms)
     scale, trans = similarity_fit(model_kp, x, c)
     problems = _frame_problems(x, valid, scale)
@@ -496,7 +594,7 @@ def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode, rest, 
         # refused frames: the rest body at its own size over the observed points' centroid
         bad = torch.zeros(B, dtype=torch.bool, device=device)
         bad[[i for i, _ in problems]] = True
-        rest_kp = rest[:, :K].expand(B, K, 3)
+        rest_kp = rest[:, :K].to(dtype).expand(B, K, 3)
         w = c / c.sum(1, keepdim=True).clamp_min(MIN_CONFIDENCE)
         t_rest = ((x - rest_kp) * w.unsqueeze(-1)).sum(1)
         pose = torch.where(bad.view(B, 1, 1), torch.zeros_like(pose), pose)
@@ -507,18 +605,203 @@ def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode, rest, 
     return pose, scale, trans, fitted, problems
 
 
+#: the fused walk's Kabsch (`_kabsch`) pays off from this many neighbourhoods per call; below,
+#: one batched SVD is fewer operations
+_KABSCH_MIN_BATCH = 64
+#: tests set this False to compare the fused walk with the general one
+_FAST_WALK = True
+
+
+# ---------------------------------------------------------------- fused rotation math
+# The batched paths below replace generic library calls whose cost at thousands of frames is
+# dominated by many small kernels (roma's rotation-vector maps, the 3x3 SVD); each is exact
+# (the same rotation to float rounding) and tested against the generic form.
+
+_HAT = torch.zeros(3, 9, dtype=torch.float64)  # w @ _HAT = [w]x, flattened row-major
+for _i, (_r, _c, _s) in enumerate(((2, 1, 1.0), (1, 2, -1.0), (0, 2, 1.0), (2, 0, -1.0), (1, 0, 1.0), (0, 1, -1.0))):
+    _HAT[_i // 2, 3 * _r + _c] = _s
+_VEE = 0.5 * _HAT.T  # R.flatten @ _VEE = the axial vector of (R - R^T) / 2
+_TRACE = torch.eye(3, dtype=torch.float64).reshape(9, 1)
+_CONSTS: dict = {}
+
+
+def _consts(dtype, device):
+    key = (dtype, str(device))
+    if key not in _CONSTS:
+        cast = dict(dtype=dtype, device=device)
+        _CONSTS[key] = (_HAT.to(**cast), _VEE.to(**cast), _TRACE.to(**cast), torch.eye(3, **cast).reshape(9))
+    return _CONSTS[key]
+
+
+def _rotvec_to_rotmat(w: torch.Tensor) -> torch.Tensor:
+    """(..., 3) rotation vectors -> (..., 3, 3): R = I + a [w]x + b [w]x^2 (Rodrigues), with
+    [w]x^2 = w w^T - |w|^2 I and a, b by their series near zero."""
+    hat, _, _, eye = _consts(w.dtype, w.device)
+    t2 = (w * w).sum(-1, keepdim=True)
+    small = t2 < 1e-6
+    t = t2.clamp_min(1e-12).sqrt()
+    a = torch.where(small, 1.0 - t2 / 6.0, torch.sin(t) / t)
+    b = torch.where(small, 0.5 - t2 / 24.0, (1.0 - torch.cos(t)) / t2.clamp_min(1e-12))
+    R = (1.0 - b * t2) * eye + a * (w @ hat) + b * (w.unsqueeze(-1) * w.unsqueeze(-2)).flatten(-2)
+    return R.unflatten(-1, (3, 3))
+
+
+def _rotmat_to_rotvec(R: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) rotations -> (..., 3) rotation vectors, angle in [0, pi]. The angle comes from
+    atan2(|axial part|, (trace - 1) / 2); near a half turn, where the axial part vanishes, the
+    rows fall back to roma's quaternion route (rare)."""
+    _, vee, tr, _ = _consts(R.dtype, R.device)
+    flat = R.flatten(-2)
+    s = flat @ vee  # sin(angle) * axis
+    c = ((flat @ tr).squeeze(-1) - 1.0) * 0.5
+    n = s.norm(dim=-1)
+    angle = torch.atan2(n, c)
+    factor = torch.where(n > 1e-7, angle / n.clamp_min(1e-30), 1.0 + n * n / 6.0)
+    rv = s * factor.unsqueeze(-1)
+    near_pi = c < -0.9
+    if near_pi.any():
+        rv = torch.where(near_pi.unsqueeze(-1), roma.rotmat_to_rotvec(R), rv)
+    return rv
+
+
+def _minimal_rotation(v_from: torch.Tensor, v_to: torch.Tensor) -> torch.Tensor:
+    """kama.geometry.minimal_rotation in fewer operations (same formula and special cases):
+    R = I + [v]x + [v]x^2 / (1 + c), v = a x b, c = a . b."""
+    hat, _, _, eye = _consts(v_from.dtype, v_from.device)
+    na = v_from.norm(dim=-1, keepdim=True)
+    nb = v_to.norm(dim=-1, keepdim=True)
+    a = v_from / na.clamp_min(1e-9)
+    b = v_to / nb.clamp_min(1e-9)
+    v = torch.linalg.cross(a, b)
+    c = (a * b).sum(-1, keepdim=True)
+    opposite = c < -1.0 + 1e-7
+    k = 1.0 / torch.where(opposite, torch.ones_like(c), 1.0 + c)
+    vv = (v * v).sum(-1, keepdim=True)
+    R = (1.0 - k * vv) * eye + v @ hat + k * (v.unsqueeze(-1) * v.unsqueeze(-2)).flatten(-2)
+    R = R.unflatten(-1, (3, 3))
+    valid = ((na > 1e-9) & (nb > 1e-9)).unsqueeze(-1)
+    if opposite.any():
+        R = torch.where(opposite.unsqueeze(-1), minimal_rotation(v_from, v_to), R)
+    return torch.where(valid, R, eye.view(3, 3))
+
+
+def _kabsch(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor):
+    """kama.geometry.weighted_kabsch without the SVD, for large batches: Horn's quaternion form.
+
+    The rotation is the unit quaternion q maximising q^T N q for Horn's symmetric 4x4 matrix N
+    of the cross-covariance M; N's largest eigenvalue is the largest root of its characteristic
+    polynomial lambda^4 + c2 lambda^2 + c1 lambda + c0, found by Newton's iteration from an
+    upper bound (all roots are real, so Newton from above converges monotonically to it;
+    Theobald 2005), and q is the largest row of adj(N - lambda I), by 2x2 minors. Everything
+    runs in float64 on one (n,) vector per matrix entry: a few hundred elementwise operations
+    instead of a batched LAPACK call per 3x3 matrix.
+    Returns R (..., 3, 3) in the input dtype and rank_ok as weighted_kabsch: the second singular
+    value of M against the first, through the sum of its squared 2x2 minors.
+    """
+    dtype, lead = source.dtype, source.shape[:-2]
+    w = weights.clamp_min(0)
+    wsum = w.sum(-1).clamp_min(1e-9)  # (...)
+    # centring the target suffices: then sum w (s - s_bar) t^T = sum w s t^T
+    t = target - (w.unsqueeze(-2) @ target) / wsum[..., None, None]
+    ws = w.unsqueeze(-1) * source
+    M = (ws.transpose(-1, -2) @ t).double()  # M_ab = sum_i w_i s_ia t_ib
+    sw = ws.sum(-2).double()
+    ga = (ws * source).sum((-1, -2)).double() - (sw * sw).sum(-1) / wsum.double()  # sum w |s - s_bar|^2
+    gb = (w * (t * t).sum(-1)).sum(-1).double()
+    f2 = (M * M).sum((-1, -2)).reshape(-1)
+    MtM = M.transpose(-1, -2) @ M
+    minors2 = 0.5 * (f2 * f2 - (MtM * MtM).sum((-1, -2)).reshape(-1))  # sum of squared 2x2 minors
+    ga, gb = ga.reshape(-1), gb.reshape(-1)
+    xx, xy, xz, yx, yy, yz, zx, zy, zz = M.reshape(-1, 9).T.contiguous()
+    # Horn's N, quaternion order (w, x, y, z); symmetric, entries n_ij
+    n00, n01, n02, n03 = xx + yy + zz, yz - zy, zx - xz, xy - yx
+    n11, n12, n13 = xx - yy - zz, xy + yx, zx + xz
+    n22, n23 = yy - xx - zz, yz + zy
+    n33 = zz - xx - yy
+    det_m = xx * (yy * zz - yz * zy) - xy * (yx * zz - yz * zx) + xz * (yx * zy - yy * zx)
+    c2 = -2.0 * f2
+    c1 = -8.0 * det_m
+    c0 = _det4_sym(n00, n01, n02, n03, n11, n12, n13, n22, n23, n33)
+    # both bound the largest eigenvalue (the second up to the rounding of ga, gb: hence the margin)
+    lam = torch.minimum((3.0 * f2).sqrt(), 0.5 * (ga + gb) * (1.0 + 1e-5) + 1e-30)
+    for i in range(60):
+        l2 = lam * lam
+        p = (l2 + c2) * l2 + c1 * lam + c0
+        dp = (4.0 * l2 + 2.0 * c2) * lam + c1
+        step = p / torch.where(dp > 0, dp, torch.ones_like(dp))
+        lam = lam - step
+        if i % 2 == 1 and bool((step.abs() <= 1e-13 * lam.abs().clamp_min(1e-300)).all()):
+            break
+    q = _top_adjugate_row(n00 - lam, n01, n02, n03, n11 - lam, n12, n13, n22 - lam, n23, n33 - lam)
+    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-300)
+    R = roma.unitquat_to_rotmat(torch.cat([q[..., 1:], q[..., :1]], -1))
+    rank_ok = (minors2 > 1e-12 * f2 * f2) & (f2 > 1e-24)
+    return R.to(dtype).reshape(*lead, 3, 3), rank_ok.reshape(lead)
+
+
+def _minors2(a0, a1, a2, a3, b0, b1, b2, b3):
+    """The six 2x2 minors of rows (a, b) of a 4-column matrix, columns (01, 02, 03, 12, 13, 23)."""
+    return (a0 * b1 - a1 * b0, a0 * b2 - a2 * b0, a0 * b3 - a3 * b0,
+            a1 * b2 - a2 * b1, a1 * b3 - a3 * b1, a2 * b3 - a3 * b2)
+
+
+def _det4_sym(a00, a01, a02, a03, a11, a12, a13, a22, a23, a33):
+    s01, s02, s03, s12, s13, s23 = _minors2(a00, a01, a02, a03, a01, a11, a12, a13)
+    c01, c02, c03, c12, c13, c23 = _minors2(a02, a12, a22, a23, a03, a13, a23, a33)
+    return s01 * c23 - s02 * c13 + s03 * c12 + s12 * c03 - s13 * c02 + s23 * c01
+
+
+def _top_adjugate_row(a00, a01, a02, a03, a11, a12, a13, a22, a23, a33):
+    """(n, 4): the row of largest norm of adj(A), A symmetric 4x4 of rank 3 (its rows span A's
+    null space, which is the wanted eigenvector), from the Laplace expansion by 2x2 minors."""
+    r0, r1, r2, r3 = (a00, a01, a02, a03), (a01, a11, a12, a13), (a02, a12, a22, a23), (a03, a13, a23, a33)
+    s01, s02, s03, s12, s13, s23 = _minors2(*r0, *r1)
+    c01, c02, c03, c12, c13, c23 = _minors2(*r2, *r3)
+    # adj = transposed cofactors; rows 0, 1 from the minors of rows 2, 3 and rows 2, 3 from rows 0, 1
+    adj = torch.stack([
+        torch.stack([r1[1] * c23 - r1[2] * c13 + r1[3] * c12, -r0[1] * c23 + r0[2] * c13 - r0[3] * c12,
+                     r3[1] * s23 - r3[2] * s13 + r3[3] * s12, -r2[1] * s23 + r2[2] * s13 - r2[3] * s12], -1),
+        torch.stack([-r1[0] * c23 + r1[2] * c03 - r1[3] * c02, r0[0] * c23 - r0[2] * c03 + r0[3] * c02,
+                     -r3[0] * s23 + r3[2] * s03 - r3[3] * s02, r2[0] * s23 - r2[2] * s03 + r2[3] * s02], -1),
+        torch.stack([r1[0] * c13 - r1[1] * c03 + r1[3] * c01, -r0[0] * c13 + r0[1] * c03 - r0[3] * c01,
+                     r3[0] * s13 - r3[1] * s03 + r3[3] * s01, -r2[0] * s13 + r2[1] * s03 - r2[3] * s01], -1),
+        torch.stack([-r1[0] * c12 + r1[1] * c02 - r1[2] * c01, r0[0] * c12 - r0[1] * c02 + r0[2] * c01,
+                     -r3[0] * s12 + r3[1] * s02 - r3[2] * s01, r2[0] * s12 - r2[1] * s02 + r2[2] * s01], -1),
+    ], -2)  # (n, 4 (column of adj), 4): adj[:, j, i]; A symmetric, so adj is too
+    best = (adj * adj).sum(-1).argmax(-1, keepdim=True)
+    return torch.take_along_dim(adj, best.unsqueeze(-1), -2).squeeze(-2)
+
+
 def _frame_problems(x, valid, scale) -> list[tuple[int, str]]:
     """(frame, reason) for each frame whose fit is refused (see `articulate`); x (B, K, 3) with
     missing points anywhere, valid (B, K), scale (B,)."""
     n = valid.sum(1)
     w = valid.to(x.dtype).unsqueeze(-1)
-    mean = (x * w).sum(1) / n.clamp_min(1).unsqueeze(-1).to(x.dtype)
+    x = torch.where(valid.unsqueeze(-1), x, torch.zeros_like(x))
+    mean = x.sum(1) / n.clamp_min(1).unsqueeze(-1).to(x.dtype)
     d = (x - mean.unsqueeze(1)) * w
-    lo = torch.where(valid.unsqueeze(-1), x, torch.full_like(x, math.inf)).amin(1)
-    hi = torch.where(valid.unsqueeze(-1), x, torch.full_like(x, -math.inf)).amax(1)
-    span = torch.where(n > 0, (hi - lo).norm(dim=-1), torch.zeros_like(scale))
-    sv = torch.linalg.svdvals(d)  # (B, 3) principal extents of the valid points
-    line = sv[:, 1] <= COLLINEAR_RATIO * sv[:, 0]
+    # principal extents of the valid points, by SVD only where the covariance's invariants allow
+    # a line: sigma2 <= r sigma1 implies sum_{i<j} l_i l_j <= 3 r^2 tr^2 (l = sigma^2); the
+    # SVD of (B, K, 3) point sets would be the costliest step at thousands of frames
+    C = (d.transpose(1, 2) @ d).double()
+    tr = C.diagonal(dim1=1, dim2=2).sum(-1)
+    pair_sum = 0.5 * (tr * tr - (C * C).sum((1, 2)))
+    maybe = pair_sum <= 3.0 * COLLINEAR_RATIO**2 * tr * tr
+    line = torch.zeros_like(maybe)
+    if maybe.any():
+        idx = torch.nonzero(maybe).squeeze(1)
+        sv = torch.linalg.svdvals(d[idx])
+        line[idx] = sv[:, 1] <= COLLINEAR_RATIO * sv[:, 0]
+    # the span (bounding-box diagonal) only where it can be small: every point, and the mean,
+    # lie in the box, so the RMS distance to the mean is at most the span
+    span = torch.full_like(scale, math.inf)
+    small = (tr < MIN_SPAN_M**2 * n.clamp_min(1)) | (n == 0)
+    if small.any():
+        idx = torch.nonzero(small).squeeze(1)
+        v = valid[idx].unsqueeze(-1)
+        lo = torch.where(v, x[idx], torch.full_like(x[idx], math.inf)).amin(1)
+        hi = torch.where(v, x[idx], torch.full_like(x[idx], -math.inf)).amax(1)
+        span[idx] = torch.where(n[idx] > 0, (hi - lo).norm(dim=-1), torch.zeros_like(scale[idx]))
     lo_s, hi_s = SCALE_RANGE
     finite = torch.isfinite(scale)
     suspect = (n < MIN_VALID_KEYPOINTS) | (span < MIN_SPAN_M) | line | ~finite | (scale < lo_s) | (scale > hi_s)
@@ -579,7 +862,7 @@ def _hinge_twist(lev, R_loc, G, Gp, v_rest, xp, vp, k, ch, device, dtype, rest, 
     t = torch.where(keep, t * fade, torch.zeros_like(t))
     # R_loc' = R_loc Rot(v_rest, t): twist about the rest bone axis, then the swing
     n = v_rest[:, pos] / v_rest[:, pos].norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    twist = roma.rotvec_to_rotmat(t.unsqueeze(-1) * n)
+    twist = _rotvec_to_rotmat(t.unsqueeze(-1) * n)
     R_loc, G = R_loc.clone(), G.clone()
     R_loc[:, pos] = R_loc[:, pos] @ twist
     G[:, pos] = Gp[:, pos] @ R_loc[:, pos]
