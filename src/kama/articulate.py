@@ -153,13 +153,14 @@ def prepare_keypoints(keypoints, confidence, num_keypoints: int, body: SkinnedBo
     B, K = x.shape[:2]
     if B == 0:
         raise InputError("keypoints have no frames (shape (0, K, 3)); nothing to fit")
-    # checks run in float64 on the input's own values: a float32 body would turn 1e300 into inf
-    # and 1e-50 into 0 before anything could be said about them (on the CPU for devices
-    # without float64)
+    # checks run on the input's own values, in float64 unless they are float32 already: a
+    # float32 body would turn 1e300 into inf and 1e-50 into 0 before anything could be said
+    # about them (on the CPU for devices without float64)
     check_device = x.device if x.device.type != "mps" else torch.device("cpu")
-    x64 = x.to(device=check_device, dtype=torch.float64)
+    check_dtype = torch.float32 if x.dtype == torch.float32 else torch.float64
+    x64 = x.to(device=check_device, dtype=check_dtype)
     if confidence is None:
-        c64 = torch.ones(B, K, dtype=torch.float64, device=check_device)
+        c64 = torch.ones(B, K, dtype=check_dtype, device=check_device)
     else:
         c64 = _as_real_tensor(confidence, "confidence").to(device=check_device, dtype=torch.float64)
         if single and c64.dim() == 1:
@@ -199,8 +200,10 @@ def prepare_keypoints(keypoints, confidence, num_keypoints: int, body: SkinnedBo
             f"no valid keypoint (finite, confidence >= {MIN_CONFIDENCE:g}) in any of the {B} frame(s){why}: "
             f"need at least {MIN_VALID_KEYPOINTS} per frame"
         )
-    big = torch.where(valid.unsqueeze(-1), x64, torch.full_like(x64, float("nan")))
-    span = (_nanmax(big, 1) - _nanmin(big, 1)).norm(dim=-1)  # (B,)
+    v3 = valid.unsqueeze(-1)
+    hi = torch.where(v3, x64, torch.full_like(x64, -math.inf)).amax(1)
+    lo = torch.where(v3, x64, torch.full_like(x64, math.inf)).amin(1)
+    span = (hi - lo).norm(dim=-1)  # (B,)
     span = torch.where(counts > 0, span, torch.zeros_like(span))  # frames without points: inf - inf
     if (span > MAX_SPAN_M).any():
         f = int(torch.argmax(span))
@@ -240,14 +243,6 @@ def _first(mask: torch.Tensor) -> tuple[int, int]:
     """(frame, keypoint) of the first True in a (B, K) mask."""
     f, k = torch.nonzero(mask)[0].tolist()
     return f, k
-
-
-def _nanmax(x, dim):
-    return torch.where(torch.isnan(x), torch.full_like(x, -math.inf), x).amax(dim)
-
-
-def _nanmin(x, dim):
-    return torch.where(torch.isnan(x), torch.full_like(x, math.inf), x).amin(dim)
 
 
 def articulate(
@@ -525,25 +520,25 @@ def _walk_fast(plan: _Plan, x, c, valid, mode, rest):
     rest = torch.cat([rest, rest.new_zeros(rest.shape[0], 1, 3)], 1)
     nbr = fp["multi_nbr"]
     kabsch = _kabsch if B * nbr.shape[0] >= _KABSCH_MIN_BATCH else weighted_kabsch
-    theta, rank_ok = kabsch(rest[:, nbr].expand(B, -1, -1, -1), xp[:, nbr], cp[:, nbr])
+    theta, rank_ok = kabsch(_take(rest, nbr).expand(B, -1, -1, -1), _take(xp, nbr), _take(cp, nbr))
     G = torch.eye(3, dtype=dtype, device=device).repeat(B, K + 1, 1, 1)
-    G[:, fp["multi_k"]] = theta
+    G.index_copy_(1, fp["multi_k"], theta)
     for lev, (k, ch, p) in zip(fp["levels"], fp["one"]):
-        Gp = G[:, p]
-        v_rest = (rest[:, ch] - rest[:, k]).expand(B, -1, 3)
-        v_obs = (Gp.transpose(-1, -2) @ (xp[:, ch] - xp[:, k]).unsqueeze(-1)).squeeze(-1)
+        Gp = _take(G, p)
+        v_rest = (_take(rest, ch) - _take(rest, k)).expand(B, -1, 3)
+        v_obs = (Gp.transpose(-1, -2) @ (_take(xp, ch) - _take(xp, k)).unsqueeze(-1)).squeeze(-1)
         R_loc = _minimal_rotation(v_rest, v_obs)
-        ok = (vp[:, k] & vp[:, ch])[..., None, None]
+        ok = (_take(vp, k) & _take(vp, ch))[..., None, None]
         R_loc = torch.where(ok, R_loc, torch.eye(3, dtype=dtype, device=device))
         if mode == "hinge" and len(lev.hinge_pos):
             R_loc, Gk = _hinge_twist(lev, R_loc, Gp @ R_loc, Gp, v_rest, xp, vp, k, ch, device, dtype, rest)
         else:
             Gk = Gp @ R_loc
-        G[:, k] = Gk
-    L_src = G[:, fp["src_parent"]].transpose(-1, -2) @ G[:, fp["src"]]
+        G.index_copy_(1, k, Gk)
+    L_src = _take(G, fp["src_parent"]).transpose(-1, -2) @ _take(G, fp["src"])
     if fp["src_leaf"] is not None:  # keypoints without children keep no rotation of their own
         L_src = torch.where(fp["src_leaf"], torch.eye(3, dtype=dtype, device=device), L_src)
-    L_src = L_src[:, fp["src_row"]]
+    L_src = _take(L_src, fp["src_row"])
     redo = None if bool(rank_ok.all()) else torch.nonzero(~rank_ok.all(1)).squeeze(1)
     return L_src, redo
 
@@ -569,6 +564,12 @@ def _fast_plan(plan: _Plan, K: int, device) -> dict:
             "src_leaf": leaf[:, None, None].to(device) if leaf.any() else None,
         }
     return cache[key]
+
+
+def _take(t: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """t[:, index] for an index tensor of any shape (index_select: several times cheaper than
+    advanced indexing for the small index lists of the walk)."""
+    return t.index_select(1, index.reshape(-1)).view(t.shape[0], *index.shape, *t.shape[2:])
 
 
 def _pad_columns(index: torch.Tensor, fill: int, width: int) -> torch.Tensor:
@@ -839,15 +840,16 @@ def _hinge_twist(lev, R_loc, G, Gp, v_rest, xp, vp, k, ch, device, dtype, rest, 
     """
     pos = lev.hinge_pos.to(device)
     kk, cc, gg = k[pos], ch[pos], lev.hinge_grandchild.to(device)
-    bone = rest[:, cc] - rest[:, kk]  # the hinge axes of the frames' own rest bodies
+    bone = _take(rest, cc) - _take(rest, kk)  # the hinge axes of the frames' own rest bodies
     axis_rest = torch.linalg.cross(bone, lev.hinge_bend.to(device=device, dtype=dtype).expand_as(bone))
     axis_rest = axis_rest / axis_rest.norm(dim=-1, keepdim=True)
-    Gh = G[:, pos]
+    Gh = _take(G, pos)
     a = (Gh @ axis_rest.unsqueeze(-1)).squeeze(-1)  # hinge axis after the swing (world)
-    b = (Gh @ v_rest[:, pos].unsqueeze(-1)).squeeze(-1)
+    vr = _take(v_rest, pos)
+    b = (Gh @ vr.unsqueeze(-1)).squeeze(-1)
     b = b / b.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    u = xp[:, gg] - xp[:, cc]
-    ok = vp[:, kk] & vp[:, cc] & vp[:, gg]
+    u = _take(xp, gg) - _take(xp, cc)
+    ok = _take(vp, kk) & _take(vp, cc) & _take(vp, gg)
     bxa = torch.linalg.cross(b, a)
     t = torch.atan2(-(a * u).sum(-1), (bxa * u).sum(-1))
     a_new = torch.cos(t).unsqueeze(-1) * a + torch.sin(t).unsqueeze(-1) * bxa
@@ -861,12 +863,13 @@ def _hinge_twist(lev, R_loc, G, Gp, v_rest, xp, vp, k, ch, device, dtype, rest, 
     keep = ok & (t.abs() <= math.radians(max_twist_deg))
     t = torch.where(keep, t * fade, torch.zeros_like(t))
     # R_loc' = R_loc Rot(v_rest, t): twist about the rest bone axis, then the swing
-    n = v_rest[:, pos] / v_rest[:, pos].norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    n = vr / vr.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     twist = _rotvec_to_rotmat(t.unsqueeze(-1) * n)
-    R_loc, G = R_loc.clone(), G.clone()
-    R_loc[:, pos] = R_loc[:, pos] @ twist
-    G[:, pos] = Gp[:, pos] @ R_loc[:, pos]
-    return R_loc, G
+    R_h = _take(R_loc, pos) @ twist
+    G_h = _take(Gp, pos) @ R_h
+    if len(pos) == R_loc.shape[1]:  # every keypoint of the level heads a hinge limb (pos ascending)
+        return R_h, G_h
+    return R_loc.index_copy(1, pos, R_h), G.index_copy(1, pos, G_h)
 
 
 def _one_child(mode, v_rest, v_obs, ok, Gp, Gp_raw):
