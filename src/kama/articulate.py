@@ -520,7 +520,9 @@ def _walk_fast(plan: _Plan, x, c, valid, mode, rest):
     rest = torch.cat([rest, rest.new_zeros(rest.shape[0], 1, 3)], 1)
     nbr = fp["multi_nbr"]
     kabsch = _kabsch if B * nbr.shape[0] >= _KABSCH_MIN_BATCH else weighted_kabsch
-    theta, rank_ok = kabsch(_take(rest, nbr).expand(B, -1, -1, -1), _take(xp, nbr), _take(cp, nbr))
+    source = _take(rest, nbr)
+    source = source - source.mean(-2, keepdim=True)  # near its centroid: float32 sums keep their digits
+    theta, rank_ok = kabsch(source, _take(xp, nbr), _take(cp, nbr))  # source broadcasts over frames
     G = torch.eye(3, dtype=dtype, device=device).repeat(B, K + 1, 1, 1)
     G.index_copy_(1, fp["multi_k"], theta)
     for lev, (k, ch, p) in zip(fp["levels"], fp["one"]):
@@ -699,16 +701,19 @@ def _kabsch(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor):
     Returns R (..., 3, 3) in the input dtype and rank_ok as weighted_kabsch: the second singular
     value of M against the first, through the sum of its squared 2x2 minors.
     """
-    dtype, lead = source.dtype, source.shape[:-2]
-    w = weights.clamp_min(0)
-    wsum = w.sum(-1).clamp_min(1e-9)  # (...)
+    dtype = target.dtype
+    lead = torch.broadcast_shapes(source.shape[:-2], target.shape[:-2], weights.shape[:-1])
+    # float64 from here: the rank test below must see the covariance of collinear points as
+    # rank one, which float32 sums blur by more than its threshold
+    s, t, w = source.double(), target.double(), weights.double().clamp_min(0)
+    wsum = w.sum(-1)
     # centring the target suffices: then sum w (s - s_bar) t^T = sum w s t^T
-    t = target - (w.unsqueeze(-2) @ target) / wsum[..., None, None]
-    ws = w.unsqueeze(-1) * source
-    M = (ws.transpose(-1, -2) @ t).double()  # M_ab = sum_i w_i s_ia t_ib
-    sw = ws.sum(-2).double()
-    ga = (ws * source).sum((-1, -2)).double() - (sw * sw).sum(-1) / wsum.double()  # sum w |s - s_bar|^2
-    gb = (w * (t * t).sum(-1)).sum(-1).double()
+    t = t - (w.unsqueeze(-2) @ t) / wsum.clamp_min(1e-9)[..., None, None]
+    ws = w.unsqueeze(-1) * s
+    M = ws.transpose(-1, -2) @ t  # M_ab = sum_i w_i s_ia t_ib
+    sw = ws.sum(-2)
+    ga = (ws * s).sum((-1, -2)) - (sw * sw).sum(-1) / wsum.clamp_min(1e-9)  # sum w |s - s_bar|^2
+    gb = (w * (t * t).sum(-1)).sum(-1)
     f2 = (M * M).sum((-1, -2)).reshape(-1)
     MtM = M.transpose(-1, -2) @ M
     minors2 = 0.5 * (f2 * f2 - (MtM * MtM).sum((-1, -2)).reshape(-1))  # sum of squared 2x2 minors

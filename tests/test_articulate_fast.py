@@ -1,0 +1,94 @@
+"""The fused articulation walk and its rotation math against the general forms."""
+
+import importlib
+
+import pytest
+import roma
+import torch
+
+import kama
+from kama.geometry import minimal_rotation, weighted_kabsch
+from kama.synth import random_global, random_pose, random_shape
+
+art = importlib.import_module("kama.articulate")
+
+
+def random_bodies(body, B, seed):
+    g = torch.Generator().manual_seed(seed)
+    pose = random_pose(body, B, g, twist=True, bones="all").to(body.dtype)
+    shape = random_shape(body, B, g).to(body.dtype)
+    root, trans = random_global(B, g)
+    pose[:, 0] = root.to(body.dtype)
+    scale = 0.6 + 0.8 * torch.rand(B, generator=g, dtype=body.dtype)
+    X = body(pose=pose, shape=shape, scale=scale, translation=trans.to(body.dtype), vertices=False).keypoints
+    conf = torch.rand(B, X.shape[1], generator=g, dtype=body.dtype).clamp_min(0.05)
+    conf[torch.rand(B, X.shape[1], generator=g) < 0.08] = 0.0  # some missing keypoints
+    return X, conf, shape
+
+
+def both_walks(monkeypatch, *args, **kwargs):
+    fast = kama.articulate(*args, **kwargs)
+    monkeypatch.setattr(art, "_FAST_WALK", False)
+    general = kama.articulate(*args, **kwargs)
+    monkeypatch.setattr(art, "_FAST_WALK", True)
+    return fast, general
+
+
+@pytest.mark.parametrize("twist", ["hinge", "top-down"])
+def test_fused_walk_equals_general_walk_float64(anny64, monkeypatch, twist):
+    X, conf, shape = random_bodies(anny64, 200, seed=1)
+    names = anny64.keypoint_names()
+    pelvis = [names.index(n) for n in ("mid_hip", "left_hip", "right_hip", "neck")]
+    X[3, pelvis] = X[3, pelvis[0]] + torch.tensor([[0.0, 0, 0], [0.1, 0, 0], [0.2, 0, 0], [0.3, 0, 0]], dtype=torch.float64)
+    conf[5, :] = 0.0
+    conf[5, :4] = 1.0  # a sparse frame: neighbourhoods without a rotation, redone by the general walk
+    for s in (None, shape):
+        fast, general = both_walks(monkeypatch, X, conf, body=anny64, twist=twist, shape=s)
+        assert (fast.pose - general.pose).abs().max() < 1e-9
+        assert (fast.keypoints - general.keypoints).abs().max() < 1e-9
+        assert (fast.scale - general.scale).abs().max() < 1e-9
+        assert (fast.translation - general.translation).abs().max() < 1e-9
+        assert fast.status == general.status
+
+
+def test_fused_walk_equals_general_walk_float32(anny32, monkeypatch):
+    X, conf, _ = random_bodies(anny32, 300, seed=2)
+    fast, general = both_walks(monkeypatch, X, conf, body=anny32)
+    assert (fast.pose - general.pose).abs().max() < 1e-4  # radians
+    assert (fast.keypoints - general.keypoints).abs().max() < 1e-5  # metres
+    assert (fast.scale - general.scale).abs().max() < 1e-5
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-10), (torch.float32, 1e-5)])
+def test_horn_kabsch_equals_svd_kabsch(dtype, tol):
+    g = torch.Generator().manual_seed(0)
+    n = 600
+    src = torch.randn(n, 6, 3, generator=g, dtype=dtype)
+    Q = roma.random_rotmat(n, generator=g, dtype=dtype)
+    tgt = (Q.unsqueeze(1) @ src.unsqueeze(-1)).squeeze(-1) + 0.1 * torch.randn(n, 6, 3, generator=g, dtype=dtype) + 3.0
+    w = torch.rand(n, 6, generator=g, dtype=dtype)
+    src[:40, :, 2] = 0.0  # planar source: rank 2, still a unique rotation
+    tgt[40:60] = -tgt[40:60]  # far from any rotation (reflections)
+    w[60:80, 2:] = 0.0  # two weighted points: no rotation
+    src[80:100] = src[80:100, :1] * torch.arange(6, dtype=dtype).view(1, 6, 1)  # collinear
+    R1, ok1 = weighted_kabsch(src, tgt, w)
+    R2, ok2 = art._kabsch(src, tgt, w)
+    assert torch.equal(ok1, ok2) and not ok1[60:100].any() and ok1[:60].all()
+    assert (R1 - R2)[ok1].abs().max() < tol
+    assert torch.allclose(torch.linalg.det(R2), torch.ones(n, dtype=dtype), atol=10 * tol)
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-12), (torch.float32, 2e-6)])
+def test_rotation_maps_equal_roma(dtype, tol):
+    g = torch.Generator().manual_seed(1)
+    w = torch.randn(500, 3, generator=g, dtype=dtype)
+    w[:10] = 0.0
+    w[10:20] *= 1e-5
+    w[20:40] *= (torch.pi - 1e-3) / w[20:40].norm(dim=-1, keepdim=True)  # near a half turn
+    R = roma.rotvec_to_rotmat(w)
+    assert (art._rotvec_to_rotmat(w) - R).abs().max() < tol
+    assert (art._rotmat_to_rotvec(R) - roma.rotmat_to_rotvec(R)).abs().max() < 10 * tol
+    a, b = torch.randn(500, 3, generator=g, dtype=dtype), torch.randn(500, 3, generator=g, dtype=dtype)
+    b[:5] = -a[:5]  # anti-parallel
+    a[5] = 0.0  # zero length
+    assert (art._minimal_rotation(a, b) - minimal_rotation(a, b)).abs().max() < tol
