@@ -574,6 +574,39 @@ def _take(t: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     return t.index_select(1, index.reshape(-1)).view(t.shape[0], *index.shape, *t.shape[2:])
 
 
+def _finish_plan(plan: _Plan, device, dtype) -> dict:
+    """Where `_finish` finds each active bone's rotation: a row of L_src (whole rotations), the
+    identity slot after them, or one of the fractional exponentials after that."""
+    cache = plan.__dict__.setdefault("_finish_cache", {})
+    key = (str(device), dtype)
+    if key not in cache:
+        rows = [(k, b, f) for k, entries in plan.drives.items() for b, f in entries]
+        n = len(rows)
+        partial: list[tuple[int, float]] = []  # (representative row, fraction) per (keypoint, fraction)
+        seen: dict[tuple[int, float], int] = {}
+        slot = []
+        for a in plan.active:
+            hit = [i for i, (_, b, _) in enumerate(rows) if b == a]
+            if not hit:
+                slot.append(n)  # not driven (the root of a map without one): identity
+                continue
+            i = hit[0]
+            k, _, f = rows[i]
+            if f == 1.0:
+                slot.append(i)
+                continue
+            if (k, f) not in seen:
+                seen[(k, f)] = len(partial)
+                partial.append((i, f))
+            slot.append(n + 1 + seen[(k, f)])
+        cache[key] = {
+            "active_slot": torch.tensor(slot, dtype=torch.long, device=device),
+            "part_rows": torch.tensor([i for i, _ in partial], dtype=torch.long, device=device),
+            "part_frac": torch.tensor([f for _, f in partial], dtype=dtype, device=device).reshape(-1, 1),
+        }
+    return cache[key]
+
+
 def _pad_columns(index: torch.Tensor, fill: int, width: int) -> torch.Tensor:
     return torch.cat([index, index.new_full((index.shape[0], width - index.shape[1]), fill)], 1)
 
@@ -589,7 +622,14 @@ def _finish(body, plan: _Plan, keypoint_set, x, c, valid, L_src, rest, terms):
     rv = _rotmat_to_rotvec(L_src)  # (B, n, 3)
     pose = torch.zeros(B, body.num_joints, 3, dtype=dtype, device=device)
     pose[:, bones] = frac.unsqueeze(-1) * rv
-    R_act = _rotvec_to_rotmat(pose[:, plan.active])
+    # the active bones' rotations: a bone given its keypoint's whole rotation takes the matrix
+    # itself, a fraction of one (spine, neck) the exponential of that fraction (one per keypoint
+    # and fraction, shared by the bones that split it)
+    fin = _finish_plan(plan, device, dtype)
+    parts = [L_src, torch.eye(3, dtype=dtype, device=device).expand(B, 1, 3, 3)]
+    if len(fin["part_rows"]):
+        parts.append(_rotvec_to_rotmat(fin["part_frac"] * _take(rv, fin["part_rows"])))
+    R_act = _take(torch.cat(parts, 1), fin["active_slot"])
     model_kp = body.reduced_keypoints(plan.active, R_act, keypoint_set, terms=terms)
     scale, trans = similarity_fit(model_kp, x, c)
     problems = _frame_problems(x, valid, scale)
