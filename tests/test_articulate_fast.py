@@ -34,8 +34,8 @@ def both_walks(monkeypatch, *args, **kwargs):
     return fast, general
 
 
-@pytest.mark.parametrize("twist", ["hinge", "top-down"])
-def test_fused_walk_equals_general_walk_float64(anny64, monkeypatch, twist):
+@pytest.mark.parametrize("twist,torso", [("hinge", "bend"), ("top-down", "bend"), ("hinge", "rigid")])
+def test_fused_walk_equals_general_walk_float64(anny64, monkeypatch, twist, torso):
     X, conf, shape = random_bodies(anny64, 200, seed=1)
     names = anny64.keypoint_names()
     pelvis = [names.index(n) for n in ("mid_hip", "left_hip", "right_hip", "neck")]
@@ -43,7 +43,7 @@ def test_fused_walk_equals_general_walk_float64(anny64, monkeypatch, twist):
     conf[5, :] = 0.0
     conf[5, :4] = 1.0  # a sparse frame: neighbourhoods without a rotation, redone by the general walk
     for s in (None, shape):
-        fast, general = both_walks(monkeypatch, X, conf, body=anny64, twist=twist, shape=s)
+        fast, general = both_walks(monkeypatch, X, conf, body=anny64, twist=twist, shape=s, torso=torso)
         assert (fast.pose - general.pose).abs().max() < 1e-9
         assert (fast.keypoints - general.keypoints).abs().max() < 1e-9
         assert (fast.scale - general.scale).abs().max() < 1e-9

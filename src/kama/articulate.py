@@ -24,6 +24,14 @@ Twist about one-child bones is undetermined by the keypoints. Four variants:
 - twist="keep" (remove_twist=False): local = theta_parent^-1 theta_k, no removal.
 BENCHMARKS.md compares them. Scale and translation come last, in closed form (eq. 5).
 
+The torso (torso="bend", default; "rigid" the earlier model): besides the thorax rotation that
+the spine bones share, the collar bones turn toward the observed shoulders (see `articulate`).
+
+Speed: "hinge" and "top-down" run a fused walk (`_walk_fast`): every Kabsch fit in one batched
+call (an SVD-free quaternion solver from 64 neighbourhoods up), the limbs one batched step per
+tree depth, rotation maps written out as a few tensor operations; frames whose neighbourhoods
+do not fix a rotation are redone by the general walk (`_walk`), which the tests hold it to.
+
 Everything is batched over frames in torch (a loop over the 26 keypoints, never over frames).
 """
 
@@ -48,6 +56,29 @@ from kama.rigmaps import HINGES, rig_map
 log = logging.getLogger(__name__)
 
 TwistMode = Literal["hinge", "top-down", "local", "keep"]
+TorsoMode = Literal["bend", "rigid"]
+
+# The collar bones, for torso="bend": keypoint (a shoulder, whose parent keypoint is the neck)
+# -> the body bone that carries the shoulder relative to the thorax.
+# Only anny has a measured torso model (BENCHMARKS.md); other bodies keep the rigid torso.
+CLAVICLES: dict[tuple[str, str], dict[str, str]] = {
+    ("anny", "kama26"): {"left_shoulder": "clavicle.L", "right_shoulder": "clavicle.R"},
+}
+# torso="bend" also splits the thorax's rotation (relative to the pelvis) over the spine bones
+# unevenly, more toward the top: fractions 1:3:5:7:9 from the lowest bone up, instead of the
+# rig map's equal fifths (measured against equal, lower-heavy and middle-heavy splits).
+SPINE_BEND: dict[tuple[str, str], dict[str, dict[str, float]]] = {
+    ("anny", "kama26"): {"neck": {f"spine0{5 - i}": (2 * i + 1) / 25 for i in range(5)}},
+}
+# For torso="bend" on these sets: the pelvis keypoint and its (right, left) hip keypoints.
+PELVIS: dict[str, tuple[str, str, str]] = {"kama26": ("mid_hip", "right_hip", "left_hip")}
+#: the share of the neck-to-shoulder turn that the collar bone takes (torso="bend"); measured
+#: in BENCHMARKS.md ("Articulation: the torso": 0.3 to 0.65 are within 0.1 mm, 1.0 is worse)
+CLAVICLE_SHARE = 0.5
+#: the share of the pelvis's forward/backward tilt (about the hip axis) that the pelvis keeps
+#: under torso="bend", the rest going to the spine. Measured: every share below 1 (and 1.25)
+#: is worse, so the pelvis keeps its Kabsch tilt; the hook stays for other keypoint sources.
+PELVIS_TILT_SHARE = 1.0
 
 # A body whose valid keypoints span more than this (metres) is not a human in metres.
 MAX_SPAN_M = 4.0
@@ -79,17 +110,26 @@ class _Plan:
     drives: dict[int, list[tuple[int, float]]]  # keypoint -> [(bone index, fraction)]
     active: list[int]  # the bones that rotate (root first)
     hinges: dict  # keypoint -> (hinge keypoint, bend direction) for twist="hinge"
+    clavicles: dict  # shoulder keypoint -> collar bone, for torso="bend"
+    pelvis: tuple | None  # (pelvis, right hip, left hip) keypoints, for torso="bend"
+    active_bend: list[int]  # `active` with the collar bones
+    drives_bend: dict  # `drives` with the torso="bend" fractions
 
-    def drive_index(self, device, dtype):
-        """(source keypoint, bone, fraction) of every driven bone, as tensors."""
+    def drive_index(self, device, dtype, bend: bool = False):
+        """(source keypoint, bone, fraction) of every driven bone, as tensors (with `bend`, the
+        torso="bend" fractions; the rows are the same)."""
         cache = self.__dict__.setdefault("_drive_cache", {})
-        key = (str(device), dtype)
+        key = (str(device), dtype, bend)
         if key not in cache:
-            cache[key] = self._drive_index(device, dtype)
+            cache[key] = self._drive_index(device, dtype, bend)
         return cache[key]
 
-    def _drive_index(self, device, dtype):
-        rows = [(k, b, f) for k, entries in self.drives.items() for b, f in entries]
+    def rows(self, bend: bool = False) -> list[tuple[int, int, float]]:
+        drives = self.drives_bend if bend else self.drives
+        return [(k, b, f) for k, entries in drives.items() for b, f in entries]
+
+    def _drive_index(self, device, dtype, bend):
+        rows = self.rows(bend)
         return (
             torch.tensor([r[0] for r in rows], dtype=torch.long, device=device),
             torch.tensor([r[1] for r in rows], dtype=torch.long, device=device),
@@ -130,8 +170,23 @@ def _plan(body: SkinnedBody, keypoint_set: str) -> _Plan:
         i += 1
     active = [0] + sorted({b for entries in drives.values() for b, _ in entries} - {0})
     hinges = {kp.index(a): (kp.index(b), bend) for a, (b, bend) in HINGES.get(keypoint_set, {}).items()}
+    clavicles = {}
+    for kp_name, bone in CLAVICLES.get((body.name, keypoint_set), {}).items():
+        k = kp.index(kp_name)
+        if bone in body.joint_names and kp.parents[k] >= 0 and len(children[k]) == 1:
+            clavicles[k] = body.joint_names.index(bone)
+    active_bend = [0] + sorted((set(active) | set(clavicles.values())) - {0})
+    pelvis = tuple(kp.index(n) for n in PELVIS[keypoint_set]) if clavicles and keypoint_set in PELVIS else None
+    drives_bend = {k: list(v) for k, v in drives.items()}
+    for kp_name, bones in SPINE_BEND.get((body.name, keypoint_set), {}).items():
+        k = kp.index(kp_name)
+        names = {body.joint_names[b] for b, _ in drives[k]}
+        if names != set(bones):
+            raise KeyError(f"torso fractions for {body.name}/{keypoint_set} name bones {sorted(bones)}, the rig map {sorted(names)}")
+        drives_bend[k] = [(b, float(bones[body.joint_names[b]])) for b, _ in drives[k]]
     plan = _Plan(order=order, parents=list(kp.parents), children=children, rest=rest, drives=drives,
-                 active=active, hinges=hinges)
+                 active=active, hinges=hinges, clavicles=clavicles, active_bend=active_bend, pelvis=pelvis,
+                 drives_bend=drives_bend)
     _PLANS[key] = plan
     return plan
 
@@ -254,6 +309,7 @@ def articulate(
     twist: TwistMode = "hinge",
     chunk_size: int = 16384,
     shape=None,
+    torso: TorsoMode = "bend",
 ) -> Fit:
     """Closed-form fit of a body to 3D keypoints (KAMA section 2).
 
@@ -276,6 +332,15 @@ def articulate(
             frame or (B, S) per frame: the articulation then uses that body's rest keypoints,
             bone alignments and keypoint moments. Frames sharing a shape share that work (the
             mean shape's is computed once per body).
+        torso: "bend" (default) or "rigid". The thorax's rotation relative to the pelvis (the
+            neck keypoint's Kabsch fit) always goes to the spine bones and the head's to the
+            neck bones; "rigid" splits it evenly and leaves the collar bones at rest, "bend"
+            splits it toward the upper spine (1:3:5:7:9) and turns each collar bone by
+            CLAVICLE_SHARE of the rotation taking the rest neck-to-shoulder direction onto the
+            observed one (the upper arm then hangs from the turned collar). Only bodies and
+            keypoint sets in CLAVICLES (anny with kama26) bend; others, and the twist variants
+            "local" and "keep" (the paper's orders), keep the rigid torso. BENCHMARKS.md
+            ("Articulation: the torso") has the measurement behind the default.
     Returns:
         Fit with pose (B, J, 3), shape (B, S) (the given shape, else the mean), scale (B,), translation (B, 3),
         keypoints (B, K, 3) of the fitted body, residuals (B, K) (metres; NaN where missing),
@@ -299,6 +364,8 @@ def articulate(
     mode: TwistMode = twist if remove_twist else "keep"
     if mode not in ("hinge", "top-down", "local", "keep"):
         raise InputError(f"twist must be 'hinge', 'top-down' or 'local', got {twist!r}")
+    if torso not in ("bend", "rigid"):
+        raise InputError(f"torso must be 'bend' or 'rigid', got {torso!r}")
     if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
         raise InputError(f"chunk_size must be a positive integer, got {chunk_size!r}")
     kp = get_keypoint_set(keypoint_set)
@@ -306,11 +373,12 @@ def articulate(
     plan = _plan(body, keypoint_set)
     B = x.shape[0]
     shape_t = None if shape is None else prepare_shape(shape, B, body)
+    bend = torso == "bend" and bool(plan.clavicles) and mode in ("hinge", "top-down")
     parts, problems = [], []
     for start in range(0, B, chunk_size):
         sl = slice(start, start + chunk_size)
-        rest, terms = _rest_for(body, plan, keypoint_set, None if shape_t is None else shape_t[sl])
-        *part, why = _articulate_chunk(body, plan, keypoint_set, x[sl], c[sl], valid[sl], mode, rest, terms)
+        rest, terms = _rest_for(body, plan, keypoint_set, None if shape_t is None else shape_t[sl], bend)
+        *part, why = _articulate_chunk(body, plan, keypoint_set, x[sl], c[sl], valid[sl], mode, rest, terms, bend)
         parts.append(part)
         problems.extend((start + i, reason) for i, reason in why)
     if len(parts) == 1:
@@ -357,7 +425,7 @@ def prepare_shape(shape, batch_size: int, body: SkinnedBody) -> torch.Tensor:
     return s.to(device=body.device, dtype=body.dtype)
 
 
-def _rest_for(body: SkinnedBody, plan: _Plan, keypoint_set: str, shape: torch.Tensor | None):
+def _rest_for(body: SkinnedBody, plan: _Plan, keypoint_set: str, shape: torch.Tensor | None, bend: bool = False):
     """Rest keypoints (Bs, K, 3) and reduced-model terms (None for the mean shape) of the frames'
     shapes; Bs is 1 when every frame has the same body. Distinct shapes are computed once."""
     if shape is None:
@@ -366,9 +434,10 @@ def _rest_for(body: SkinnedBody, plan: _Plan, keypoint_set: str, shape: torch.Te
         uniq, inverse = (shape, None) if shape.shape[0] == 1 else torch.unique(shape, dim=0, return_inverse=True)
         if uniq.shape[0] == 1:
             inverse = None
-        e, beta, h0 = body.reduced_shape_terms(plan.active, uniq, keypoint_set)
-        eye = torch.eye(3, dtype=body.dtype, device=body.device).expand(uniq.shape[0], len(plan.active), 3, 3)
-        rest = body.reduced_keypoints(plan.active, eye, keypoint_set, terms=(e, beta, h0))
+        active = plan.active_bend if bend else plan.active
+        e, beta, h0 = body.reduced_shape_terms(active, uniq, keypoint_set)
+        eye = torch.eye(3, dtype=body.dtype, device=body.device).expand(uniq.shape[0], len(active), 3, 3)
+        rest = body.reduced_keypoints(active, eye, keypoint_set, terms=(e, beta, h0))
     if inverse is not None:
         rest, e, beta, h0 = rest[inverse], e[inverse], beta[inverse], h0[inverse]
     return rest, (e, beta, h0)
@@ -388,6 +457,8 @@ class _Level:
     hinge_pos: torch.Tensor  # (nh,) positions in one_k of keypoints heading a hinge limb
     hinge_grandchild: torch.Tensor  # (nh,) the keypoint past the hinge (wrist, ankle)
     hinge_bend: torch.Tensor  # (nh, 3) the direction each hinge bends its bone toward (rest frame)
+    clav_pos: torch.Tensor  # (nc,) positions in one_k of shoulders (torso="bend")
+    clav_slot: torch.Tensor  # (nc,) their rows in the walk's collar rotations
 
 
 def _levels(plan: _Plan, K: int) -> list[_Level]:
@@ -432,6 +503,8 @@ def _levels(plan: _Plan, K: int) -> list[_Level]:
                 hinge_pos=torch.tensor(hpos, dtype=torch.long),
                 hinge_grandchild=torch.tensor(hgc, dtype=torch.long),
                 hinge_bend=torch.tensor(hbend, dtype=torch.float64).reshape(-1, 3),
+                clav_pos=torch.tensor([i for i, k in enumerate(one) if k in plan.clavicles], dtype=torch.long),
+                clav_slot=torch.tensor([list(plan.clavicles).index(k) for k in one if k in plan.clavicles], dtype=torch.long),
             )
         )
     plan._level_cache = levels
@@ -439,26 +512,31 @@ def _levels(plan: _Plan, K: int) -> list[_Level]:
 
 
 @torch.no_grad()
-def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode, rest, terms=None):
+def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode, rest, terms=None, bend=False):
     """One batch of frames: local rotations of the driving keypoints, then the body's pose,
     keypoints, scale and translation. "hinge" and "top-down" take the fused walk
     (`_walk_fast`); its frames whose neighbourhoods do not fix a rotation, and the other
     variants, take the general one (`_walk`), which the fused walk reproduces."""
     src = plan.drive_index(x.device, x.dtype)[0]
     if _FAST_WALK and mode in ("hinge", "top-down"):
-        L_src, redo = _walk_fast(plan, x, c, valid, mode, rest)
+        L_src, L_clav, redo = _walk_fast(plan, x, c, valid, mode, rest, bend)
         if redo is not None:
             sub = rest if rest.shape[0] == 1 else rest[redo]
-            L_src[redo] = _walk(plan, x[redo], c[redo], valid[redo], mode, sub)[:, src]
+            L_sub, clav_sub = _walk(plan, x[redo], c[redo], valid[redo], mode, sub, bend)
+            L_src[redo] = L_sub[:, src]
+            if bend:
+                L_clav[redo] = clav_sub
     else:
-        L_src = _walk(plan, x, c, valid, mode, rest)[:, src]
-    return _finish(body, plan, keypoint_set, x, c, valid, L_src, rest, terms)
+        L, L_clav = _walk(plan, x, c, valid, mode, rest, bend)
+        L_src = L[:, src]
+    return _finish(body, plan, keypoint_set, x, c, valid, L_src, rest, terms, L_clav)
 
 
-def _walk(plan: _Plan, x, c, valid, mode, rest):
-    """Local rotations (B, K + 1, 3, 3) of every keypoint (slot K: padding). The tree is walked
-    depth by depth; all keypoints of a depth that follow the same rule are computed together
-    (a handful of batched operations per depth)."""
+def _walk(plan: _Plan, x, c, valid, mode, rest, bend=False):
+    """Local rotations (B, K + 1, 3, 3) of every keypoint (slot K: padding), and with `bend` the
+    collar bones' (B, nc, 3, 3) (else None). The tree is walked depth by depth; all keypoints
+    of a depth that follow the same rule are computed together (a handful of batched
+    operations per depth)."""
     B, K = c.shape
     dtype, device = x.dtype, x.device
     # a padding slot K: the identity rotation for roots' parents, a weightless dummy point
@@ -470,6 +548,7 @@ def _walk(plan: _Plan, x, c, valid, mode, rest):
     G_final = eye.repeat(B, K + 1, 1, 1)  # twist-free global rotations
     G_raw = G_final.clone()  # raw estimates (twist="local")
     L = eye.repeat(B, K + 1, 1, 1)  # local rotations
+    L_clav = eye.repeat(B, len(plan.clavicles), 1, 1) if bend else None
 
     for lev in _levels(plan, K):
         if len(lev.one_k):
@@ -477,9 +556,13 @@ def _walk(plan: _Plan, x, c, valid, mode, rest):
             ok = vp[:, k] & vp[:, ch]
             v_rest = (rest[:, ch] - rest[:, k]).expand(B, -1, 3)
             one_mode = "top-down" if mode == "hinge" else mode
-            R_loc, G, G_r = _one_child(one_mode, v_rest, xp[:, ch] - xp[:, k], ok, G_final[:, p], G_raw[:, p])
+            Gp = G_final[:, p]
+            if bend and len(lev.clav_pos):
+                Gp, R_c = _collar_turn(lev, Gp, rest, xp, vp, k, p)
+                L_clav[:, lev.clav_slot.to(device)] = R_c
+            R_loc, G, G_r = _one_child(one_mode, v_rest, xp[:, ch] - xp[:, k], ok, Gp, G_raw[:, p])
             if mode == "hinge" and len(lev.hinge_pos):
-                R_loc, G = _hinge_twist(lev, R_loc, G, G_final[:, p], v_rest, xp, vp, k, ch, device, dtype, rest)
+                R_loc, G = _hinge_twist(lev, R_loc, G, Gp, v_rest, xp, vp, k, ch, device, dtype, rest)
                 G_r = G
             G_final[:, k], G_raw[:, k], L[:, k] = G, G_r, R_loc
         if len(lev.multi_k):
@@ -487,6 +570,10 @@ def _walk(plan: _Plan, x, c, valid, mode, rest):
             kids = lev.multi_kids.to(device)
             Gp, Gp_raw = G_final[:, p], G_raw[:, p]
             theta, rank_ok = weighted_kabsch(rest[:, nbr].expand(B, -1, -1, 3), xp[:, nbr], cp[:, nbr])
+            if bend and plan.pelvis is not None and PELVIS_TILT_SHARE != 1.0 and plan.pelvis[0] in lev.multi_k.tolist():
+                i = lev.multi_k.tolist().index(plan.pelvis[0])
+                theta = theta.clone()
+                theta[:, i] = _pelvis_tilt(theta[:, i], rest, plan.pelvis)
             G, G_r = theta, theta
             if not rank_ok.all():
                 # where the neighbourhood does not fix a rotation: one-child rule on the mean child
@@ -500,15 +587,51 @@ def _walk(plan: _Plan, x, c, valid, mode, rest):
                 G, G_r = torch.where(use_k, theta, G1), torch.where(use_k, theta, G1r)
             G_final[:, k], G_raw[:, k] = G, G_r
             L[:, k] = Gp.transpose(-1, -2) @ G
-    return L
+    return L, L_clav
 
 
-def _walk_fast(plan: _Plan, x, c, valid, mode, rest):
+def _pelvis_tilt(G, rest, pelvis):
+    """The pelvis rotation G (B, 3, 3) with only PELVIS_TILT_SHARE of its twist about the rest
+    hip axis a (its forward/backward tilt); the spine, whose rotation is the thorax's relative
+    to the pelvis, takes up the rest. The twist angle is 2 atan2(2 s.a, 1 + tr G), s the axial
+    vector of (G - G^T) / 2 (from the quaternion: q_v.a / q_w = 2 s.a / (1 + tr))."""
+    _, r, l = pelvis
+    a = rest[:, l] - rest[:, r]
+    a = (a / a.norm(dim=-1, keepdim=True)).expand(G.shape[0], 3)
+    _, vee, tr, _ = _consts(G.dtype, G.device)
+    flat = G.flatten(-2)
+    phi = 2.0 * torch.atan2(2.0 * ((flat @ vee) * a).sum(-1), 1.0 + (flat @ tr).squeeze(-1))
+    return G @ _rotvec_to_rotmat(((PELVIS_TILT_SHARE - 1.0) * phi).unsqueeze(-1) * a)
+
+
+def _collar_turn(lev, Gp, rest, xp, vp, k, p):
+    """The shoulders' parent frames turned by their collar bones (torso="bend"): the collar
+    takes CLAVICLE_SHARE of the minimal rotation, in the thorax frame (the neck keypoint's), of
+    the rest neck-to-shoulder direction onto the observed one, so the upper arm then starts
+    where the observed shoulder is. Returns Gp with those frames and the turns (B, nc, 3, 3)."""
+    B = Gp.shape[0]
+    pos = lev.clav_pos.to(Gp.device)
+    ks, ns = k[pos], p[pos]
+    Gn = _take(Gp, pos)
+    v_rest = (_take(rest, ks) - _take(rest, ns)).expand(B, -1, 3)
+    v_obs = (Gn.transpose(-1, -2) @ (_take(xp, ks) - _take(xp, ns)).unsqueeze(-1)).squeeze(-1)
+    R = _minimal_rotation(v_rest, v_obs)
+    if CLAVICLE_SHARE != 1.0:
+        R = _rotvec_to_rotmat(CLAVICLE_SHARE * _rotmat_to_rotvec(R))
+    ok = (_take(vp, ks) & _take(vp, ns))[..., None, None]
+    R = torch.where(ok, R, torch.eye(3, dtype=R.dtype, device=R.device))
+    G_h = Gn @ R
+    if len(pos) == Gp.shape[1]:
+        return G_h, R
+    return Gp.index_copy(1, pos, G_h), R
+
+
+def _walk_fast(plan: _Plan, x, c, valid, mode, rest, bend=False):
     """`_walk` for "hinge" and "top-down", fused: a multi-child keypoint's rotation is the
     Kabsch fit of its own neighbourhood and depends on no other estimate, so all of them are
     computed in one batched call up front; only the one-child keypoints (the limbs) follow the
     tree, one batched step per depth. Returns the local rotations of the driving keypoints
-    (B, n, 3, 3) and the frames (index tensor, or None) where a neighbourhood did not fix a
+    (B, n, 3, 3), the collar bones' with `bend` (else None) and the frames (index tensor, or None) where a neighbourhood did not fix a
     rotation, which `_walk` redoes with its fallback."""
     B, K = c.shape
     dtype, device = x.dtype, x.device
@@ -524,9 +647,18 @@ def _walk_fast(plan: _Plan, x, c, valid, mode, rest):
     source = source - source.mean(-2, keepdim=True)  # near its centroid: float32 sums keep their digits
     theta, rank_ok = kabsch(source, _take(xp, nbr), _take(cp, nbr))  # source broadcasts over frames
     G = torch.eye(3, dtype=dtype, device=device).repeat(B, K + 1, 1, 1)
+    if bend and plan.pelvis is not None and PELVIS_TILT_SHARE != 1.0:
+        i = fp["multi_k"].tolist().index(plan.pelvis[0])
+        theta = theta.clone()
+        theta[:, i] = _pelvis_tilt(theta[:, i], rest, plan.pelvis)
     G.index_copy_(1, fp["multi_k"], theta)
+    L_clav = torch.eye(3, dtype=dtype, device=device).repeat(B, len(plan.clavicles), 1, 1) if bend else None
+    L_shoulder = L_clav.clone() if bend else None  # the shoulders' rotations relative to their collars
     for lev, (k, ch, p) in zip(fp["levels"], fp["one"]):
         Gp = _take(G, p)
+        if bend and len(lev.clav_pos):
+            Gp, R_c = _collar_turn(lev, Gp, rest, xp, vp, k, p)
+            L_clav.index_copy_(1, lev.clav_slot.to(device), R_c)
         v_rest = (_take(rest, ch) - _take(rest, k)).expand(B, -1, 3)
         v_obs = (Gp.transpose(-1, -2) @ (_take(xp, ch) - _take(xp, k)).unsqueeze(-1)).squeeze(-1)
         R_loc = _minimal_rotation(v_rest, v_obs)
@@ -536,13 +668,17 @@ def _walk_fast(plan: _Plan, x, c, valid, mode, rest):
             R_loc, Gk = _hinge_twist(lev, R_loc, Gp @ R_loc, Gp, v_rest, xp, vp, k, ch, device, dtype, rest)
         else:
             Gk = Gp @ R_loc
+        if bend and len(lev.clav_pos):
+            L_shoulder.index_copy_(1, lev.clav_slot.to(device), _take(R_loc, lev.clav_pos.to(device)))
         G.index_copy_(1, k, Gk)
     L_src = _take(G, fp["src_parent"]).transpose(-1, -2) @ _take(G, fp["src"])
+    if bend:  # a shoulder's parent frame is the thorax turned by its collar bone
+        L_src = L_src.index_copy(1, fp["clav_src"], L_shoulder)
     if fp["src_leaf"] is not None:  # keypoints without children keep no rotation of their own
         L_src = torch.where(fp["src_leaf"], torch.eye(3, dtype=dtype, device=device), L_src)
     L_src = _take(L_src, fp["src_row"])
     redo = None if bool(rank_ok.all()) else torch.nonzero(~rank_ok.all(1)).squeeze(1)
-    return L_src, redo
+    return L_src, L_clav, redo
 
 
 def _fast_plan(plan: _Plan, K: int, device) -> dict:
@@ -562,6 +698,7 @@ def _fast_plan(plan: _Plan, K: int, device) -> dict:
             "one": [(lev.one_k.to(device), lev.one_child.to(device), lev.one_parent.to(device)) for lev in levels],
             "src": src,
             "src_row": src_row,
+            "clav_src": torch.tensor([src.tolist().index(k) for k in plan.clavicles], dtype=torch.long, device=device),
             "src_parent": parent.to(device)[src],
             "src_leaf": leaf[:, None, None].to(device) if leaf.any() else None,
         }
@@ -574,18 +711,24 @@ def _take(t: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     return t.index_select(1, index.reshape(-1)).view(t.shape[0], *index.shape, *t.shape[2:])
 
 
-def _finish_plan(plan: _Plan, device, dtype) -> dict:
+def _finish_plan(plan: _Plan, device, dtype, bend: bool = False) -> dict:
     """Where `_finish` finds each active bone's rotation: a row of L_src (whole rotations), the
-    identity slot after them, or one of the fractional exponentials after that."""
+    identity slot after them, the collar bones' rows (with `bend`), or one of the fractional
+    exponentials after those."""
     cache = plan.__dict__.setdefault("_finish_cache", {})
-    key = (str(device), dtype)
+    key = (str(device), dtype, bend)
     if key not in cache:
-        rows = [(k, b, f) for k, entries in plan.drives.items() for b, f in entries]
+        rows = plan.rows(bend)
         n = len(rows)
         partial: list[tuple[int, float]] = []  # (representative row, fraction) per (keypoint, fraction)
         seen: dict[tuple[int, float], int] = {}
         slot = []
-        for a in plan.active:
+        collars = list(plan.clavicles.values()) if bend else []
+        after = n + 1 + len(collars)
+        for a in (plan.active_bend if bend else plan.active):
+            if a in collars:
+                slot.append(n + 1 + collars.index(a))
+                continue
             hit = [i for i, (_, b, _) in enumerate(rows) if b == a]
             if not hit:
                 slot.append(n)  # not driven (the root of a map without one): identity
@@ -598,7 +741,7 @@ def _finish_plan(plan: _Plan, device, dtype) -> dict:
             if (k, f) not in seen:
                 seen[(k, f)] = len(partial)
                 partial.append((i, f))
-            slot.append(n + 1 + seen[(k, f)])
+            slot.append(after + seen[(k, f)])
         cache[key] = {
             "active_slot": torch.tensor(slot, dtype=torch.long, device=device),
             "part_rows": torch.tensor([i for i, _ in partial], dtype=torch.long, device=device),
@@ -611,26 +754,30 @@ def _pad_columns(index: torch.Tensor, fill: int, width: int) -> torch.Tensor:
     return torch.cat([index, index.new_full((index.shape[0], width - index.shape[1]), fill)], 1)
 
 
-def _finish(body, plan: _Plan, keypoint_set, x, c, valid, L_src, rest, terms):
+def _finish(body, plan: _Plan, keypoint_set, x, c, valid, L_src, rest, terms, L_clav=None):
     """Local rotations of the driving keypoints (B, n, 3, 3) -> pose, scale, translation,
     fitted keypoints and the refused frames."""
     B, K = c.shape
     dtype, device = x.dtype, x.device
     # local rotations -> body bones; only the driven bones rotate, so the body's keypoints come
     # from its reduced model over those bones (exact, see SkinnedBody.reduced_keypoints)
-    _, bones, frac = plan.drive_index(device, dtype)
+    bend = L_clav is not None
+    _, bones, frac = plan.drive_index(device, dtype, bend)
     rv = _rotmat_to_rotvec(L_src)  # (B, n, 3)
     pose = torch.zeros(B, body.num_joints, 3, dtype=dtype, device=device)
     pose[:, bones] = frac.unsqueeze(-1) * rv
+    if bend:
+        pose[:, list(plan.clavicles.values())] = _rotmat_to_rotvec(L_clav)
     # the active bones' rotations: a bone given its keypoint's whole rotation takes the matrix
     # itself, a fraction of one (spine, neck) the exponential of that fraction (one per keypoint
     # and fraction, shared by the bones that split it)
-    fin = _finish_plan(plan, device, dtype)
-    parts = [L_src, torch.eye(3, dtype=dtype, device=device).expand(B, 1, 3, 3)]
+    fin = _finish_plan(plan, device, dtype, bend)
+    parts = [L_src, torch.eye(3, dtype=dtype, device=device).expand(B, 1, 3, 3)] + ([L_clav] if bend else [])
     if len(fin["part_rows"]):
         parts.append(_rotvec_to_rotmat(fin["part_frac"] * _take(rv, fin["part_rows"])))
     R_act = _take(torch.cat(parts, 1), fin["active_slot"])
-    model_kp = body.reduced_keypoints(plan.active, R_act, keypoint_set, terms=terms)
+    active = plan.active_bend if bend else plan.active
+    model_kp = body.reduced_keypoints(active, R_act, keypoint_set, terms=terms)
     scale, trans = similarity_fit(model_kp, x, c)
     problems = _frame_problems(x, valid, scale)
     if problems:
