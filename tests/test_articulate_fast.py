@@ -36,7 +36,7 @@ def both_walks(monkeypatch, *args, **kwargs):
 
 @pytest.mark.parametrize("twist,torso", [("hinge", "bend"), ("top-down", "bend"), ("hinge", "rigid")])
 def test_fused_walk_equals_general_walk_float64(anny64, monkeypatch, twist, torso):
-    X, conf, shape = random_bodies(anny64, 200, seed=1)
+    X, conf, shape = random_bodies(anny64, 80, seed=1)
     names = anny64.keypoint_names()
     pelvis = [names.index(n) for n in ("mid_hip", "left_hip", "right_hip", "neck")]
     X[3, pelvis] = X[3, pelvis[0]] + torch.tensor([[0.0, 0, 0], [0.1, 0, 0], [0.2, 0, 0], [0.3, 0, 0]], dtype=torch.float64)

@@ -79,6 +79,11 @@ CLAVICLE_SHARE = 0.5
 #: under torso="bend", the rest going to the spine. Measured: every share below 1 (and 1.25)
 #: is worse, so the pelvis keeps its Kabsch tilt; the hook stays for other keypoint sources.
 PELVIS_TILT_SHARE = 1.0
+#: torso="bend": weights on members of a multi-child keypoint's Kabsch neighbourhood that do not
+#: move rigidly with it (keypoint -> {member: weight}): the neck bends between the thorax and
+#: the nose, so the thorax (neck keypoint) leans on its shoulders and the pelvis, and the head
+#: (nose keypoint) on its own points. Measured against 1.0 (and nose 0.3, 0; pelvis 0.5, 0.2)
+NEIGHBOUR_WEIGHTS: dict[str, dict[str, dict[str, float]]] = {"kama26": {"neck": {"nose": 0.1}, "nose": {"neck": 0.5}}}
 
 # A body whose valid keypoints span more than this (metres) is not a human in metres.
 MAX_SPAN_M = 4.0
@@ -110,6 +115,7 @@ class _Plan:
     drives: dict[int, list[tuple[int, float]]]  # keypoint -> [(bone index, fraction)]
     active: list[int]  # the bones that rotate (root first)
     hinges: dict  # keypoint -> (hinge keypoint, bend direction) for twist="hinge"
+    keypoint_set: str
     clavicles: dict  # shoulder keypoint -> collar bone, for torso="bend"
     pelvis: tuple | None  # (pelvis, right hip, left hip) keypoints, for torso="bend"
     active_bend: list[int]  # `active` with the collar bones
@@ -184,7 +190,7 @@ def _plan(body: SkinnedBody, keypoint_set: str) -> _Plan:
         if names != set(bones):
             raise KeyError(f"torso fractions for {body.name}/{keypoint_set} name bones {sorted(bones)}, the rig map {sorted(names)}")
         drives_bend[k] = [(b, float(bones[body.joint_names[b]])) for b, _ in drives[k]]
-    plan = _Plan(order=order, parents=list(kp.parents), children=children, rest=rest, drives=drives,
+    plan = _Plan(keypoint_set=keypoint_set, order=order, parents=list(kp.parents), children=children, rest=rest, drives=drives,
                  active=active, hinges=hinges, clavicles=clavicles, active_bend=active_bend, pelvis=pelvis,
                  drives_bend=drives_bend)
     _PLANS[key] = plan
@@ -335,9 +341,10 @@ def articulate(
         torso: "bend" (default) or "rigid". The thorax's rotation relative to the pelvis (the
             neck keypoint's Kabsch fit) always goes to the spine bones and the head's to the
             neck bones; "rigid" splits it evenly and leaves the collar bones at rest, "bend"
-            splits it toward the upper spine (1:3:5:7:9) and turns each collar bone by
-            CLAVICLE_SHARE of the rotation taking the rest neck-to-shoulder direction onto the
-            observed one (the upper arm then hangs from the turned collar). Only bodies and
+            splits it toward the upper spine (1:3:5:7:9), fits the thorax and head rotations
+            with less weight on the points across the neck (NEIGHBOUR_WEIGHTS), and turns each
+            collar bone by CLAVICLE_SHARE of the rotation taking the rest neck-to-shoulder
+            direction onto the observed one (the upper arm then hangs from the turned collar). Only bodies and
             keypoint sets in CLAVICLES (anny with kama26) bend; others, and the twist variants
             "local" and "keep" (the paper's orders), keep the rigid torso. BENCHMARKS.md
             ("Articulation: the torso") has the measurement behind the default.
@@ -569,7 +576,8 @@ def _walk(plan: _Plan, x, c, valid, mode, rest, bend=False):
             k, nbr, p = lev.multi_k.to(device), lev.multi_nbr.to(device), lev.multi_parent.to(device)
             kids = lev.multi_kids.to(device)
             Gp, Gp_raw = G_final[:, p], G_raw[:, p]
-            theta, rank_ok = weighted_kabsch(rest[:, nbr].expand(B, -1, -1, 3), xp[:, nbr], cp[:, nbr])
+            w_nbr = cp[:, nbr] * _neighbour_scale(plan, nbr, k, K, device, dtype) if bend else cp[:, nbr]
+            theta, rank_ok = weighted_kabsch(rest[:, nbr].expand(B, -1, -1, 3), xp[:, nbr], w_nbr)
             if bend and plan.pelvis is not None and PELVIS_TILT_SHARE != 1.0 and plan.pelvis[0] in lev.multi_k.tolist():
                 i = lev.multi_k.tolist().index(plan.pelvis[0])
                 theta = theta.clone()
@@ -588,6 +596,18 @@ def _walk(plan: _Plan, x, c, valid, mode, rest, bend=False):
             G_final[:, k], G_raw[:, k] = G, G_r
             L[:, k] = Gp.transpose(-1, -2) @ G
     return L, L_clav
+
+
+def _neighbour_scale(plan: _Plan, nbr, k, K, device, dtype):
+    """(n, N) weight multipliers of the neighbourhoods `nbr` of keypoints `k` (NEIGHBOUR_WEIGHTS)."""
+    table = NEIGHBOUR_WEIGHTS.get(plan.keypoint_set, {})
+    names = get_keypoint_set(plan.keypoint_set).names
+    scale = torch.ones(nbr.shape, dtype=dtype)
+    for i, kk in enumerate(k.tolist()):
+        for j, member in enumerate(nbr[i].tolist()):
+            if member < K:
+                scale[i, j] = table.get(names[kk], {}).get(names[member], 1.0)
+    return scale.to(device)
 
 
 def _pelvis_tilt(G, rest, pelvis):
@@ -645,7 +665,10 @@ def _walk_fast(plan: _Plan, x, c, valid, mode, rest, bend=False):
     kabsch = _kabsch if B * nbr.shape[0] >= _KABSCH_MIN_BATCH else weighted_kabsch
     source = _take(rest, nbr)
     source = source - source.mean(-2, keepdim=True)  # near its centroid: float32 sums keep their digits
-    theta, rank_ok = kabsch(source, _take(xp, nbr), _take(cp, nbr))  # source broadcasts over frames
+    w_nbr = _take(cp, nbr)
+    if bend:
+        w_nbr = w_nbr * _neighbour_scale(plan, nbr, fp["multi_k"], K, device, dtype)
+    theta, rank_ok = kabsch(source, _take(xp, nbr), w_nbr)  # source broadcasts over frames
     G = torch.eye(3, dtype=dtype, device=device).repeat(B, K + 1, 1, 1)
     if bend and plan.pelvis is not None and PELVIS_TILT_SHARE != 1.0:
         i = fp["multi_k"].tolist().index(plan.pelvis[0])
