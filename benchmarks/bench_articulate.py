@@ -2,7 +2,8 @@
 
     .venv/bin/python benchmarks/bench_articulate.py [--frames 100000] [--threads N]
         [--skip-accuracy] [--skip-exactness] [--skip-throughput] [--skip-file]
-        [--single-frame-threads 1,2]
+        [--single-frame-threads 1,2] [--skip-torso] [--torso-size 500] [--skip-shape]
+        [--baseline-rev caa6466]
 
 1. Accuracy on 500 random plausible anny bodies (kama.synth: limb twist on, every main
    bone posed, random adult shapes, random headings), ground-truth kama26 keypoints:
@@ -13,7 +14,13 @@
    the body's own joints and from kama26; the upper-arm twist error of "hinge" and "top-down"
    on 200 random plausible poses (median degrees).
 2. Throughput: articulations per second at B = 1 and B = 4096 (float32), keypoints-only and
-   with the full mesh skinned.
+   with the full mesh skinned; the same keypoints through the articulation as of
+   --baseline-rev (read from git, run in this process, calls interleaved with the current
+   one), wall and CPU time, and the machine's load; B = 4096 with 4096 distinct given shapes.
+2b. Torso: torso="bend" against "rigid" on `kama eval`'s random and cmu sets (ground-truth
+   keypoints, --torso-size frames, seeds 0 and 1), MPVE / PA-MPJPE.
+2c. Shape: articulating exact keypoints of non-mean-shape bodies with their true shape
+   against the mean shape.
 3. `kama fit` on a file of --frames frames: wall time and peak memory (chunked).
 4. One frame's latency (keypoints only) at each of --single-frame-threads torch thread counts.
 """
@@ -21,6 +28,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import pathlib
 import subprocess
 import sys
@@ -35,6 +43,8 @@ sys.path.insert(0, str(pathlib.Path(__file__).parent))
 from common import machine, timeit  # noqa: E402
 
 import kama  # noqa: E402
+from kama.eval.data import make_test_set  # noqa: E402
+from kama.eval.table import score  # noqa: E402
 from kama.eval.metrics import mpve, pa_mpjpe  # noqa: E402
 from kama.eval.metrics import upper_arm_twist_error  # noqa: E402
 from kama.geometry import minimal_rotation  # noqa: E402
@@ -120,6 +130,101 @@ def throughput() -> None:
         print(f"| {B} | with full mesh | {t2 * 1000:.2f} | {B / t2:,.0f} |")
 
 
+def _baseline(rev: str):
+    """The articulation module as of git revision `rev`, loaded beside the current one (None
+    when git or the revision is not there)."""
+    import types
+
+    root = pathlib.Path(__file__).resolve().parent.parent
+    res = subprocess.run(["git", "-C", str(root), "show", f"{rev}:src/kama/articulate.py"], capture_output=True, text=True)
+    if res.returncode != 0:
+        print(f"(no baseline: git show {rev} failed: {res.stderr.strip()})")
+        return None
+    mod = types.ModuleType("kama_articulate_baseline")
+    sys.modules[mod.__name__] = mod
+    exec(compile(res.stdout, f"articulate@{rev}", "exec"), mod.__dict__)
+    return mod
+
+
+def _interleaved(fns: dict, min_time: float) -> dict:
+    """Median wall and CPU seconds per call of each function, calls interleaved round-robin so
+    that a changing machine load hits them alike."""
+    for f in fns.values():
+        f()
+    wall = {k: [] for k in fns}
+    cpu = {k: [] for k in fns}
+    start = time.perf_counter()
+    while time.perf_counter() - start < min_time or min(len(v) for v in wall.values()) < 5:
+        for k, f in fns.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            f()
+            wall[k].append(time.perf_counter() - t0)
+            cpu[k].append(time.process_time() - c0)
+    med = lambda v: sorted(v)[len(v) // 2]  # noqa: E731
+    return {k: (med(wall[k]), med(cpu[k])) for k in fns}
+
+
+def speed(rev: str) -> None:
+    body = kama.load_body("anny", dtype=torch.float32)
+    gen = torch.Generator().manual_seed(1)
+    old = _baseline(rev)
+    load = os.getloadavg()
+    print(f"\n### Keypoints-only speed, current against {rev} (float32, {torch.get_num_threads()} torch threads, "
+          f"load average {load[0]:.1f} / {load[1]:.1f} on {os.cpu_count()} cores)\n")
+    print("| B | path | wall ms / call (median) | CPU ms / call | bodies / s (wall) |")
+    print("|---|---|---|---|---|")
+    for B in (1, 4096):
+        pose = random_pose(body, B, gen, twist=True, bones="articulated").float()
+        X = body(pose=pose, vertices=False).keypoints + torch.tensor([0.0, 0.0, 4.0])
+        fns = {"current": lambda: kama.articulate(X, body=body)}
+        if old is not None:
+            a, b = old.articulate(X, body=body, twist="hinge"), kama.articulate(X, body=body, torso="rigid")
+            print(f"(B={B}: current rigid-torso vs {rev}: max pose difference {(a.pose - b.pose).abs().max().item():.2e} rad, "
+                  f"keypoints {(a.keypoints - b.keypoints).abs().max().item() * 1000:.2e} mm)")
+            fns = {rev: lambda: old.articulate(X, body=body), "current, torso rigid": lambda: kama.articulate(X, body=body, torso="rigid"), **fns}
+        if B == 4096:
+            shapes = random_shape(body, B, gen).float()
+            fns["current, 4096 distinct shapes"] = lambda: kama.articulate(X, body=body, shape=shapes)
+        res = _interleaved(fns, min_time=3.0 if B == 1 else 6.0)
+        for label, (w, c) in res.items():
+            print(f"| {B} | {label} | {w * 1000:.2f} | {c * 1000:.2f} | {B / w:,.0f} |")
+    load = os.getloadavg()
+    print(f"\n(load average after: {load[0]:.1f} / {load[1]:.1f})")
+
+
+def torso(size: int) -> None:
+    body = kama.load_body("anny", dtype=torch.float32)
+    print(f"\n### Torso, `kama eval` sets of {size} frames, ground-truth keypoints (MPVE / PA-MPJPE mm)\n")
+    print("| set | seed | rigid | bend (default) |")
+    print("|---|---|---|---|")
+    for name in ("random", "cmu"):
+        for seed in (0, 1):
+            ts = make_test_set(name, size, seed=seed, body=body)
+            row = []
+            for t in ("rigid", "bend"):
+                fit = kama.articulate(ts.keypoints3d, body=body, torso=t)
+                sc = score(body, fit.pose, fit.shape, fit.scale, fit.translation, ts)
+                row.append(f"{sc['mpve'].mean():.1f} / {sc['pa_mpjpe'].mean():.1f}")
+            print(f"| {name} | {seed} | {row[0]} | {row[1]} |")
+
+
+def shapes() -> None:
+    body = kama.load_body("anny", dtype=torch.float64)
+    g = torch.Generator().manual_seed(3)
+    shape = random_shape(body, 64, g).double()
+    pose = random_pose(body, 64, g, twist=True, bones="articulated").double()
+    print("\n### Given shape, 64 random plausible bodies with random shapes (mm)\n")
+    print("| keypoints | shape | MPVE (root-aligned) | keypoint residual |")
+    print("|---|---|---|---|")
+    for kset in ("kama26", "anny_joints"):
+        gt = body(pose=pose, shape=shape, keypoint_set=kset)
+        for label, s in (("true", shape), ("mean", None)):
+            fit = kama.articulate(gt.keypoints, body=body, keypoint_set=kset, shape=s)
+            v, r = fit.vertices(), fit.joints()[:, :1]
+            e = ((v - r) - (gt.vertices - gt.joints[:, :1])).norm(dim=-1).mean().item() * 1000
+            print(f"| {kset} | {label} | {e:.1f} | {fit.residuals.mean().item() * 1000:.2f} |")
+
+
 def big_file(frames: int) -> None:
     body = kama.load_body("anny", dtype=torch.float32)
     gen = torch.Generator().manual_seed(2)
@@ -164,6 +269,10 @@ def main() -> None:
     ap.add_argument("--skip-throughput", action="store_true")
     ap.add_argument("--skip-file", action="store_true", help="skip the `kama fit` run on a big file")
     ap.add_argument("--single-frame-threads", default="1,2", help="comma-separated thread counts for the one-frame latency")
+    ap.add_argument("--skip-torso", action="store_true")
+    ap.add_argument("--torso-size", type=int, default=500)
+    ap.add_argument("--skip-shape", action="store_true")
+    ap.add_argument("--baseline-rev", default="caa6466", help="git revision whose articulation the speed section compares")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -174,7 +283,12 @@ def main() -> None:
     if not args.skip_exactness:
         exactness()
     if not args.skip_throughput:
+        speed(args.baseline_rev)
         throughput()
+    if not args.skip_torso:
+        torso(args.torso_size)
+    if not args.skip_shape:
+        shapes()
     if not args.skip_file:
         big_file(args.frames)
     if args.single_frame_threads:

@@ -52,6 +52,7 @@ from kama.fit import Fit
 from kama.geometry import minimal_rotation, similarity_fit, swing_twist, weighted_kabsch
 from kama.keypoints import get_keypoint_set
 from kama.rigmaps import HINGES, rig_map
+from kama.runtime import torch_threads
 
 log = logging.getLogger(__name__)
 
@@ -378,6 +379,12 @@ def articulate(
     kp = get_keypoint_set(keypoint_set)
     x, c, valid = prepare_keypoints(keypoints, confidence, kp.num_keypoints, body)
     plan = _plan(body, keypoint_set)
+    B = x.shape[0]
+    with torch_threads(1 if body.device.type == "cpu" and B < SMALL_BATCH else None):
+        return _articulate(body, plan, keypoint_set, x, c, valid, mode, chunk_size, shape, torso)
+
+
+def _articulate(body, plan, keypoint_set, x, c, valid, mode, chunk_size, shape, torso) -> Fit:
     B = x.shape[0]
     shape_t = None if shape is None else prepare_shape(shape, B, body)
     bend = torso == "bend" and bool(plan.clavicles) and mode in ("hinge", "top-down")
@@ -818,9 +825,13 @@ def _finish(body, plan: _Plan, keypoint_set, x, c, valid, L_src, rest, terms, L_
     return pose, scale, trans, fitted, problems
 
 
-#: the fused walk's Kabsch (`_kabsch`) pays off from this many neighbourhoods per call; below,
-#: one batched SVD is fewer operations
-_KABSCH_MIN_BATCH = 64
+#: the fused walk uses its Kabsch (`_kabsch`) from this many neighbourhoods per call, below it
+#: roma's SVD; 0: always, since at a handful of matrices the SVD route's LAPACK determinant
+#: measured 20-40 ms per call with 2 torch threads on a loaded machine (0.3 ms for `_kabsch`)
+_KABSCH_MIN_BATCH = 0
+#: below this many frames a CPU articulation runs on one torch thread (kama.refine does the
+#: same): its tensors are too small for intra-op threads, which then only wait on each other
+SMALL_BATCH = 64
 #: tests set this False to compare the fused walk with the general one
 _FAST_WALK = True
 
