@@ -24,6 +24,14 @@ Twist about one-child bones is undetermined by the keypoints. Four variants:
 - twist="keep" (remove_twist=False): local = theta_parent^-1 theta_k, no removal.
 BENCHMARKS.md compares them. Scale and translation come last, in closed form (eq. 5).
 
+The torso (torso="bend", default; "rigid" the earlier model): besides the thorax rotation that
+the spine bones share, the collar bones turn toward the observed shoulders (see `articulate`).
+
+Speed: "hinge" and "top-down" run a fused walk (`_walk_fast`): every Kabsch fit in one batched
+call (an SVD-free quaternion solver from 64 neighbourhoods up), the limbs one batched step per
+tree depth, rotation maps written out as a few tensor operations; frames whose neighbourhoods
+do not fix a rotation are redone by the general walk (`_walk`), which the tests hold it to.
+
 Everything is batched over frames in torch (a loop over the 26 keypoints, never over frames).
 """
 
@@ -44,10 +52,39 @@ from kama.fit import Fit
 from kama.geometry import minimal_rotation, similarity_fit, swing_twist, weighted_kabsch
 from kama.keypoints import get_keypoint_set
 from kama.rigmaps import HINGES, rig_map
+from kama.runtime import torch_threads
 
 log = logging.getLogger(__name__)
 
 TwistMode = Literal["hinge", "top-down", "local", "keep"]
+TorsoMode = Literal["bend", "rigid"]
+
+# The collar bones, for torso="bend": keypoint (a shoulder, whose parent keypoint is the neck)
+# -> the body bone that carries the shoulder relative to the thorax.
+# Only anny has a measured torso model (BENCHMARKS.md); other bodies keep the rigid torso.
+CLAVICLES: dict[tuple[str, str], dict[str, str]] = {
+    ("anny", "kama26"): {"left_shoulder": "clavicle.L", "right_shoulder": "clavicle.R"},
+}
+# torso="bend" also splits the thorax's rotation (relative to the pelvis) over the spine bones
+# unevenly, more toward the top: fractions 1:3:5:7:9 from the lowest bone up, instead of the
+# rig map's equal fifths (measured against equal, lower-heavy and middle-heavy splits).
+SPINE_BEND: dict[tuple[str, str], dict[str, dict[str, float]]] = {
+    ("anny", "kama26"): {"neck": {f"spine0{5 - i}": (2 * i + 1) / 25 for i in range(5)}},
+}
+# For torso="bend" on these sets: the pelvis keypoint and its (right, left) hip keypoints.
+PELVIS: dict[str, tuple[str, str, str]] = {"kama26": ("mid_hip", "right_hip", "left_hip")}
+#: the share of the neck-to-shoulder turn that the collar bone takes (torso="bend"); measured
+#: in BENCHMARKS.md ("Articulation: the torso": 0.3 to 0.65 are within 0.1 mm, 1.0 is worse)
+CLAVICLE_SHARE = 0.5
+#: the share of the pelvis's forward/backward tilt (about the hip axis) that the pelvis keeps
+#: under torso="bend", the rest going to the spine. Measured: every share below 1 (and 1.25)
+#: is worse, so the pelvis keeps its Kabsch tilt; the hook stays for other keypoint sources.
+PELVIS_TILT_SHARE = 1.0
+#: torso="bend": weights on members of a multi-child keypoint's Kabsch neighbourhood that do not
+#: move rigidly with it (keypoint -> {member: weight}): the neck bends between the thorax and
+#: the nose, so the thorax (neck keypoint) leans on its shoulders and the pelvis, and the head
+#: (nose keypoint) on its own points. Measured against 1.0 (and nose 0.3, 0; pelvis 0.5, 0.2)
+NEIGHBOUR_WEIGHTS: dict[str, dict[str, dict[str, float]]] = {"kama26": {"neck": {"nose": 0.1}, "nose": {"neck": 0.5}}}
 
 # A body whose valid keypoints span more than this (metres) is not a human in metres.
 MAX_SPAN_M = 4.0
@@ -79,10 +116,27 @@ class _Plan:
     drives: dict[int, list[tuple[int, float]]]  # keypoint -> [(bone index, fraction)]
     active: list[int]  # the bones that rotate (root first)
     hinges: dict  # keypoint -> (hinge keypoint, bend direction) for twist="hinge"
+    keypoint_set: str
+    clavicles: dict  # shoulder keypoint -> collar bone, for torso="bend"
+    pelvis: tuple | None  # (pelvis, right hip, left hip) keypoints, for torso="bend"
+    active_bend: list[int]  # `active` with the collar bones
+    drives_bend: dict  # `drives` with the torso="bend" fractions
 
-    def drive_index(self, device, dtype):
-        """(source keypoint, bone, fraction) of every driven bone, as tensors."""
-        rows = [(k, b, f) for k, entries in self.drives.items() for b, f in entries]
+    def drive_index(self, device, dtype, bend: bool = False):
+        """(source keypoint, bone, fraction) of every driven bone, as tensors (with `bend`, the
+        torso="bend" fractions; the rows are the same)."""
+        cache = self.__dict__.setdefault("_drive_cache", {})
+        key = (str(device), dtype, bend)
+        if key not in cache:
+            cache[key] = self._drive_index(device, dtype, bend)
+        return cache[key]
+
+    def rows(self, bend: bool = False) -> list[tuple[int, int, float]]:
+        drives = self.drives_bend if bend else self.drives
+        return [(k, b, f) for k, entries in drives.items() for b, f in entries]
+
+    def _drive_index(self, device, dtype, bend):
+        rows = self.rows(bend)
         return (
             torch.tensor([r[0] for r in rows], dtype=torch.long, device=device),
             torch.tensor([r[1] for r in rows], dtype=torch.long, device=device),
@@ -123,8 +177,23 @@ def _plan(body: SkinnedBody, keypoint_set: str) -> _Plan:
         i += 1
     active = [0] + sorted({b for entries in drives.values() for b, _ in entries} - {0})
     hinges = {kp.index(a): (kp.index(b), bend) for a, (b, bend) in HINGES.get(keypoint_set, {}).items()}
-    plan = _Plan(order=order, parents=list(kp.parents), children=children, rest=rest, drives=drives,
-                 active=active, hinges=hinges)
+    clavicles = {}
+    for kp_name, bone in CLAVICLES.get((body.name, keypoint_set), {}).items():
+        k = kp.index(kp_name)
+        if bone in body.joint_names and kp.parents[k] >= 0 and len(children[k]) == 1:
+            clavicles[k] = body.joint_names.index(bone)
+    active_bend = [0] + sorted((set(active) | set(clavicles.values())) - {0})
+    pelvis = tuple(kp.index(n) for n in PELVIS[keypoint_set]) if clavicles and keypoint_set in PELVIS else None
+    drives_bend = {k: list(v) for k, v in drives.items()}
+    for kp_name, bones in SPINE_BEND.get((body.name, keypoint_set), {}).items():
+        k = kp.index(kp_name)
+        names = {body.joint_names[b] for b, _ in drives[k]}
+        if names != set(bones):
+            raise KeyError(f"torso fractions for {body.name}/{keypoint_set} name bones {sorted(bones)}, the rig map {sorted(names)}")
+        drives_bend[k] = [(b, float(bones[body.joint_names[b]])) for b, _ in drives[k]]
+    plan = _Plan(keypoint_set=keypoint_set, order=order, parents=list(kp.parents), children=children, rest=rest, drives=drives,
+                 active=active, hinges=hinges, clavicles=clavicles, active_bend=active_bend, pelvis=pelvis,
+                 drives_bend=drives_bend)
     _PLANS[key] = plan
     return plan
 
@@ -146,13 +215,14 @@ def prepare_keypoints(keypoints, confidence, num_keypoints: int, body: SkinnedBo
     B, K = x.shape[:2]
     if B == 0:
         raise InputError("keypoints have no frames (shape (0, K, 3)); nothing to fit")
-    # checks run in float64 on the input's own values: a float32 body would turn 1e300 into inf
-    # and 1e-50 into 0 before anything could be said about them (on the CPU for devices
-    # without float64)
+    # checks run on the input's own values, in float64 unless they are float32 already: a
+    # float32 body would turn 1e300 into inf and 1e-50 into 0 before anything could be said
+    # about them (on the CPU for devices without float64)
     check_device = x.device if x.device.type != "mps" else torch.device("cpu")
-    x64 = x.to(device=check_device, dtype=torch.float64)
+    check_dtype = torch.float32 if x.dtype == torch.float32 else torch.float64
+    x64 = x.to(device=check_device, dtype=check_dtype)
     if confidence is None:
-        c64 = torch.ones(B, K, dtype=torch.float64, device=check_device)
+        c64 = torch.ones(B, K, dtype=check_dtype, device=check_device)
     else:
         c64 = _as_real_tensor(confidence, "confidence").to(device=check_device, dtype=torch.float64)
         if single and c64.dim() == 1:
@@ -192,8 +262,10 @@ def prepare_keypoints(keypoints, confidence, num_keypoints: int, body: SkinnedBo
             f"no valid keypoint (finite, confidence >= {MIN_CONFIDENCE:g}) in any of the {B} frame(s){why}: "
             f"need at least {MIN_VALID_KEYPOINTS} per frame"
         )
-    big = torch.where(valid.unsqueeze(-1), x64, torch.full_like(x64, float("nan")))
-    span = (_nanmax(big, 1) - _nanmin(big, 1)).norm(dim=-1)  # (B,)
+    v3 = valid.unsqueeze(-1)
+    hi = torch.where(v3, x64, torch.full_like(x64, -math.inf)).amax(1)
+    lo = torch.where(v3, x64, torch.full_like(x64, math.inf)).amin(1)
+    span = (hi - lo).norm(dim=-1)  # (B,)
     span = torch.where(counts > 0, span, torch.zeros_like(span))  # frames without points: inf - inf
     if (span > MAX_SPAN_M).any():
         f = int(torch.argmax(span))
@@ -235,14 +307,6 @@ def _first(mask: torch.Tensor) -> tuple[int, int]:
     return f, k
 
 
-def _nanmax(x, dim):
-    return torch.where(torch.isnan(x), torch.full_like(x, -math.inf), x).amax(dim)
-
-
-def _nanmin(x, dim):
-    return torch.where(torch.isnan(x), torch.full_like(x, math.inf), x).amin(dim)
-
-
 def articulate(
     keypoints,
     confidence=None,
@@ -251,6 +315,8 @@ def articulate(
     remove_twist: bool = True,
     twist: TwistMode = "hinge",
     chunk_size: int = 16384,
+    shape=None,
+    torso: TorsoMode = "bend",
 ) -> Fit:
     """Closed-form fit of a body to 3D keypoints (KAMA section 2).
 
@@ -269,8 +335,22 @@ def articulate(
             twist about any limb: the paper's removal, recomputed against final parents) or
             "local" (the paper's literal order). BENCHMARKS.md compares them.
         chunk_size: frames per batch; longer inputs are processed chunk by chunk.
+        shape: None (the body's mean shape) or the body's shape parameters, (S,) for every
+            frame or (B, S) per frame: the articulation then uses that body's rest keypoints,
+            bone alignments and keypoint moments. Frames sharing a shape share that work (the
+            mean shape's is computed once per body).
+        torso: "bend" (default) or "rigid". The thorax's rotation relative to the pelvis (the
+            neck keypoint's Kabsch fit) always goes to the spine bones and the head's to the
+            neck bones; "rigid" splits it evenly and leaves the collar bones at rest, "bend"
+            splits it toward the upper spine (1:3:5:7:9), fits the thorax and head rotations
+            with less weight on the points across the neck (NEIGHBOUR_WEIGHTS), and turns each
+            collar bone by CLAVICLE_SHARE of the rotation taking the rest neck-to-shoulder
+            direction onto the observed one (the upper arm then hangs from the turned collar). Only bodies and
+            keypoint sets in CLAVICLES (anny with kama26) bend; others, and the twist variants
+            "local" and "keep" (the paper's orders), keep the rigid torso. BENCHMARKS.md
+            ("Articulation: the torso") has the measurement behind the default.
     Returns:
-        Fit with pose (B, J, 3), shape (B, S) (the mean), scale (B,), translation (B, 3),
+        Fit with pose (B, J, 3), shape (B, S) (the given shape, else the mean), scale (B,), translation (B, 3),
         keypoints (B, K, 3) of the fitted body, residuals (B, K) (metres; NaN where missing),
         and status: None when every frame was fitted, else one string per frame, "ok" or
         "failed: <reason>". A frame fails when it has fewer than MIN_VALID_KEYPOINTS (3) valid
@@ -284,23 +364,35 @@ def articulate(
         InputError: keypoints not (B, K, 3) real numbers, no frames, an infinite value, a
             coordinate beyond MAX_COORDINATE_M (1e5 m), a frame spanning more than MAX_SPAN_M
             (4 m: wrong units), confidences outside [0, 1] or NaN, no valid keypoint in any
-            frame, or a bad `twist` / `chunk_size`.
+            frame, a bad `twist` / `chunk_size`, or a shape that is not (S,) / (B, S) finite
+            real numbers.
         KeyError: an unknown keypoint set.
     """
     body = load_body() if body is None else load_body(body) if isinstance(body, str) else body
     mode: TwistMode = twist if remove_twist else "keep"
     if mode not in ("hinge", "top-down", "local", "keep"):
         raise InputError(f"twist must be 'hinge', 'top-down' or 'local', got {twist!r}")
+    if torso not in ("bend", "rigid"):
+        raise InputError(f"torso must be 'bend' or 'rigid', got {torso!r}")
     if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
         raise InputError(f"chunk_size must be a positive integer, got {chunk_size!r}")
     kp = get_keypoint_set(keypoint_set)
     x, c, valid = prepare_keypoints(keypoints, confidence, kp.num_keypoints, body)
     plan = _plan(body, keypoint_set)
     B = x.shape[0]
+    with torch_threads(1 if body.device.type == "cpu" and B < SMALL_BATCH else None):
+        return _articulate(body, plan, keypoint_set, x, c, valid, mode, chunk_size, shape, torso)
+
+
+def _articulate(body, plan, keypoint_set, x, c, valid, mode, chunk_size, shape, torso) -> Fit:
+    B = x.shape[0]
+    shape_t = None if shape is None else prepare_shape(shape, B, body)
+    bend = torso == "bend" and bool(plan.clavicles) and mode in ("hinge", "top-down")
     parts, problems = [], []
     for start in range(0, B, chunk_size):
         sl = slice(start, start + chunk_size)
-        *part, why = _articulate_chunk(body, plan, keypoint_set, x[sl], c[sl], valid[sl], mode)
+        rest, terms = _rest_for(body, plan, keypoint_set, None if shape_t is None else shape_t[sl], bend)
+        *part, why = _articulate_chunk(body, plan, keypoint_set, x[sl], c[sl], valid[sl], mode, rest, terms, bend)
         parts.append(part)
         problems.extend((start + i, reason) for i, reason in why)
     if len(parts) == 1:
@@ -320,7 +412,7 @@ def articulate(
         body=body,
         keypoint_set=keypoint_set,
         pose=pose,
-        shape=body.mean_shape(B),
+        shape=body.mean_shape(B) if shape_t is None else shape_t.expand(B, -1).clone(),
         scale=scale,
         translation=trans,
         keypoints=fitted,
@@ -331,6 +423,38 @@ def articulate(
         twist=mode,
         status=status,
     )
+
+
+def prepare_shape(shape, batch_size: int, body: SkinnedBody) -> torch.Tensor:
+    """Validate shape parameters for `articulate`: (1, S) or (B, S) in the body's dtype and device."""
+    s = _as_real_tensor(shape, "shape")
+    S = body.num_shape
+    if s.dim() == 1:
+        s = s.unsqueeze(0)
+    if s.dim() != 2 or s.shape[1] != S or s.shape[0] not in (1, batch_size):
+        raise InputError(f"shape must be ({S},) or (B, {S}) with B = {batch_size}, got {tuple(s.shape)}")
+    if not torch.isfinite(s).all():
+        f = int(torch.nonzero(~torch.isfinite(s).all(1))[0])
+        raise InputError(f"shape has a non-finite value in row {f}")
+    return s.to(device=body.device, dtype=body.dtype)
+
+
+def _rest_for(body: SkinnedBody, plan: _Plan, keypoint_set: str, shape: torch.Tensor | None, bend: bool = False):
+    """Rest keypoints (Bs, K, 3) and reduced-model terms (None for the mean shape) of the frames'
+    shapes; Bs is 1 when every frame has the same body. Distinct shapes are computed once."""
+    if shape is None:
+        return plan.rest.unsqueeze(0), None
+    with torch.no_grad():
+        uniq, inverse = (shape, None) if shape.shape[0] == 1 else torch.unique(shape, dim=0, return_inverse=True)
+        if uniq.shape[0] == 1:
+            inverse = None
+        active = plan.active_bend if bend else plan.active
+        e, beta, h0 = body.reduced_shape_terms(active, uniq, keypoint_set)
+        eye = torch.eye(3, dtype=body.dtype, device=body.device).expand(uniq.shape[0], len(active), 3, 3)
+        rest = body.reduced_keypoints(active, eye, keypoint_set, terms=(e, beta, h0))
+    if inverse is not None:
+        rest, e, beta, h0 = rest[inverse], e[inverse], beta[inverse], h0[inverse]
+    return rest, (e, beta, h0)
 
 
 @dataclass
@@ -346,7 +470,9 @@ class _Level:
     multi_parent: torch.Tensor  # (n2,)
     hinge_pos: torch.Tensor  # (nh,) positions in one_k of keypoints heading a hinge limb
     hinge_grandchild: torch.Tensor  # (nh,) the keypoint past the hinge (wrist, ankle)
-    hinge_axis: torch.Tensor  # (nh, 3) the hinge axis at rest (zero pose), unit
+    hinge_bend: torch.Tensor  # (nh, 3) the direction each hinge bends its bone toward (rest frame)
+    clav_pos: torch.Tensor  # (nc,) positions in one_k of shoulders (torso="bend")
+    clav_slot: torch.Tensor  # (nc,) their rows in the walk's collar rotations
 
 
 def _levels(plan: _Plan, K: int) -> list[_Level]:
@@ -369,19 +495,16 @@ def _levels(plan: _Plan, K: int) -> list[_Level]:
             nbr.append(row + [K] * (width - len(row)))
             kids.append([i >= len(row) - len(plan.children[k]) and i < len(row) for i in range(width)])
         par = lambda k: plan.parents[k] if plan.parents[k] >= 0 else K  # noqa: E731
-        hpos, hgc, haxis = [], [], []
+        hpos, hgc, hbend = [], [], []
         for i, k in enumerate(one):
             if k in plan.hinges:
                 child, bend = plan.hinges[k]
                 grandchildren = plan.children[child]
                 if len(grandchildren) != 1:
                     continue
-                bone = plan.rest[child] - plan.rest[k]
-                bend = torch.as_tensor(bend, dtype=bone.dtype)
-                axis = torch.linalg.cross(bone, bend)  # flexion turns the next bone toward `bend`
                 hpos.append(i)
                 hgc.append(grandchildren[0])
-                haxis.append(axis / axis.norm())
+                hbend.append(bend)  # flexion turns the next bone toward it: axis = bone x bend
         levels.append(
             _Level(
                 one_k=torch.tensor(one, dtype=torch.long),
@@ -393,7 +516,9 @@ def _levels(plan: _Plan, K: int) -> list[_Level]:
                 multi_parent=torch.tensor([par(k) for k in multi], dtype=torch.long),
                 hinge_pos=torch.tensor(hpos, dtype=torch.long),
                 hinge_grandchild=torch.tensor(hgc, dtype=torch.long),
-                hinge_axis=torch.stack(haxis) if haxis else torch.zeros(0, 3),
+                hinge_bend=torch.tensor(hbend, dtype=torch.float64).reshape(-1, 3),
+                clav_pos=torch.tensor([i for i, k in enumerate(one) if k in plan.clavicles], dtype=torch.long),
+                clav_slot=torch.tensor([list(plan.clavicles).index(k) for k in one if k in plan.clavicles], dtype=torch.long),
             )
         )
     plan._level_cache = levels
@@ -401,66 +526,295 @@ def _levels(plan: _Plan, K: int) -> list[_Level]:
 
 
 @torch.no_grad()
-def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode):
-    """One batch of frames. The tree is walked depth by depth; all keypoints of a depth that
-    follow the same rule are computed together (a handful of batched operations per depth)."""
+def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode, rest, terms=None, bend=False):
+    """One batch of frames: local rotations of the driving keypoints, then the body's pose,
+    keypoints, scale and translation. "hinge" and "top-down" take the fused walk
+    (`_walk_fast`); its frames whose neighbourhoods do not fix a rotation, and the other
+    variants, take the general one (`_walk`), which the fused walk reproduces."""
+    src = plan.drive_index(x.device, x.dtype)[0]
+    if _FAST_WALK and mode in ("hinge", "top-down"):
+        L_src, L_clav, redo = _walk_fast(plan, x, c, valid, mode, rest, bend)
+        if redo is not None:
+            sub = rest if rest.shape[0] == 1 else rest[redo]
+            L_sub, clav_sub = _walk(plan, x[redo], c[redo], valid[redo], mode, sub, bend)
+            L_src[redo] = L_sub[:, src]
+            if bend:
+                L_clav[redo] = clav_sub
+    else:
+        L, L_clav = _walk(plan, x, c, valid, mode, rest, bend)
+        L_src = L[:, src]
+    return _finish(body, plan, keypoint_set, x, c, valid, L_src, rest, terms, L_clav)
+
+
+def _walk(plan: _Plan, x, c, valid, mode, rest, bend=False):
+    """Local rotations (B, K + 1, 3, 3) of every keypoint (slot K: padding), and with `bend` the
+    collar bones' (B, nc, 3, 3) (else None). The tree is walked depth by depth; all keypoints
+    of a depth that follow the same rule are computed together (a handful of batched
+    operations per depth)."""
     B, K = c.shape
     dtype, device = x.dtype, x.device
     # a padding slot K: the identity rotation for roots' parents, a weightless dummy point
     pad = lambda t, v: torch.cat([t, torch.full_like(t[:, :1], v)], 1)  # noqa: E731
     xp, cp, vp = pad(x, 0.0), pad(c, 0.0), pad(valid, False)
-    rest = plan.rest.to(device=device, dtype=dtype)
-    rest = torch.cat([rest, torch.zeros_like(rest[:1])])
+    rest = rest.to(device=device, dtype=dtype)  # (B or 1, K, 3)
+    rest = torch.cat([rest, torch.zeros_like(rest[:, :1])], 1)
     eye = torch.eye(3, dtype=dtype, device=device)
     G_final = eye.repeat(B, K + 1, 1, 1)  # twist-free global rotations
     G_raw = G_final.clone()  # raw estimates (twist="local")
     L = eye.repeat(B, K + 1, 1, 1)  # local rotations
+    L_clav = eye.repeat(B, len(plan.clavicles), 1, 1) if bend else None
 
     for lev in _levels(plan, K):
         if len(lev.one_k):
             k, ch, p = lev.one_k.to(device), lev.one_child.to(device), lev.one_parent.to(device)
             ok = vp[:, k] & vp[:, ch]
-            v_rest = (rest[ch] - rest[k]).expand(B, -1, 3)
+            v_rest = (rest[:, ch] - rest[:, k]).expand(B, -1, 3)
             one_mode = "top-down" if mode == "hinge" else mode
-            R_loc, G, G_r = _one_child(one_mode, v_rest, xp[:, ch] - xp[:, k], ok, G_final[:, p], G_raw[:, p])
+            Gp = G_final[:, p]
+            if bend and len(lev.clav_pos):
+                Gp, R_c = _collar_turn(lev, Gp, rest, xp, vp, k, p)
+                L_clav[:, lev.clav_slot.to(device)] = R_c
+            R_loc, G, G_r = _one_child(one_mode, v_rest, xp[:, ch] - xp[:, k], ok, Gp, G_raw[:, p])
             if mode == "hinge" and len(lev.hinge_pos):
-                R_loc, G = _hinge_twist(lev, R_loc, G, G_final[:, p], v_rest, xp, vp, k, ch, device, dtype)
+                R_loc, G = _hinge_twist(lev, R_loc, G, Gp, v_rest, xp, vp, k, ch, device, dtype, rest)
                 G_r = G
             G_final[:, k], G_raw[:, k], L[:, k] = G, G_r, R_loc
         if len(lev.multi_k):
             k, nbr, p = lev.multi_k.to(device), lev.multi_nbr.to(device), lev.multi_parent.to(device)
             kids = lev.multi_kids.to(device)
             Gp, Gp_raw = G_final[:, p], G_raw[:, p]
-            theta, rank_ok = weighted_kabsch(rest[nbr].expand(B, -1, -1, 3), xp[:, nbr], cp[:, nbr])
+            w_nbr = cp[:, nbr] * _neighbour_scale(plan, nbr, k, K, device, dtype) if bend else cp[:, nbr]
+            theta, rank_ok = weighted_kabsch(rest[:, nbr].expand(B, -1, -1, 3), xp[:, nbr], w_nbr)
+            if bend and plan.pelvis is not None and PELVIS_TILT_SHARE != 1.0 and plan.pelvis[0] in lev.multi_k.tolist():
+                i = lev.multi_k.tolist().index(plan.pelvis[0])
+                theta = theta.clone()
+                theta[:, i] = _pelvis_tilt(theta[:, i], rest, plan.pelvis)
             G, G_r = theta, theta
             if not rank_ok.all():
                 # where the neighbourhood does not fix a rotation: one-child rule on the mean child
                 wk = cp[:, nbr] * kids * vp[:, k].unsqueeze(-1)
                 wsum = wk.sum(-1, keepdim=True)
                 v_obs = ((xp[:, nbr] - xp[:, k].unsqueeze(2)) * wk.unsqueeze(-1)).sum(2) / wsum.clamp_min(1e-12)
-                v_rest = ((rest[nbr] - rest[k].unsqueeze(1)).unsqueeze(0) * wk.unsqueeze(-1)).sum(2) / wsum.clamp_min(1e-12)
+                v_rest = ((rest[:, nbr] - rest[:, k].unsqueeze(2)) * wk.unsqueeze(-1)).sum(2) / wsum.clamp_min(1e-12)
                 one_mode = mode if mode != "local" else "top-down"
                 _, G1, G1r = _one_child(one_mode, v_rest, v_obs, wsum.squeeze(-1) > 0, Gp, Gp_raw)
                 use_k = rank_ok[..., None, None]
                 G, G_r = torch.where(use_k, theta, G1), torch.where(use_k, theta, G1r)
             G_final[:, k], G_raw[:, k] = G, G_r
             L[:, k] = Gp.transpose(-1, -2) @ G
+    return L, L_clav
 
+
+def _neighbour_scale(plan: _Plan, nbr, k, K, device, dtype):
+    """(n, N) weight multipliers of the neighbourhoods `nbr` of keypoints `k` (NEIGHBOUR_WEIGHTS)."""
+    table = NEIGHBOUR_WEIGHTS.get(plan.keypoint_set, {})
+    names = get_keypoint_set(plan.keypoint_set).names
+    scale = torch.ones(nbr.shape, dtype=dtype)
+    for i, kk in enumerate(k.tolist()):
+        for j, member in enumerate(nbr[i].tolist()):
+            if member < K:
+                scale[i, j] = table.get(names[kk], {}).get(names[member], 1.0)
+    return scale.to(device)
+
+
+def _pelvis_tilt(G, rest, pelvis):
+    """The pelvis rotation G (B, 3, 3) with only PELVIS_TILT_SHARE of its twist about the rest
+    hip axis a (its forward/backward tilt); the spine, whose rotation is the thorax's relative
+    to the pelvis, takes up the rest. The twist angle is 2 atan2(2 s.a, 1 + tr G), s the axial
+    vector of (G - G^T) / 2 (from the quaternion: q_v.a / q_w = 2 s.a / (1 + tr))."""
+    _, r, l = pelvis
+    a = rest[:, l] - rest[:, r]
+    a = (a / a.norm(dim=-1, keepdim=True)).expand(G.shape[0], 3)
+    _, vee, tr, _ = _consts(G.dtype, G.device)
+    flat = G.flatten(-2)
+    phi = 2.0 * torch.atan2(2.0 * ((flat @ vee) * a).sum(-1), 1.0 + (flat @ tr).squeeze(-1))
+    return G @ _rotvec_to_rotmat(((PELVIS_TILT_SHARE - 1.0) * phi).unsqueeze(-1) * a)
+
+
+def _collar_turn(lev, Gp, rest, xp, vp, k, p):
+    """The shoulders' parent frames turned by their collar bones (torso="bend"): the collar
+    takes CLAVICLE_SHARE of the minimal rotation, in the thorax frame (the neck keypoint's), of
+    the rest neck-to-shoulder direction onto the observed one, so the upper arm then starts
+    where the observed shoulder is. Returns Gp with those frames and the turns (B, nc, 3, 3)."""
+    B = Gp.shape[0]
+    pos = lev.clav_pos.to(Gp.device)
+    ks, ns = k[pos], p[pos]
+    Gn = _take(Gp, pos)
+    v_rest = (_take(rest, ks) - _take(rest, ns)).expand(B, -1, 3)
+    v_obs = (Gn.transpose(-1, -2) @ (_take(xp, ks) - _take(xp, ns)).unsqueeze(-1)).squeeze(-1)
+    R = _minimal_rotation(v_rest, v_obs)
+    if CLAVICLE_SHARE != 1.0:
+        R = _rotvec_to_rotmat(CLAVICLE_SHARE * _rotmat_to_rotvec(R))
+    ok = (_take(vp, ks) & _take(vp, ns))[..., None, None]
+    R = torch.where(ok, R, torch.eye(3, dtype=R.dtype, device=R.device))
+    G_h = Gn @ R
+    if len(pos) == Gp.shape[1]:
+        return G_h, R
+    return Gp.index_copy(1, pos, G_h), R
+
+
+def _walk_fast(plan: _Plan, x, c, valid, mode, rest, bend=False):
+    """`_walk` for "hinge" and "top-down", fused: a multi-child keypoint's rotation is the
+    Kabsch fit of its own neighbourhood and depends on no other estimate, so all of them are
+    computed in one batched call up front; only the one-child keypoints (the limbs) follow the
+    tree, one batched step per depth. Returns the local rotations of the driving keypoints
+    (B, n, 3, 3), the collar bones' with `bend` (else None) and the frames (index tensor, or None) where a neighbourhood did not fix a
+    rotation, which `_walk` redoes with its fallback."""
+    B, K = c.shape
+    dtype, device = x.dtype, x.device
+    fp = _fast_plan(plan, K, device)
+    xp = torch.cat([x, x.new_zeros(B, 1, 3)], 1)
+    cp = torch.cat([c, c.new_zeros(B, 1)], 1)
+    vp = torch.cat([valid, valid.new_zeros(B, 1)], 1)
+    rest = rest.to(device=device, dtype=dtype)
+    rest = torch.cat([rest, rest.new_zeros(rest.shape[0], 1, 3)], 1)
+    nbr = fp["multi_nbr"]
+    kabsch = _kabsch if B * nbr.shape[0] >= _KABSCH_MIN_BATCH else weighted_kabsch
+    source = _take(rest, nbr)
+    source = source - source.mean(-2, keepdim=True)  # near its centroid: float32 sums keep their digits
+    w_nbr = _take(cp, nbr)
+    if bend:
+        w_nbr = w_nbr * _neighbour_scale(plan, nbr, fp["multi_k"], K, device, dtype)
+    theta, rank_ok = kabsch(source, _take(xp, nbr), w_nbr)  # source broadcasts over frames
+    G = torch.eye(3, dtype=dtype, device=device).repeat(B, K + 1, 1, 1)
+    if bend and plan.pelvis is not None and PELVIS_TILT_SHARE != 1.0:
+        i = fp["multi_k"].tolist().index(plan.pelvis[0])
+        theta = theta.clone()
+        theta[:, i] = _pelvis_tilt(theta[:, i], rest, plan.pelvis)
+    G.index_copy_(1, fp["multi_k"], theta)
+    L_clav = torch.eye(3, dtype=dtype, device=device).repeat(B, len(plan.clavicles), 1, 1) if bend else None
+    L_shoulder = L_clav.clone() if bend else None  # the shoulders' rotations relative to their collars
+    for lev, (k, ch, p) in zip(fp["levels"], fp["one"]):
+        Gp = _take(G, p)
+        if bend and len(lev.clav_pos):
+            Gp, R_c = _collar_turn(lev, Gp, rest, xp, vp, k, p)
+            L_clav.index_copy_(1, lev.clav_slot.to(device), R_c)
+        v_rest = (_take(rest, ch) - _take(rest, k)).expand(B, -1, 3)
+        v_obs = (Gp.transpose(-1, -2) @ (_take(xp, ch) - _take(xp, k)).unsqueeze(-1)).squeeze(-1)
+        R_loc = _minimal_rotation(v_rest, v_obs)
+        ok = (_take(vp, k) & _take(vp, ch))[..., None, None]
+        R_loc = torch.where(ok, R_loc, torch.eye(3, dtype=dtype, device=device))
+        if mode == "hinge" and len(lev.hinge_pos):
+            R_loc, Gk = _hinge_twist(lev, R_loc, Gp @ R_loc, Gp, v_rest, xp, vp, k, ch, device, dtype, rest)
+        else:
+            Gk = Gp @ R_loc
+        if bend and len(lev.clav_pos):
+            L_shoulder.index_copy_(1, lev.clav_slot.to(device), _take(R_loc, lev.clav_pos.to(device)))
+        G.index_copy_(1, k, Gk)
+    L_src = _take(G, fp["src_parent"]).transpose(-1, -2) @ _take(G, fp["src"])
+    if bend:  # a shoulder's parent frame is the thorax turned by its collar bone
+        L_src = L_src.index_copy(1, fp["clav_src"], L_shoulder)
+    if fp["src_leaf"] is not None:  # keypoints without children keep no rotation of their own
+        L_src = torch.where(fp["src_leaf"], torch.eye(3, dtype=dtype, device=device), L_src)
+    L_src = _take(L_src, fp["src_row"])
+    redo = None if bool(rank_ok.all()) else torch.nonzero(~rank_ok.all(1)).squeeze(1)
+    return L_src, L_clav, redo
+
+
+def _fast_plan(plan: _Plan, K: int, device) -> dict:
+    """Index tensors of `_walk_fast` (per plan and device, computed once)."""
+    cache = plan.__dict__.setdefault("_fast_cache", {})
+    key = str(device)
+    if key not in cache:
+        levels = [lev for lev in _levels(plan, K) if len(lev.one_k)]
+        multi = [lev for lev in _levels(plan, K) if len(lev.multi_k)]
+        src, src_row = torch.unique(plan.drive_index(device, torch.float64)[0], return_inverse=True)
+        parent = torch.tensor([p if p >= 0 else K for p in plan.parents] + [K], dtype=torch.long)
+        leaf = torch.tensor([not plan.children[k] for k in src.tolist()])
+        cache[key] = {
+            "multi_k": torch.cat([lev.multi_k for lev in multi]).to(device),
+            "multi_nbr": torch.cat([_pad_columns(lev.multi_nbr, K, max(m.multi_nbr.shape[1] for m in multi)) for lev in multi]).to(device),
+            "levels": levels,
+            "one": [(lev.one_k.to(device), lev.one_child.to(device), lev.one_parent.to(device)) for lev in levels],
+            "src": src,
+            "src_row": src_row,
+            "clav_src": torch.tensor([src.tolist().index(k) for k in plan.clavicles], dtype=torch.long, device=device),
+            "src_parent": parent.to(device)[src],
+            "src_leaf": leaf[:, None, None].to(device) if leaf.any() else None,
+        }
+    return cache[key]
+
+
+def _take(t: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """t[:, index] for an index tensor of any shape (index_select: several times cheaper than
+    advanced indexing for the small index lists of the walk)."""
+    return t.index_select(1, index.reshape(-1)).view(t.shape[0], *index.shape, *t.shape[2:])
+
+
+def _finish_plan(plan: _Plan, device, dtype, bend: bool = False) -> dict:
+    """Where `_finish` finds each active bone's rotation: a row of L_src (whole rotations), the
+    identity slot after them, the collar bones' rows (with `bend`), or one of the fractional
+    exponentials after those."""
+    cache = plan.__dict__.setdefault("_finish_cache", {})
+    key = (str(device), dtype, bend)
+    if key not in cache:
+        rows = plan.rows(bend)
+        n = len(rows)
+        partial: list[tuple[int, float]] = []  # (representative row, fraction) per (keypoint, fraction)
+        seen: dict[tuple[int, float], int] = {}
+        slot = []
+        collars = list(plan.clavicles.values()) if bend else []
+        after = n + 1 + len(collars)
+        for a in (plan.active_bend if bend else plan.active):
+            if a in collars:
+                slot.append(n + 1 + collars.index(a))
+                continue
+            hit = [i for i, (_, b, _) in enumerate(rows) if b == a]
+            if not hit:
+                slot.append(n)  # not driven (the root of a map without one): identity
+                continue
+            i = hit[0]
+            k, _, f = rows[i]
+            if f == 1.0:
+                slot.append(i)
+                continue
+            if (k, f) not in seen:
+                seen[(k, f)] = len(partial)
+                partial.append((i, f))
+            slot.append(after + seen[(k, f)])
+        cache[key] = {
+            "active_slot": torch.tensor(slot, dtype=torch.long, device=device),
+            "part_rows": torch.tensor([i for i, _ in partial], dtype=torch.long, device=device),
+            "part_frac": torch.tensor([f for _, f in partial], dtype=dtype, device=device).reshape(-1, 1),
+        }
+    return cache[key]
+
+
+def _pad_columns(index: torch.Tensor, fill: int, width: int) -> torch.Tensor:
+    return torch.cat([index, index.new_full((index.shape[0], width - index.shape[1]), fill)], 1)
+
+
+def _finish(body, plan: _Plan, keypoint_set, x, c, valid, L_src, rest, terms, L_clav=None):
+    """Local rotations of the driving keypoints (B, n, 3, 3) -> pose, scale, translation,
+    fitted keypoints and the refused frames."""
+    B, K = c.shape
+    dtype, device = x.dtype, x.device
     # local rotations -> body bones; only the driven bones rotate, so the body's keypoints come
     # from its reduced model over those bones (exact, see SkinnedBody.reduced_keypoints)
-    src, bones, frac = plan.drive_index(device, dtype)
-    rv = roma.rotmat_to_rotvec(L[:, src])  # (B, n, 3)
+    bend = L_clav is not None
+    _, bones, frac = plan.drive_index(device, dtype, bend)
+    rv = _rotmat_to_rotvec(L_src)  # (B, n, 3)
     pose = torch.zeros(B, body.num_joints, 3, dtype=dtype, device=device)
     pose[:, bones] = frac.unsqueeze(-1) * rv
-    R_act = roma.rotvec_to_rotmat(pose[:, plan.active])
-    model_kp = body.reduced_keypoints(plan.active, R_act, keypoint_set)
+    if bend:
+        pose[:, list(plan.clavicles.values())] = _rotmat_to_rotvec(L_clav)
+    # the active bones' rotations: a bone given its keypoint's whole rotation takes the matrix
+    # itself, a fraction of one (spine, neck) the exponential of that fraction (one per keypoint
+    # and fraction, shared by the bones that split it)
+    fin = _finish_plan(plan, device, dtype, bend)
+    parts = [L_src, torch.eye(3, dtype=dtype, device=device).expand(B, 1, 3, 3)] + ([L_clav] if bend else [])
+    if len(fin["part_rows"]):
+        parts.append(_rotvec_to_rotmat(fin["part_frac"] * _take(rv, fin["part_rows"])))
+    R_act = _take(torch.cat(parts, 1), fin["active_slot"])
+    active = plan.active_bend if bend else plan.active
+    model_kp = body.reduced_keypoints(active, R_act, keypoint_set, terms=terms)
     scale, trans = similarity_fit(model_kp, x, c)
     problems = _frame_problems(x, valid, scale)
     if problems:
         # refused frames: the rest body at its own size over the observed points' centroid
         bad = torch.zeros(B, dtype=torch.bool, device=device)
         bad[[i for i, _ in problems]] = True
-        rest_kp = rest[:K].expand(B, K, 3)
+        rest_kp = rest[:, :K].to(dtype).expand(B, K, 3)
         w = c / c.sum(1, keepdim=True).clamp_min(MIN_CONFIDENCE)
         t_rest = ((x - rest_kp) * w.unsqueeze(-1)).sum(1)
         pose = torch.where(bad.view(B, 1, 1), torch.zeros_like(pose), pose)
@@ -471,18 +825,210 @@ def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode):
     return pose, scale, trans, fitted, problems
 
 
+#: the fused walk uses its Kabsch (`_kabsch`) from this many neighbourhoods per call, below it
+#: roma's SVD; 0: always, since at a handful of matrices the SVD route's LAPACK determinant
+#: measured 20-40 ms per call with 2 torch threads on a loaded machine (0.3 ms for `_kabsch`)
+_KABSCH_MIN_BATCH = 0
+#: below this many frames a CPU articulation runs on one torch thread (kama.refine does the
+#: same): its tensors are too small for intra-op threads, which then only wait on each other
+SMALL_BATCH = 64
+#: tests set this False to compare the fused walk with the general one
+_FAST_WALK = True
+
+
+# ---------------------------------------------------------------- fused rotation math
+# The batched paths below replace generic library calls whose cost at thousands of frames is
+# dominated by many small kernels (roma's rotation-vector maps, the 3x3 SVD); each is exact
+# (the same rotation to float rounding) and tested against the generic form.
+
+_HAT = torch.zeros(3, 9, dtype=torch.float64)  # w @ _HAT = [w]x, flattened row-major
+for _i, (_r, _c, _s) in enumerate(((2, 1, 1.0), (1, 2, -1.0), (0, 2, 1.0), (2, 0, -1.0), (1, 0, 1.0), (0, 1, -1.0))):
+    _HAT[_i // 2, 3 * _r + _c] = _s
+_VEE = 0.5 * _HAT.T  # R.flatten @ _VEE = the axial vector of (R - R^T) / 2
+_TRACE = torch.eye(3, dtype=torch.float64).reshape(9, 1)
+_CONSTS: dict = {}
+
+
+def _consts(dtype, device):
+    key = (dtype, str(device))
+    if key not in _CONSTS:
+        cast = dict(dtype=dtype, device=device)
+        _CONSTS[key] = (_HAT.to(**cast), _VEE.to(**cast), _TRACE.to(**cast), torch.eye(3, **cast).reshape(9))
+    return _CONSTS[key]
+
+
+def _rotvec_to_rotmat(w: torch.Tensor) -> torch.Tensor:
+    """(..., 3) rotation vectors -> (..., 3, 3): R = I + a [w]x + b [w]x^2 (Rodrigues), with
+    [w]x^2 = w w^T - |w|^2 I and a, b by their series near zero."""
+    hat, _, _, eye = _consts(w.dtype, w.device)
+    t2 = (w * w).sum(-1, keepdim=True)
+    small = t2 < 1e-6
+    t = t2.clamp_min(1e-12).sqrt()
+    a = torch.where(small, 1.0 - t2 / 6.0, torch.sin(t) / t)
+    b = torch.where(small, 0.5 - t2 / 24.0, (1.0 - torch.cos(t)) / t2.clamp_min(1e-12))
+    R = (1.0 - b * t2) * eye + a * (w @ hat) + b * (w.unsqueeze(-1) * w.unsqueeze(-2)).flatten(-2)
+    return R.unflatten(-1, (3, 3))
+
+
+def _rotmat_to_rotvec(R: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) rotations -> (..., 3) rotation vectors, angle in [0, pi]. The angle comes from
+    atan2(|axial part|, (trace - 1) / 2); near a half turn, where the axial part vanishes, the
+    rows fall back to roma's quaternion route (rare)."""
+    _, vee, tr, _ = _consts(R.dtype, R.device)
+    flat = R.flatten(-2)
+    s = flat @ vee  # sin(angle) * axis
+    c = ((flat @ tr).squeeze(-1) - 1.0) * 0.5
+    n = s.norm(dim=-1)
+    angle = torch.atan2(n, c)
+    factor = torch.where(n > 1e-7, angle / n.clamp_min(1e-30), 1.0 + n * n / 6.0)
+    rv = s * factor.unsqueeze(-1)
+    near_pi = c < -0.9
+    if near_pi.any():
+        rv = torch.where(near_pi.unsqueeze(-1), roma.rotmat_to_rotvec(R), rv)
+    return rv
+
+
+def _minimal_rotation(v_from: torch.Tensor, v_to: torch.Tensor) -> torch.Tensor:
+    """kama.geometry.minimal_rotation in fewer operations (same formula and special cases):
+    R = I + [v]x + [v]x^2 / (1 + c), v = a x b, c = a . b."""
+    hat, _, _, eye = _consts(v_from.dtype, v_from.device)
+    na = v_from.norm(dim=-1, keepdim=True)
+    nb = v_to.norm(dim=-1, keepdim=True)
+    a = v_from / na.clamp_min(1e-9)
+    b = v_to / nb.clamp_min(1e-9)
+    v = torch.linalg.cross(a, b)
+    c = (a * b).sum(-1, keepdim=True)
+    opposite = c < -1.0 + 1e-7
+    k = 1.0 / torch.where(opposite, torch.ones_like(c), 1.0 + c)
+    vv = (v * v).sum(-1, keepdim=True)
+    R = (1.0 - k * vv) * eye + v @ hat + k * (v.unsqueeze(-1) * v.unsqueeze(-2)).flatten(-2)
+    R = R.unflatten(-1, (3, 3))
+    valid = ((na > 1e-9) & (nb > 1e-9)).unsqueeze(-1)
+    if opposite.any():
+        R = torch.where(opposite.unsqueeze(-1), minimal_rotation(v_from, v_to), R)
+    return torch.where(valid, R, eye.view(3, 3))
+
+
+def _kabsch(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor):
+    """kama.geometry.weighted_kabsch without the SVD, for large batches: Horn's quaternion form.
+
+    The rotation is the unit quaternion q maximising q^T N q for Horn's symmetric 4x4 matrix N
+    of the cross-covariance M; N's largest eigenvalue is the largest root of its characteristic
+    polynomial lambda^4 + c2 lambda^2 + c1 lambda + c0, found by Newton's iteration from an
+    upper bound (all roots are real, so Newton from above converges monotonically to it;
+    Theobald 2005), and q is the largest row of adj(N - lambda I), by 2x2 minors. Everything
+    runs in float64 on one (n,) vector per matrix entry: a few hundred elementwise operations
+    instead of a batched LAPACK call per 3x3 matrix.
+    Returns R (..., 3, 3) in the input dtype and rank_ok as weighted_kabsch: the second singular
+    value of M against the first, through the sum of its squared 2x2 minors.
+    """
+    dtype = target.dtype
+    lead = torch.broadcast_shapes(source.shape[:-2], target.shape[:-2], weights.shape[:-1])
+    # float64 from here: the rank test below must see the covariance of collinear points as
+    # rank one, which float32 sums blur by more than its threshold
+    s, t, w = source.double(), target.double(), weights.double().clamp_min(0)
+    wsum = w.sum(-1)
+    # centring the target suffices: then sum w (s - s_bar) t^T = sum w s t^T
+    t = t - (w.unsqueeze(-2) @ t) / wsum.clamp_min(1e-9)[..., None, None]
+    ws = w.unsqueeze(-1) * s
+    M = ws.transpose(-1, -2) @ t  # M_ab = sum_i w_i s_ia t_ib
+    sw = ws.sum(-2)
+    ga = (ws * s).sum((-1, -2)) - (sw * sw).sum(-1) / wsum.clamp_min(1e-9)  # sum w |s - s_bar|^2
+    gb = (w * (t * t).sum(-1)).sum(-1)
+    f2 = (M * M).sum((-1, -2)).reshape(-1)
+    MtM = M.transpose(-1, -2) @ M
+    minors2 = 0.5 * (f2 * f2 - (MtM * MtM).sum((-1, -2)).reshape(-1))  # sum of squared 2x2 minors
+    ga, gb = ga.reshape(-1), gb.reshape(-1)
+    xx, xy, xz, yx, yy, yz, zx, zy, zz = M.reshape(-1, 9).T.contiguous()
+    # Horn's N, quaternion order (w, x, y, z); symmetric, entries n_ij
+    n00, n01, n02, n03 = xx + yy + zz, yz - zy, zx - xz, xy - yx
+    n11, n12, n13 = xx - yy - zz, xy + yx, zx + xz
+    n22, n23 = yy - xx - zz, yz + zy
+    n33 = zz - xx - yy
+    det_m = xx * (yy * zz - yz * zy) - xy * (yx * zz - yz * zx) + xz * (yx * zy - yy * zx)
+    c2 = -2.0 * f2
+    c1 = -8.0 * det_m
+    c0 = _det4_sym(n00, n01, n02, n03, n11, n12, n13, n22, n23, n33)
+    # both bound the largest eigenvalue (the second up to the rounding of ga, gb: hence the margin)
+    lam = torch.minimum((3.0 * f2).sqrt(), 0.5 * (ga + gb) * (1.0 + 1e-5) + 1e-30)
+    for i in range(60):
+        l2 = lam * lam
+        p = (l2 + c2) * l2 + c1 * lam + c0
+        dp = (4.0 * l2 + 2.0 * c2) * lam + c1
+        step = p / torch.where(dp > 0, dp, torch.ones_like(dp))
+        lam = lam - step
+        if i % 2 == 1 and bool((step.abs() <= 1e-13 * lam.abs().clamp_min(1e-300)).all()):
+            break
+    q = _top_adjugate_row(n00 - lam, n01, n02, n03, n11 - lam, n12, n13, n22 - lam, n23, n33 - lam)
+    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-300)
+    R = roma.unitquat_to_rotmat(torch.cat([q[..., 1:], q[..., :1]], -1))
+    rank_ok = (minors2 > 1e-12 * f2 * f2) & (f2 > 1e-24)
+    return R.to(dtype).reshape(*lead, 3, 3), rank_ok.reshape(lead)
+
+
+def _minors2(a0, a1, a2, a3, b0, b1, b2, b3):
+    """The six 2x2 minors of rows (a, b) of a 4-column matrix, columns (01, 02, 03, 12, 13, 23)."""
+    return (a0 * b1 - a1 * b0, a0 * b2 - a2 * b0, a0 * b3 - a3 * b0,
+            a1 * b2 - a2 * b1, a1 * b3 - a3 * b1, a2 * b3 - a3 * b2)
+
+
+def _det4_sym(a00, a01, a02, a03, a11, a12, a13, a22, a23, a33):
+    s01, s02, s03, s12, s13, s23 = _minors2(a00, a01, a02, a03, a01, a11, a12, a13)
+    c01, c02, c03, c12, c13, c23 = _minors2(a02, a12, a22, a23, a03, a13, a23, a33)
+    return s01 * c23 - s02 * c13 + s03 * c12 + s12 * c03 - s13 * c02 + s23 * c01
+
+
+def _top_adjugate_row(a00, a01, a02, a03, a11, a12, a13, a22, a23, a33):
+    """(n, 4): the row of largest norm of adj(A), A symmetric 4x4 of rank 3 (its rows span A's
+    null space, which is the wanted eigenvector), from the Laplace expansion by 2x2 minors."""
+    r0, r1, r2, r3 = (a00, a01, a02, a03), (a01, a11, a12, a13), (a02, a12, a22, a23), (a03, a13, a23, a33)
+    s01, s02, s03, s12, s13, s23 = _minors2(*r0, *r1)
+    c01, c02, c03, c12, c13, c23 = _minors2(*r2, *r3)
+    # adj = transposed cofactors; rows 0, 1 from the minors of rows 2, 3 and rows 2, 3 from rows 0, 1
+    adj = torch.stack([
+        torch.stack([r1[1] * c23 - r1[2] * c13 + r1[3] * c12, -r0[1] * c23 + r0[2] * c13 - r0[3] * c12,
+                     r3[1] * s23 - r3[2] * s13 + r3[3] * s12, -r2[1] * s23 + r2[2] * s13 - r2[3] * s12], -1),
+        torch.stack([-r1[0] * c23 + r1[2] * c03 - r1[3] * c02, r0[0] * c23 - r0[2] * c03 + r0[3] * c02,
+                     -r3[0] * s23 + r3[2] * s03 - r3[3] * s02, r2[0] * s23 - r2[2] * s03 + r2[3] * s02], -1),
+        torch.stack([r1[0] * c13 - r1[1] * c03 + r1[3] * c01, -r0[0] * c13 + r0[1] * c03 - r0[3] * c01,
+                     r3[0] * s13 - r3[1] * s03 + r3[3] * s01, -r2[0] * s13 + r2[1] * s03 - r2[3] * s01], -1),
+        torch.stack([-r1[0] * c12 + r1[1] * c02 - r1[2] * c01, r0[0] * c12 - r0[1] * c02 + r0[2] * c01,
+                     -r3[0] * s12 + r3[1] * s02 - r3[2] * s01, r2[0] * s12 - r2[1] * s02 + r2[2] * s01], -1),
+    ], -2)  # (n, 4 (column of adj), 4): adj[:, j, i]; A symmetric, so adj is too
+    best = (adj * adj).sum(-1).argmax(-1, keepdim=True)
+    return torch.take_along_dim(adj, best.unsqueeze(-1), -2).squeeze(-2)
+
+
 def _frame_problems(x, valid, scale) -> list[tuple[int, str]]:
     """(frame, reason) for each frame whose fit is refused (see `articulate`); x (B, K, 3) with
     missing points anywhere, valid (B, K), scale (B,)."""
     n = valid.sum(1)
     w = valid.to(x.dtype).unsqueeze(-1)
-    mean = (x * w).sum(1) / n.clamp_min(1).unsqueeze(-1).to(x.dtype)
+    x = torch.where(valid.unsqueeze(-1), x, torch.zeros_like(x))
+    mean = x.sum(1) / n.clamp_min(1).unsqueeze(-1).to(x.dtype)
     d = (x - mean.unsqueeze(1)) * w
-    lo = torch.where(valid.unsqueeze(-1), x, torch.full_like(x, math.inf)).amin(1)
-    hi = torch.where(valid.unsqueeze(-1), x, torch.full_like(x, -math.inf)).amax(1)
-    span = torch.where(n > 0, (hi - lo).norm(dim=-1), torch.zeros_like(scale))
-    sv = torch.linalg.svdvals(d)  # (B, 3) principal extents of the valid points
-    line = sv[:, 1] <= COLLINEAR_RATIO * sv[:, 0]
+    # principal extents of the valid points, by SVD only where the covariance's invariants allow
+    # a line: sigma2 <= r sigma1 implies sum_{i<j} l_i l_j <= 3 r^2 tr^2 (l = sigma^2); the
+    # SVD of (B, K, 3) point sets would be the costliest step at thousands of frames
+    C = (d.transpose(1, 2) @ d).double()
+    tr = C.diagonal(dim1=1, dim2=2).sum(-1)
+    pair_sum = 0.5 * (tr * tr - (C * C).sum((1, 2)))
+    maybe = pair_sum <= 3.0 * COLLINEAR_RATIO**2 * tr * tr
+    line = torch.zeros_like(maybe)
+    if maybe.any():
+        idx = torch.nonzero(maybe).squeeze(1)
+        sv = torch.linalg.svdvals(d[idx])
+        line[idx] = sv[:, 1] <= COLLINEAR_RATIO * sv[:, 0]
+    # the span (bounding-box diagonal) only where it can be small: every point, and the mean,
+    # lie in the box, so the RMS distance to the mean is at most the span
+    span = torch.full_like(scale, math.inf)
+    small = (tr < MIN_SPAN_M**2 * n.clamp_min(1)) | (n == 0)
+    if small.any():
+        idx = torch.nonzero(small).squeeze(1)
+        v = valid[idx].unsqueeze(-1)
+        lo = torch.where(v, x[idx], torch.full_like(x[idx], math.inf)).amin(1)
+        hi = torch.where(v, x[idx], torch.full_like(x[idx], -math.inf)).amax(1)
+        span[idx] = torch.where(n[idx] > 0, (hi - lo).norm(dim=-1), torch.zeros_like(scale[idx]))
     lo_s, hi_s = SCALE_RANGE
     finite = torch.isfinite(scale)
     suspect = (n < MIN_VALID_KEYPOINTS) | (span < MIN_SPAN_M) | line | ~finite | (scale < lo_s) | (scale > hi_s)
@@ -507,7 +1053,7 @@ def _frame_problems(x, valid, scale) -> list[tuple[int, str]]:
     return problems
 
 
-def _hinge_twist(lev, R_loc, G, Gp, v_rest, xp, vp, k, ch, device, dtype, min_bend_deg=15.0, max_twist_deg=120.0):
+def _hinge_twist(lev, R_loc, G, Gp, v_rest, xp, vp, k, ch, device, dtype, rest, min_bend_deg=15.0, max_twist_deg=120.0):
     """Twist the limbs that head a hinge (upper arm, thigh) so the hinge (elbow, knee) bends
     about its own axis.
 
@@ -520,13 +1066,16 @@ def _hinge_twist(lev, R_loc, G, Gp, v_rest, xp, vp, k, ch, device, dtype, min_be
     """
     pos = lev.hinge_pos.to(device)
     kk, cc, gg = k[pos], ch[pos], lev.hinge_grandchild.to(device)
-    axis_rest = lev.hinge_axis.to(device=device, dtype=dtype)
-    Gh = G[:, pos]
+    bone = _take(rest, cc) - _take(rest, kk)  # the hinge axes of the frames' own rest bodies
+    axis_rest = torch.linalg.cross(bone, lev.hinge_bend.to(device=device, dtype=dtype).expand_as(bone))
+    axis_rest = axis_rest / axis_rest.norm(dim=-1, keepdim=True)
+    Gh = _take(G, pos)
     a = (Gh @ axis_rest.unsqueeze(-1)).squeeze(-1)  # hinge axis after the swing (world)
-    b = (Gh @ v_rest[:, pos].unsqueeze(-1)).squeeze(-1)
+    vr = _take(v_rest, pos)
+    b = (Gh @ vr.unsqueeze(-1)).squeeze(-1)
     b = b / b.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    u = xp[:, gg] - xp[:, cc]
-    ok = vp[:, kk] & vp[:, cc] & vp[:, gg]
+    u = _take(xp, gg) - _take(xp, cc)
+    ok = _take(vp, kk) & _take(vp, cc) & _take(vp, gg)
     bxa = torch.linalg.cross(b, a)
     t = torch.atan2(-(a * u).sum(-1), (bxa * u).sum(-1))
     a_new = torch.cos(t).unsqueeze(-1) * a + torch.sin(t).unsqueeze(-1) * bxa
@@ -540,12 +1089,13 @@ def _hinge_twist(lev, R_loc, G, Gp, v_rest, xp, vp, k, ch, device, dtype, min_be
     keep = ok & (t.abs() <= math.radians(max_twist_deg))
     t = torch.where(keep, t * fade, torch.zeros_like(t))
     # R_loc' = R_loc Rot(v_rest, t): twist about the rest bone axis, then the swing
-    n = v_rest[:, pos] / v_rest[:, pos].norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    twist = roma.rotvec_to_rotmat(t.unsqueeze(-1) * n)
-    R_loc, G = R_loc.clone(), G.clone()
-    R_loc[:, pos] = R_loc[:, pos] @ twist
-    G[:, pos] = Gp[:, pos] @ R_loc[:, pos]
-    return R_loc, G
+    n = vr / vr.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    twist = _rotvec_to_rotmat(t.unsqueeze(-1) * n)
+    R_h = _take(R_loc, pos) @ twist
+    G_h = _take(Gp, pos) @ R_h
+    if len(pos) == R_loc.shape[1]:  # every keypoint of the level heads a hinge limb (pos ascending)
+        return R_h, G_h
+    return R_loc.index_copy(1, pos, R_h), G.index_copy(1, pos, G_h)
 
 
 def _one_child(mode, v_rest, v_obs, ok, Gp, Gp_raw):
