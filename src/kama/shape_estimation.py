@@ -96,7 +96,7 @@ def estimate_shape(
     body: SkinnedBody | None = None,
     keypoint_set: str = "kama26",
     pooled: bool = False,
-    iterations: int = 8,
+    iterations: int = 3,
     prior_scale: float = 1.0,
 ) -> torch.Tensor:
     """Shape parameters from keypoints' segment lengths (see the module docstring).
@@ -153,13 +153,18 @@ def _solve(body, keypoint_set, pairs, target, w, iterations, prior_scale) -> tor
     bounds = body.shape_bounds
     eye = torch.eye(S, dtype=target.dtype, device=target.device)[:, None]  # (S, 1, S): one probe per parameter
     h = 1e-4 if target.dtype == torch.float64 else 1e-2
-    for _ in range(iterations):
+    last_alignment = body.shape_state(mu[None])[2]
+    for it in range(iterations):
         step = torch.full_like(s, h)
         if bounds is not None:  # step inwards at an upper bound (the shape space ends there)
             step = torch.where(s + h > bounds[:, 1].to(s), -step, step)
         # the bone alignments (anny's per-shape bone frames) move the lengths by millimetres
-        # only: exact at s, held fixed for the Jacobian's probes (1 alignment solve per frame)
-        _, _, A = body.shape_state(s)
+        # only: the mean shape's until the last iteration, then the estimate's own (one
+        # alignment solve per frame), held fixed for the Jacobian's probes
+        if last_alignment is not None and it < iterations - 1:
+            A = last_alignment.expand(B, -1, -1, -1)
+        else:
+            _, _, A = body.shape_state(s)
         L0 = segment_lengths(body.forward(shape=s, vertices=False, keypoint_set=keypoint_set, alignment=A).keypoints, pairs)
         probe = (s[None] + step.T[..., None] * eye).reshape(-1, S)  # (S B, S)
         A_probe = None if A is None else A.repeat(S, 1, 1, 1)
