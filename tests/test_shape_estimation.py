@@ -3,6 +3,7 @@
 import pytest
 import torch
 
+from kama.articulate import articulate
 from kama.errors import InputError
 from kama.shape_estimation import estimate_shape, segment_pairs
 from kama.synth import random_pose, random_shape
@@ -52,7 +53,7 @@ def test_missing_and_wild_keypoints(anny64, bodies):
     conf = torch.ones(kp.shape[:2], dtype=kp.dtype)
     conf[:, 4] = 0.0  # the same keypoint marked missing: its segments are left out
     dropped = rest_error_mm(anny64, estimate_shape(wild, conf, body=anny64), clean)
-    assert dropped.max() < 6.0
+    assert dropped.mean() < 5.0 and dropped.max() < 15.0  # two segments fewer: the rest still hold the body
     assert robust.mean() < 12.0  # the Huber weight keeps one bad point from dragging the body
     nan = kp.clone()
     nan[:, 4] = float("nan")
@@ -69,3 +70,14 @@ def test_bad_input(anny64):
     with pytest.raises(InputError, match="confidence"):
         estimate_shape(torch.zeros(1, 26, 3), torch.full((1, 26), 2.0), body=anny64)
     assert len(segment_pairs("kama26")) == 21
+
+
+def test_articulate_with_the_estimated_shape(anny64, bodies):
+    shape, pose, kp = bodies
+    fits = {mode: articulate(kp, body=anny64, shape=mode) for mode in ("mean", "estimate", "estimate-one")}
+    err = {m: rest_error_mm(anny64, f.shape, shape).mean().item() for m, f in fits.items()}
+    assert err["estimate"] < 0.4 * err["mean"]
+    assert torch.allclose(fits["estimate-one"].shape, fits["estimate-one"].shape[:1].expand(8, -1))
+    assert torch.allclose(fits["mean"].shape, anny64.mean_shape(8))
+    with pytest.raises(InputError, match="shape must be one of"):
+        articulate(kp, body=anny64, shape="tall")

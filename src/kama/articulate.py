@@ -53,10 +53,13 @@ from kama.geometry import minimal_rotation, similarity_fit, swing_twist, weighte
 from kama.keypoints import get_keypoint_set
 from kama.rigmaps import HINGES, rig_map
 from kama.runtime import torch_threads
+from kama.shape_estimation import estimate_shape
 
 log = logging.getLogger(__name__)
 
 TwistMode = Literal["hinge", "top-down", "local", "keep"]
+#: the string forms of articulate's `shape` (see there)
+SHAPE_MODES = ("mean", "estimate", "estimate-one")
 TorsoMode = Literal["bend", "rigid"]
 
 # The collar bones, for torso="bend": keypoint (a shoulder, whose parent keypoint is the neck)
@@ -335,10 +338,12 @@ def articulate(
             twist about any limb: the paper's removal, recomputed against final parents) or
             "local" (the paper's literal order). BENCHMARKS.md compares them.
         chunk_size: frames per batch; longer inputs are processed chunk by chunk.
-        shape: None (the body's mean shape) or the body's shape parameters, (S,) for every
-            frame or (B, S) per frame: the articulation then uses that body's rest keypoints,
-            bone alignments and keypoint moments. Frames sharing a shape share that work (the
-            mean shape's is computed once per body).
+        shape: None or "mean" (the body's mean shape), "estimate" (each frame's shape from its
+            segment lengths: kama.shape_estimation), "estimate-one" (one shape for all frames,
+            from the lengths pooled over them: a sequence of one person), or the body's shape
+            parameters, (S,) for every frame or (B, S) per frame: the articulation then uses
+            that body's rest keypoints, bone alignments and keypoint moments. Frames sharing a
+            shape share that work (the mean shape's is computed once per body).
         torso: "bend" (default) or "rigid". The thorax's rotation relative to the pelvis (the
             neck keypoint's Kabsch fit) always goes to the spine bones and the head's to the
             neck bones; "rigid" splits it evenly and leaves the collar bones at rest, "bend"
@@ -386,6 +391,11 @@ def articulate(
 
 def _articulate(body, plan, keypoint_set, x, c, valid, mode, chunk_size, shape, torso) -> Fit:
     B = x.shape[0]
+    if isinstance(shape, str):
+        if shape not in SHAPE_MODES:
+            raise InputError(f"shape must be one of {', '.join(map(repr, SHAPE_MODES))} or shape parameters, got {shape!r}")
+        # the proportions from the pose-invariant segment lengths, before any bone is turned
+        shape = None if shape == "mean" else estimate_shape(x, c, body, keypoint_set, pooled=shape == "estimate-one")
     shape_t = None if shape is None else prepare_shape(shape, B, body)
     bend = torso == "bend" and bool(plan.clavicles) and mode in ("hinge", "top-down")
     parts, problems = [], []
