@@ -19,7 +19,7 @@ import sys
 import traceback
 
 # each command lives in kama.commands.<module> with add_parser(subparsers) and run(args) -> int
-COMMANDS = ["fit", "bodies", "keypoints_cmd", "pose_demo", "image", "eval", "prior"]
+COMMANDS = ["fit", "bodies", "keypoints_cmd", "pose_demo", "image", "eval", "prior", "batch"]
 
 EXIT_BUG, EXIT_INPUT, EXIT_ALL_FAILED, EXIT_INTERRUPTED = 1, 2, 3, 130
 

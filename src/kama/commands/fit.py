@@ -95,7 +95,10 @@ def _refuse_2d(args) -> None:
     )
 
 
-def run(args) -> int:
+def run(args, fitter=None) -> int:
+    """The command. `fitter(args, data, body, kset, camera, start)` -> Fit replaces the fit of
+    each chunk (default `fit_chunk`): `kama batch` passes one that hands out the frames of a
+    fit it ran over several small files at once, and this function writes them as usual."""
 
     out = check_output_folder(args.out)
     _check_names(args)
@@ -117,7 +120,7 @@ def run(args) -> int:
     n_mesh = F if args.meshes is None else min(F, args.meshes)
 
     with staged_folder(out, command="kama fit") as tmp:
-        stats = _fit_all(args, source, body, kset, n_mesh, tmp)
+        stats = _fit_all(args, source, body, kset, n_mesh, tmp, fitter or fit_chunk)
         if F <= MAX_JSON_FRAMES:
 
             write_json(tmp / "params.json", load_params(tmp / "params.npz"))
@@ -129,7 +132,7 @@ def run(args) -> int:
     return 3 if stats["ok"] == 0 else 0
 
 
-def _fit_all(args, source, body, kset, n_mesh, tmp: pathlib.Path) -> dict:
+def _fit_all(args, source, body, kset, n_mesh, tmp: pathlib.Path, fitter) -> dict:
     """Fit every chunk, stream its parameters into params.npz and write its meshes; returns the
     running sums the summary needs."""
 
@@ -138,25 +141,10 @@ def _fit_all(args, source, body, kset, n_mesh, tmp: pathlib.Path) -> dict:
     stats = {"ok": 0, "failed": [], "n_failed": 0, "res_sum": np.zeros(K), "res_count": np.zeros(K, np.int64),
              "scale_sum": 0.0, "meshes": 0, "method": None}
     camera = source.camera
-    remove_twist = args.twist != "keep"
-    twist = args.twist if remove_twist else "hinge"
     bar = _progress(F, "fitting")
     with FitWriter(tmp / "params.npz", F, frame_ids=source.frame_ids) as writer:
         for start, data in source.chunks():
-            if data.keypoint_set != kset:
-                data = data.to(kset)  # a data convention: map onto kama26 (missing points: confidence 0)
-            kp = torch.as_tensor(data.filled(np.nan))
-            conf = torch.as_tensor(data.confidence)
-            fit = articulate(kp, conf, body=body, keypoint_set=kset, remove_twist=remove_twist, twist=twist,
-                             chunk_size=args.chunk_size)
-            status = fit.status
-            if args.refine:
-
-                k2 = None if data.keypoints2d is None else torch.as_tensor(data.keypoints2d)
-                fit = refine(fit, kp, conf, keypoints2d=k2, camera=camera, iterations=args.iterations)
-                if fit.status is None:
-                    fit.status = status
-            fit.twist, fit.camera, fit.frame_ids = args.twist, camera, None
+            fit = fitter(args, data, body, kset, camera, start)
             writer.append(fit)
             stats["method"] = fit.method
             _accumulate(stats, fit, start)
@@ -168,6 +156,29 @@ def _fit_all(args, source, body, kset, n_mesh, tmp: pathlib.Path) -> dict:
         writer.close(meta={"input": str(args.keypoints), "refine": bool(args.refine),
                            "iterations": args.iterations if args.refine else 0})
     return stats
+
+
+def fit_chunk(args, data, body, kset, camera, start=0):
+    """The fit of one chunk of frames (KeypointData) as the command's options ask: the
+    articulation, then the refinement unless --no-refine. `start` (the chunk's first frame) is
+    unused here; other fitters take it to find their frames."""
+    if data.keypoint_set != kset:
+        data = data.to(kset)  # a data convention: map onto kama26 (missing points: confidence 0)
+    remove_twist = args.twist != "keep"
+    twist = args.twist if remove_twist else "hinge"
+    kp = torch.as_tensor(data.filled(np.nan))
+    conf = torch.as_tensor(data.confidence)
+    fit = articulate(kp, conf, body=body, keypoint_set=kset, remove_twist=remove_twist, twist=twist,
+                     chunk_size=args.chunk_size)
+    status = fit.status
+    if args.refine:
+
+        k2 = None if data.keypoints2d is None else torch.as_tensor(data.keypoints2d)
+        fit = refine(fit, kp, conf, keypoints2d=k2, camera=camera, iterations=args.iterations)
+        if fit.status is None:
+            fit.status = status
+    fit.twist, fit.camera, fit.frame_ids = args.twist, camera, None
+    return fit
 
 
 def _write_animation(folder: pathlib.Path, body, fps: float) -> None:
