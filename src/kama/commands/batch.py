@@ -3,9 +3,9 @@
 Every item runs through the single-input command's own `run` (kama.commands.fit, .image) into
 OUT_DIR/<item>/, so an item's folder holds exactly what that command writes, staged the same
 way. OUT_DIR/manifest.jsonl gets one line per finished item (kama.batch); a second run skips the
-items already done and retries the failed ones with --retry-failed. Options after `--` go to
-every item's command (`kama batch clips/ -o out -- --no-refine --meshes none`); a CSV manifest's
-columns after `path` are per-item options (`path,focal`).
+items already done and retries the failed ones with --retry-failed. --options gives every item's
+command its options (`kama batch clips/ -o out --options '--no-refine --meshes none'`); a CSV
+manifest's columns after `path` are per-item options (`path,focal`).
 
 Keypoint files of few frames (up to 64, same keypoint set, camera and options) are fitted
 together: one articulation and refinement over their stacked frames, whose slices `kama fit`
@@ -47,13 +47,14 @@ def add_parser(sub):
         "batch", help="run kama fit or kama image over many inputs (resumable; processes or Ray)",
         description="Run the single-input command of the inputs' kind (keypoints: kama fit, image: kama image) "
                     "on every input, each into its own folder OUT_DIR/<name>/, with a log OUT_DIR/manifest.jsonl "
-                    "that lets a second run skip what is done. Options after -- go to every item's command.",
+                    "that lets a second run skip what is done. --options gives every item's command its options.",
         epilog="exit codes: 0 all ok, 2 bad input, 3 some items failed (see OUT_DIR/manifest.jsonl)")
     p.add_argument("inputs", help="a folder (its files), a quoted glob pattern ('data/**/*.json'), or a manifest: "
                                   ".txt/.lst with one path a line, or .csv with a header path[,option,...] "
                                   "giving per-item options of the command (e.g. path,focal)")
-    p.add_argument("command_options", nargs="*", metavar="-- OPTION",
-                   help="options for every item's command, after -- (e.g. -- --no-refine --meshes none)")
+    p.add_argument("--options", dest="command_options", type=shlex.split, default=[], metavar="'OPTIONS'",
+                   help="options for every item's command, in one quoted string (--options '--no-refine "
+                        "--meshes none'; a single option needs '=': --options=--no-refine)")
     A.add_out(p, "out/batch")
     p.add_argument("--kind", choices=KINDS, default=None,
                    help="input kind (default: from the extensions: .json/.npz/.npy/.csv keypoints, "
@@ -95,7 +96,7 @@ def _check(name: str, options) -> None:
     """The pass-through options parse for command `name` and leave the output folder alone."""
     for o in options:
         if o in ("-o", "--out") or o.startswith("--out=") or (o.startswith("-o") and not o.startswith("--")):
-            raise InputError("the output folder is the batch's (-o before --): leave -o/--out out of the "
+            raise InputError("--options: the output folder is the batch's -o/--out; leave it out of the "
                              "command's options")
     _parse(_COMMANDS[name], name, "input", "out", options)
 
@@ -229,6 +230,8 @@ def run(args) -> int:
     out = pathlib.Path(args.out)
     if out.exists() and not out.is_dir():
         raise InputError(f"output path {out} exists and is not a folder (-o/--out names a folder)")
+    if args.kind is not None:
+        get_runner(args.kind)  # an unavailable kind is reported before the inputs are looked at
     items, kind = discover(args.inputs, args.kind, exclude=out)
     runner = get_runner(kind)
     options = list(args.command_options)
