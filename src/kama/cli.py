@@ -4,7 +4,8 @@ Exit codes:
     0  success
     1  a bug in kama (the traceback is printed)
     2  bad input: a bad argument or an unusable input file (one line, `kama <cmd>: error: ...`)
-    3  `kama fit`: every frame failed (outputs written, with the reasons in summary.json)
+    3  `kama fit`: every frame failed (outputs written, with the reasons in summary.json);
+       `kama batch`: some items failed (the others written; reasons in OUT_DIR/manifest.jsonl)
     130  interrupted (Ctrl-C); the output folder is left as it was
 
 `-v/--verbose` (before or after the sub-command) logs more and prints the traceback of errors.
