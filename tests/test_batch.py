@@ -193,6 +193,8 @@ def test_discovery_kinds_keys_and_csv_options(tmp_path):
     (sub / "z.json").write_text("{}")
     items, _ = discover(str(tmp_path / "**" / "*.json"))
     assert sorted(i.key for i in items) == ["a__x", "b__c__z"]  # a pattern is case-sensitive
+    items, _ = discover(str(tmp_path / "**" / "*.json"), exclude=tmp_path / "b")  # the batch's outputs
+    assert [i.key for i in items] == ["x"]
     csv = tmp_path / "photos.csv"
     csv.write_text("path,focal,fx\na/p.png,1200,\nb/q.jpg,,900\n")
     items, kind = discover(str(csv))

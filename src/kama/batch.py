@@ -126,7 +126,8 @@ def get_runner(kind: str) -> Runner:
 
 
 def discover(inputs: str, kind: str | None = None, exclude: str | os.PathLike | None = None) -> tuple[list[Item], str]:
-    """The items `inputs` names and their kind (`kind`, or the one their extensions imply).
+    """The items `inputs` names and their kind (`kind`, or the one their extensions imply);
+    files inside `exclude` (the batch's output folder) are left out.
 
     Raises InputError for nothing found, a manifest naming no file, mixed kinds without `kind`.
     """
@@ -136,11 +137,8 @@ def discover(inputs: str, kind: str | None = None, exclude: str | os.PathLike | 
     rows: list[tuple[str, tuple]] = []
     if path.is_dir():
         wanted = KIND_EXTENSIONS[kind] if kind else sum(KIND_EXTENSIONS.values(), ())
-        skip = pathlib.Path(exclude).resolve() if exclude is not None else None
         for p in sorted(path.iterdir()):
             if p.name.startswith(".") or not p.is_file() or p.suffix.lower() not in wanted:
-                continue
-            if skip is not None and p.resolve().parent == skip:
                 continue
             rows.append((str(p), ()))
         where = f"folder {path}"
@@ -155,6 +153,9 @@ def discover(inputs: str, kind: str | None = None, exclude: str | os.PathLike | 
         where = f"pattern {inputs!r}"
     else:
         raise InputError(f"{inputs}: no such file or folder (give a folder, a glob pattern or a manifest)")
+    if exclude is not None:  # the batch's own outputs (a pattern such as data/**/*.json may reach them)
+        skip = pathlib.Path(exclude).resolve()
+        rows = [r for r in rows if not pathlib.Path(r[0]).resolve().is_relative_to(skip)]
     if not rows:
         kinds = f"{kind} " if kind else ""
         raise InputError(f"{where}: no {kinds}input files found")
