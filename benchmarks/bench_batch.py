@@ -2,6 +2,7 @@
 worker processes, grouped and single fits, and local Ray (when installed).
 
     PYTHONPATH=src python benchmarks/bench_batch.py [--files 200] [--photos 24] [--only kp|photo]
+    PYTHONPATH=src python benchmarks/bench_batch.py --per-call   # one `kama fit` call of 1, 8, 32 frames
 
 Inputs are made here: keypoint files of 1-3 frames (frames of src/kama/data/sample_keypoints.json
 moved by a few millimetres), and photos (messi5.jpg, basketball1.png, basketball2.png from the
@@ -104,8 +105,45 @@ def run(label, items, kind, out, frames, **kw) -> dict:
     return row
 
 
+def per_call(tmp: pathlib.Path) -> None:
+    """Seconds of one `kama fit` run (kama.commands.fit.run, in this process, one torch thread,
+    the body loaded) on files of 1, 8 and 32 frames, with and without one OBJ mesh per frame:
+    what a call costs whatever its size, and what each frame adds."""
+    import contextlib
+    import io
+
+    import torch
+
+    from kama.bodies import load_body
+    from kama.commands.batch import _parse
+    from kama.commands import fit as fit_command
+
+    torch.set_num_threads(1)
+    load_body("anny")
+    d = load_keypoints(SAMPLE)
+    rng = np.random.default_rng(0)
+    for F in (1, 8, 32):
+        idx = np.arange(F) % d.num_frames
+        e = dataclasses.replace(
+            d, keypoints=d.keypoints[idx] + rng.normal(0, 0.003, (F,) + d.keypoints.shape[1:]),
+            confidence=d.confidence[idx], frame_ids=list(range(F)),
+            keypoints2d=None if d.keypoints2d is None else d.keypoints2d[idx])
+        path = save_keypoints(tmp / f"f{F}.json", e)
+        for meshes in ("100", "none"):
+            times = []
+            for _ in range(3):
+                a = _parse(fit_command, "fit", path, tmp / f"o{F}", ["--meshes", meshes])
+                t0 = time.perf_counter()
+                with contextlib.redirect_stdout(io.StringIO()):
+                    fit_command.run(a)
+                times.append(time.perf_counter() - t0)
+            print(json.dumps({"frames": F, "meshes": meshes, "seconds_median": round(sorted(times)[1], 3),
+                              "load": uptime()}), flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser()
+    ap.add_argument("--per-call", action="store_true", help="only the cost of single `kama fit` calls")
     ap.add_argument("--files", type=int, default=200)
     ap.add_argument("--photos", type=int, default=24)
     ap.add_argument("--only", choices=("kp", "photo"), default=None)
@@ -121,6 +159,12 @@ def main():
     print(machine(), "|", os.cpu_count(), "cores |", uptime(), flush=True)
     rows = []
     tmp = pathlib.Path(tempfile.mkdtemp(prefix="kama-bench-batch-"))
+    if args.per_call:
+        try:
+            per_call(tmp)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        return
     try:
         if args.only in (None, "kp"):
             kp = tmp / "kp"

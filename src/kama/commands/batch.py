@@ -55,7 +55,9 @@ def add_parser(sub):
     p.add_argument("--options", dest="command_options", type=shlex.split, default=[], metavar="'OPTIONS'",
                    help="options for every item's command, in one quoted string (--options '--no-refine "
                         "--meshes none'; a single option needs '=': --options=--no-refine)")
-    A.add_out(p, "out/batch")
+    p.add_argument("-o", "--out", default="out/batch",
+                   help="output folder (default out/batch): OUT_DIR/<name>/ per input, each replaced as a whole "
+                        "when its item runs again, and the log OUT_DIR/manifest.jsonl")
     p.add_argument("--kind", choices=KINDS, default=None,
                    help="input kind (default: from the extensions: .json/.npz/.npy/.csv keypoints, "
                         ".jpg/.png/... image, .mp4/.mov/... video)")
