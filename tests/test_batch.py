@@ -11,6 +11,7 @@ import pytest
 
 import batch_fakes
 import kama
+import kama.bodies
 import kama.commands.batch  # registers the keypoints and image runners  # noqa: F401
 from kama.batch import MANIFEST_LOG, Item, Runner, discover, get_runner, read_log, run_batch
 from kama.cli import main
@@ -20,6 +21,18 @@ from kama.runtime import torch_threads
 SAMPLE = pathlib.Path(kama.__file__).parent / "data" / "sample_keypoints.json"
 MESSI = pathlib.Path("/usr/share/doc/opencv-doc/examples/data/messi5.jpg")
 FAST = ["--iterations", "15", "--meshes", "1"]  # the refinement stays on, shortened
+
+
+@pytest.fixture(autouse=True, scope="module")
+def private_body_cache():
+    """The bodies these tests load stay here: a body caches data it derives on first use, and
+    they derive them on one torch thread (as the workers do), which other modules' exact
+    comparisons would see (float sums depend on the thread count)."""
+    saved = dict(kama.bodies._CACHE)
+    kama.bodies._CACHE.clear()
+    yield
+    kama.bodies._CACHE.clear()
+    kama.bodies._CACHE.update(saved)
 
 
 def _clips(folder: pathlib.Path, frames=(1, 2, 3), seed=0) -> list[pathlib.Path]:

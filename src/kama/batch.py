@@ -396,6 +396,7 @@ class _InProcess:
     slots = 1
 
     def __init__(self, runner, options):
+        self._threads = torch.get_num_threads()  # a worker's setting, given back to this process at the end
         _init_worker(runner, options)
         self._done = []
 
@@ -406,7 +407,7 @@ class _InProcess:
         return [self._done.pop(0)]
 
     def close(self):
-        pass
+        torch.set_num_threads(self._threads)
 
 
 class _LocalPool:
