@@ -63,9 +63,24 @@ def test_outputs_and_round_trip(articulated):
 
 def test_articulation_matches_the_library(articulated):
     data = load_keypoints(SAMPLE)
-    ref = kama.articulate(torch.as_tensor(data.filled(np.nan)), torch.as_tensor(data.confidence))
+    ref = kama.articulate(torch.as_tensor(data.filled(np.nan)), torch.as_tensor(data.confidence), shape="estimate")
     back = load_fit(articulated / "params.npz")
     assert torch.equal(back.pose, ref.pose) and torch.equal(back.scale, ref.scale)
+    assert torch.equal(back.shape, ref.shape)
+
+
+def test_shape_modes(tmp_path, articulated):
+    estimated = load_fit(articulated / "params.npz")  # the default: each frame's own proportions
+    code, out = fit(tmp_path, "--no-refine", "--meshes", "none", "--shape", "mean", out="mean")
+    assert code == 0
+    mean = load_fit(out / "params.npz")
+    assert torch.allclose(mean.shape, mean.body.mean_shape(len(mean)))
+    assert not torch.allclose(estimated.shape, mean.shape)
+    code, out = fit(tmp_path, "--no-refine", "--meshes", "none", "--shape", "estimate-one", out="one")
+    one = load_fit(out / "params.npz").shape
+    assert code == 0 and torch.allclose(one, one[:1].expand_as(one))
+    # the sample's frames come from known bodies: their own proportions fit them better
+    assert np.nanmean(estimated.residuals.numpy()) < np.nanmean(mean.residuals.numpy())
 
 
 def test_twist_variants_give_different_params(tmp_path):

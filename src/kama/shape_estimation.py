@@ -74,6 +74,15 @@ def segment_pairs(keypoint_set: str, segments: Sequence[tuple[str, str]] = SEGME
     return torch.tensor(pairs, dtype=torch.long)
 
 
+def has_segments(keypoint_set: str) -> bool:
+    """Whether the keypoint set names enough of SEGMENTS for a shape estimate."""
+    try:
+        segment_pairs(keypoint_set)
+    except InputError:
+        return False
+    return True
+
+
 def segment_lengths(points: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
     """(..., K, 3) -> (..., P) distances between the pairs' keypoints."""
     return (points[..., pairs[:, 0], :] - points[..., pairs[:, 1], :]).norm(dim=-1)
@@ -184,4 +193,4 @@ def _solve(body, keypoint_set, pairs, target, w, iterations, prior_scale) -> tor
     return s
 
 
-__all__ = ["SEGMENTS", "estimate_shape", "segment_lengths", "segment_pairs"]
+__all__ = ["SEGMENTS", "estimate_shape", "has_segments", "segment_lengths", "segment_pairs"]

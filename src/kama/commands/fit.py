@@ -43,6 +43,7 @@ from kama.io.params import FitWriter, load_params, write_json
 from kama.io.staging import check_output_folder, staged_folder
 from kama.keypoints import keypoint_sets
 from kama.refine import refine
+from kama.shape_estimation import has_segments
 from kama.sequence import DEFAULT_ITERATIONS as SEQUENCE_ITERATIONS, SMOOTHINGS, fit_sequence
 
 MAX_JSON_FRAMES = 1000  # params.json beside params.npz up to this many frames
@@ -64,6 +65,10 @@ def add_parser(sub):
                         "checked but cannot be fitted: the fit needs 3D keypoints (see docs/keypoint-format.md)")
     p.add_argument("--keypoint-set", default=None, help="the keypoint set the file must hold (checked)")
     p.add_argument("--twist", default="hinge", choices=A.TWISTS, help=A.TWIST_HELP)
+    p.add_argument("--shape", default="estimate", choices=("estimate", "estimate-one", "mean"),
+                   help="the body's proportions for the articulation: estimate (default: each frame's from its "
+                        "segment lengths), estimate-one (one shape for all frames: one person), mean (the "
+                        "body's mean shape); sets without limb keypoints use the mean")
     A.add_refine(p)
     p.set_defaults(iterations=None)  # the default depends on the path: see --sequence
     A.add_device(p)
@@ -222,6 +227,14 @@ def _fit_sequence(args, source, body, kset, n_mesh, tmp: pathlib.Path) -> dict:
     return stats
 
 
+def _shape_mode(args, kset: str) -> str:
+    """--shape, or "mean" for a keypoint set without the segments the estimate measures."""
+    shape = getattr(args, "shape", "mean")
+    if shape != "mean" and not has_segments(kset):
+        return "mean"
+    return shape
+
+
 def fit_chunk(args, data, body, kset, camera, start=0):
     """The fit of one chunk of frames (KeypointData) as the command's options ask: the
     articulation, then the refinement unless --no-refine. `start` (the chunk's first frame) is
@@ -233,7 +246,7 @@ def fit_chunk(args, data, body, kset, camera, start=0):
     kp = torch.as_tensor(data.filled(np.nan))
     conf = torch.as_tensor(data.confidence)
     fit = articulate(kp, conf, body=body, keypoint_set=kset, remove_twist=remove_twist, twist=twist,
-                     chunk_size=args.chunk_size)
+                     chunk_size=args.chunk_size, shape=_shape_mode(args, kset))
     status = fit.status
     if args.refine:
 
