@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from kama.articulate import articulate
+from kama import shape_estimation
 from kama.errors import InputError
 from kama.shape_estimation import estimate_shape, segment_pairs
 from kama.synth import random_pose, random_shape
@@ -44,7 +45,7 @@ def test_pooled_sequence_gives_one_shape(anny64, bodies):
     assert rest_error_mm(anny64, pooled, shape[:1]).item() < 15
 
 
-def test_missing_and_wild_keypoints(anny64, bodies):
+def test_missing_and_wild_keypoints(anny64, bodies, monkeypatch):
     shape, _, kp = bodies
     clean = estimate_shape(kp, body=anny64)
     wild = kp.clone()
@@ -54,7 +55,11 @@ def test_missing_and_wild_keypoints(anny64, bodies):
     conf[:, 4] = 0.0  # the same keypoint marked missing: its segments are left out
     dropped = rest_error_mm(anny64, estimate_shape(wild, conf, body=anny64), clean)
     assert dropped.mean() < 5.0 and dropped.max() < 15.0  # two segments fewer: the rest still hold the body
-    assert robust.mean() < 12.0  # the Huber weight keeps one bad point from dragging the body
+    monkeypatch.setattr(shape_estimation, "HUBER_M", 1e9)  # plain least squares
+    plain = rest_error_mm(anny64, estimate_shape(wild, body=anny64), clean)
+    monkeypatch.undo()
+    # measured: 3.3 mm against 15.8 mm mean over the 8 bodies: one bad point drags the body less
+    assert robust.mean() < 0.5 * plain.mean()
     nan = kp.clone()
     nan[:, 4] = float("nan")
     assert torch.allclose(estimate_shape(nan, body=anny64), estimate_shape(wild, conf, body=anny64))
