@@ -26,7 +26,7 @@ $(STAMP): pyproject.toml Makefile
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PIP) install -q --upgrade pip
 	$(PIP) install -q torch==2.13.0
-	$(PIP) install -q -e ".[image,view,dev]" -c constraints.txt
+	$(PIP) install -q -e ".[image,view,ray,dev]" -c constraints.txt
 	@touch $(STAMP)
 
 demo: setup
