@@ -47,7 +47,6 @@ from kama.articulate import articulate, prepare_keypoints
 from kama.bodies import SkinnedBody, load_body
 from kama.errors import InputError
 from kama.fit import Fit
-from kama.geometry import similarity_fit
 from kama.keypoints import get_keypoint_set
 from kama.refine import (
     ALL_LOSSES,
@@ -204,9 +203,9 @@ def fit_sequence(
                          f"got {settings.temporal_target!r}, {settings.temporal_start!r}")
     body = _load(body, device)
     kp = get_keypoint_set(keypoint_set)
-    raw = keypoints if torch.is_tensor(keypoints) else np.asarray(keypoints) if not isinstance(keypoints, np.ndarray) else keypoints
-    if getattr(raw, "ndim", None) != 3:
-        raise InputError(f"keypoints must be (F, {kp.num_keypoints}, 3) for a sequence, got {tuple(np.shape(raw))}")
+    dims = tuple(keypoints.shape) if torch.is_tensor(keypoints) else np.shape(keypoints)
+    if len(dims) != 3:
+        raise InputError(f"keypoints must be (F, {kp.num_keypoints}, 3) for a sequence, got {tuple(dims)}")
     x, c, valid = prepare_keypoints(keypoints, confidence, kp.num_keypoints, body)
     F, K = c.shape
     u = cam = None
@@ -218,12 +217,15 @@ def fit_sequence(
 
     threads = solver_threads(min(chunk_size, F), body.device)
     with torch_threads(threads), torch.no_grad():
-        x_in = x if smoothing == "none" else _filtered(x, valid, fps, settings)
+        need_filter = smoothing == "filter" or (smoothing == "temporal" and "filtered" in (
+            settings.temporal_start, settings.temporal_target))
+        x_filt = _filtered(x, valid, fps, settings) if need_filter else x
+        x_start = x_filt
         if smoothing == "temporal" and settings.temporal_start == "smoothed":
             lam = settings.w_accel * fps ** 4 / settings.weights.w3d
             xs = smooth_tracks(x.detach().cpu().double().numpy(), c.detach().cpu().double().numpy(), lam)
-            x_in = torch.as_tensor(xs).to(device=x.device, dtype=x.dtype)
-        art = articulate(torch.where(valid.unsqueeze(-1), x_in, torch.full_like(x_in, float("nan"))), c,
+            x_start = torch.as_tensor(xs).to(device=x.device, dtype=x.dtype)
+        art = articulate(torch.where(valid.unsqueeze(-1), x_start, torch.full_like(x_start, float("nan"))), c,
                          body=body, keypoint_set=keypoint_set)
     ok = _ok_frames(art.status, F, body.device)
     if not ok.any():
@@ -237,14 +239,13 @@ def fit_sequence(
         shape = body.mean_shape(1)
         scale = art.scale[ok].median().reshape(1)
 
-    data_x = x_in if smoothing == "filter" or (smoothing == "temporal" and settings.temporal_target == "filtered") else x
+    data_x = x_filt if smoothing == "filter" or (smoothing == "temporal" and settings.temporal_target == "filtered") else x
     w_accel = settings.w_accel if smoothing == "temporal" else 0.0
     overlap = overlap if smoothing == "temporal" else 0
     trans = torch.zeros(F, 3, dtype=body.dtype, device=body.device)
     out_pose = pose.clone()
     step = chunk_size - overlap
     starts = list(range(0, max(F - overlap, 1), step))
-    done = 0
     for n, s in enumerate(starts):
         e = min(F, s + chunk_size)
         sl = slice(s, e)
@@ -260,9 +261,8 @@ def fit_sequence(
             out_pose[s:s + m] = _blend_rotvec(out_pose[s:s + m], p[:m], w)
             trans[s:s + m] = (1 - w[:, None]) * trans[s:s + m] + w[:, None] * t[:m]
             out_pose[s + m:e], trans[s + m:e] = p[m:], t[m:]
-        done = e
         if progress is not None:
-            progress(done, F)
+            progress(e, F)
         if e >= F:
             break
 
