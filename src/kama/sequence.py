@@ -25,8 +25,9 @@ one Fit of F frames, in four stages:
      jitter a fixed number of first-order steps leaves (BENCHMARKS.md: it halves the
      acceleration error at no cost in MPVE).
    Long clips are solved in overlapping chunks (`chunk_size` frames, `overlap` shared with the
-   previous chunk and cross-faded), so memory is bounded by the chunk, not the clip (the
-   keypoint arrays themselves, F x K x 3 numbers, are held whole).
+   previous chunk and cross-faded), so the working memory is bounded by the chunk, not the
+   clip; what grows with F is the input keypoints and the returned parameters (F x (K + J) x 3
+   numbers, about 10 kB per anny frame in float32, held whole).
 4. Frames without keypoints are bridged: see `fit_sequence`.
 
 Units: metres, seconds, camera space (x right, y down, z forward), like the rest of kama.
@@ -106,12 +107,14 @@ class SequenceSettings:
     filter_beta: float = 0.5
     filter_d_cutoff: float = 1.0
     shape_frames: int = 64
-    shape_from: str = "shared"
+    shape_from: str = "median"
     shape_iterations: int = 100
     lr: float = 0.02
     weights: RefineWeights = RefineWeights()
 
 
+#: frames articulated at once (the articulation is cheap; this only bounds its memory)
+ARTICULATION_CHUNK = 2048
 #: Adam steps per chunk when `iterations` is None
 DEFAULT_ITERATIONS = {"temporal": 60, "filter": 60, "none": 60}
 
@@ -225,8 +228,9 @@ def fit_sequence(
             lam = settings.w_accel * fps ** 4 / settings.weights.w3d
             xs = smooth_tracks(x.detach().cpu().double().numpy(), c.detach().cpu().double().numpy(), lam)
             x_start = torch.as_tensor(xs).to(device=x.device, dtype=x.dtype)
+        # the articulation's intermediates ((B, K, 3, 3) rotations per keypoint) are bounded too
         art = articulate(torch.where(valid.unsqueeze(-1), x_start, torch.full_like(x_start, float("nan"))), c,
-                         body=body, keypoint_set=keypoint_set)
+                         body=body, keypoint_set=keypoint_set, chunk_size=max(chunk_size, ARTICULATION_CHUNK))
     ok = _ok_frames(art.status, F, body.device)
     if not ok.any():
         first = next(s for s in art.status if s != "ok")
