@@ -218,7 +218,9 @@ def fit_sequence(
             raise InputError(f"keypoints2d must be (F, K, 2) = ({F}, {K}, 2), got {tuple(u.shape)}")
         cam = camera_tensor(camera, F, body.dtype, body.device)
 
-    threads = solver_threads(min(chunk_size, F), body.device)
+    # one torch thread on the CPU for chunks up to 256 frames: two measured 3x slower at 256
+    # frames on a shared 2-core machine (BENCHMARKS.md, "Sequences")
+    threads = 1 if torch.device(body.device).type == "cpu" and chunk_size <= 256 else solver_threads(min(chunk_size, F), body.device)
     with torch_threads(threads), torch.no_grad():
         need_filter = smoothing == "filter" or (smoothing == "temporal" and "filtered" in (
             settings.temporal_start, settings.temporal_target))
