@@ -25,8 +25,9 @@ one Fit of F frames, in four stages:
      jitter a fixed number of first-order steps leaves (BENCHMARKS.md: it halves the
      acceleration error at no cost in MPVE).
    Long clips are solved in overlapping chunks (`chunk_size` frames, `overlap` shared with the
-   previous chunk and cross-faded), so memory is bounded by the chunk, not the clip (the
-   keypoint arrays themselves, F x K x 3 numbers, are held whole).
+   previous chunk and cross-faded), so the working memory is bounded by the chunk, not the
+   clip; what grows with F is the input keypoints and the returned parameters (F x (K + J) x 3
+   numbers, about 10 kB per anny frame in float32, held whole).
 4. Frames without keypoints are bridged: see `fit_sequence`.
 
 Units: metres, seconds, camera space (x right, y down, z forward), like the rest of kama.
@@ -47,7 +48,6 @@ from kama.articulate import articulate, prepare_keypoints
 from kama.bodies import SkinnedBody, load_body
 from kama.errors import InputError
 from kama.fit import Fit
-from kama.geometry import similarity_fit
 from kama.keypoints import get_keypoint_set
 from kama.refine import (
     ALL_LOSSES,
@@ -107,12 +107,14 @@ class SequenceSettings:
     filter_beta: float = 0.5
     filter_d_cutoff: float = 1.0
     shape_frames: int = 64
-    shape_from: str = "shared"
+    shape_from: str = "median"
     shape_iterations: int = 100
     lr: float = 0.02
     weights: RefineWeights = RefineWeights()
 
 
+#: frames articulated at once (the articulation is cheap; this only bounds its memory)
+ARTICULATION_CHUNK = 2048
 #: Adam steps per chunk when `iterations` is None
 DEFAULT_ITERATIONS = {"temporal": 60, "filter": 60, "none": 60}
 
@@ -204,9 +206,9 @@ def fit_sequence(
                          f"got {settings.temporal_target!r}, {settings.temporal_start!r}")
     body = _load(body, device)
     kp = get_keypoint_set(keypoint_set)
-    raw = keypoints if torch.is_tensor(keypoints) else np.asarray(keypoints) if not isinstance(keypoints, np.ndarray) else keypoints
-    if getattr(raw, "ndim", None) != 3:
-        raise InputError(f"keypoints must be (F, {kp.num_keypoints}, 3) for a sequence, got {tuple(np.shape(raw))}")
+    dims = tuple(keypoints.shape) if torch.is_tensor(keypoints) else np.shape(keypoints)
+    if len(dims) != 3:
+        raise InputError(f"keypoints must be (F, {kp.num_keypoints}, 3) for a sequence, got {tuple(dims)}")
     x, c, valid = prepare_keypoints(keypoints, confidence, kp.num_keypoints, body)
     F, K = c.shape
     u = cam = None
@@ -216,15 +218,21 @@ def fit_sequence(
             raise InputError(f"keypoints2d must be (F, K, 2) = ({F}, {K}, 2), got {tuple(u.shape)}")
         cam = camera_tensor(camera, F, body.dtype, body.device)
 
-    threads = solver_threads(min(chunk_size, F), body.device)
+    # one torch thread on the CPU for chunks up to 256 frames: two measured 3x slower at 256
+    # frames on a shared 2-core machine (BENCHMARKS.md, "Sequences")
+    threads = 1 if torch.device(body.device).type == "cpu" and chunk_size <= 256 else solver_threads(min(chunk_size, F), body.device)
     with torch_threads(threads), torch.no_grad():
-        x_in = x if smoothing == "none" else _filtered(x, valid, fps, settings)
+        need_filter = smoothing == "filter" or (smoothing == "temporal" and "filtered" in (
+            settings.temporal_start, settings.temporal_target))
+        x_filt = _filtered(x, valid, fps, settings) if need_filter else x
+        x_start = x_filt
         if smoothing == "temporal" and settings.temporal_start == "smoothed":
             lam = settings.w_accel * fps ** 4 / settings.weights.w3d
             xs = smooth_tracks(x.detach().cpu().double().numpy(), c.detach().cpu().double().numpy(), lam)
-            x_in = torch.as_tensor(xs).to(device=x.device, dtype=x.dtype)
-        art = articulate(torch.where(valid.unsqueeze(-1), x_in, torch.full_like(x_in, float("nan"))), c,
-                         body=body, keypoint_set=keypoint_set)
+            x_start = torch.as_tensor(xs).to(device=x.device, dtype=x.dtype)
+        # the articulation's intermediates ((B, K, 3, 3) rotations per keypoint) are bounded too
+        art = articulate(torch.where(valid.unsqueeze(-1), x_start, torch.full_like(x_start, float("nan"))), c,
+                         body=body, keypoint_set=keypoint_set, chunk_size=max(chunk_size, ARTICULATION_CHUNK))
     ok = _ok_frames(art.status, F, body.device)
     if not ok.any():
         first = next(s for s in art.status if s != "ok")
@@ -237,14 +245,13 @@ def fit_sequence(
         shape = body.mean_shape(1)
         scale = art.scale[ok].median().reshape(1)
 
-    data_x = x_in if smoothing == "filter" or (smoothing == "temporal" and settings.temporal_target == "filtered") else x
+    data_x = x_filt if smoothing == "filter" or (smoothing == "temporal" and settings.temporal_target == "filtered") else x
     w_accel = settings.w_accel if smoothing == "temporal" else 0.0
     overlap = overlap if smoothing == "temporal" else 0
     trans = torch.zeros(F, 3, dtype=body.dtype, device=body.device)
     out_pose = pose.clone()
     step = chunk_size - overlap
     starts = list(range(0, max(F - overlap, 1), step))
-    done = 0
     for n, s in enumerate(starts):
         e = min(F, s + chunk_size)
         sl = slice(s, e)
@@ -260,9 +267,8 @@ def fit_sequence(
             out_pose[s:s + m] = _blend_rotvec(out_pose[s:s + m], p[:m], w)
             trans[s:s + m] = (1 - w[:, None]) * trans[s:s + m] + w[:, None] * t[:m]
             out_pose[s + m:e], trans[s + m:e] = p[m:], t[m:]
-        done = e
         if progress is not None:
-            progress(done, F)
+            progress(e, F)
         if e >= F:
             break
 
