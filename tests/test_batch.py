@@ -3,7 +3,6 @@ grouped fits, worker crashes, discovery, Ray (when installed) and a photo."""
 
 import dataclasses
 import json
-import os
 import pathlib
 
 import numpy as np

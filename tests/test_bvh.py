@@ -121,7 +121,6 @@ def test_cmu_skeleton_and_timing(clip01):
 def test_cmu_bone_lengths_constant_and_height(clip01):
     m = clip01
     P = m.joint_positions(include_end_sites=True)
-    J = m.num_joints
     parents = list(m.parents) + [int(j) for j in m.end_site_parents()]
     lengths = np.linalg.norm(P[:, 1:] - P[:, parents[1:]], axis=-1)  # (F, J+E-1)
     np.testing.assert_allclose(lengths, np.broadcast_to(lengths[:1], lengths.shape), atol=1e-9)

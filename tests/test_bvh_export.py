@@ -25,6 +25,9 @@ SAMPLE = pathlib.Path(kama.__file__).parent / "data" / "sample_keypoints.json"
 FLIP = np.array([1.0, -1.0, -1.0])  # OpenCV camera space -> the file's gl axes
 
 
+#: the file's 6 decimals (1e-6 m) per offset and root position add up along a limb's chain
+CHAIN_TOL = 1e-5
+
 @pytest.fixture(scope="module")
 def sample_fit():
     data = load_keypoints(SAMPLE)
@@ -91,7 +94,7 @@ def test_kama_reader_round_trip(sample_fit, tmp_path):
     assert m.joint_names == body.joint_names and m.parents == body.parents
     assert m.num_frames == len(fit) and m.frame_time == pytest.approx(1 / 24, rel=1e-8)
     np.testing.assert_allclose(m.rotations, roma.rotvec_to_rotmat(fit.pose.double()).numpy(), atol=1e-7)
-    np.testing.assert_allclose(m.joint_positions(), _skeleton_model(fit, list(range(len(fit)))), atol=2e-6)
+    np.testing.assert_allclose(m.joint_positions(), _skeleton_model(fit, list(range(len(fit)))), atol=CHAIN_TOL)
     assert m.channels[0] == ("Xposition", "Yposition", "Zposition", *(f"{a}rotation" for a in ROOT_ORDER))
     assert all(c == tuple(f"{a}rotation" for a in JOINT_ORDER) for c in m.channels[1:])
     # the skeleton's zero pose is the body's reference pose (zero pose), first frame's scale
@@ -100,7 +103,7 @@ def test_kama_reader_round_trip(sample_fit, tmp_path):
     for j, p in enumerate(m.parents):
         if p >= 0:
             zero[j] += zero[p]
-    np.testing.assert_allclose(zero, (rest - rest[0]) * float(fit.scale[0]), atol=2e-6)
+    np.testing.assert_allclose(zero, (rest - rest[0]) * float(fit.scale[0]), atol=CHAIN_TOL)
     # leaves carry an End Site, nothing else does
     leaves = set(range(body.num_joints)) - set(body.parents)
     assert set(np.flatnonzero(m.has_end_site)) == leaves
@@ -207,7 +210,7 @@ def test_smpl_family_skeleton(tmp_path):
     m = load_bvh(path, drop_first_frame=False, unit_m=1.0)
     order = [m.joint_names.index(n) for n in body.joint_names]  # the file nests depth first
     assert order != list(range(body.num_joints))
-    np.testing.assert_allclose(m.joint_positions()[:, order], fit.joints().numpy(), atol=2e-6)
+    np.testing.assert_allclose(m.joint_positions()[:, order], fit.joints().numpy(), atol=CHAIN_TOL)
 
 
 def test_kama_fit_animated_writes_glb_and_bvh(sample_fit, tmp_path):
@@ -219,7 +222,7 @@ def test_kama_fit_animated_writes_glb_and_bvh(sample_fit, tmp_path):
     fit = load_fit(out / "params.npz", body=sample_fit.body)
     m = load_bvh(out / "animation.bvh", drop_first_frame=False, unit_m=1.0)
     assert m.num_frames == len(fit) and m.frame_time == pytest.approx(1 / 24, rel=1e-8)
-    np.testing.assert_allclose(m.joint_positions(), _skeleton_model(fit, list(range(len(fit)))), atol=2e-6)
+    np.testing.assert_allclose(m.joint_positions(), _skeleton_model(fit, list(range(len(fit)))), atol=CHAIN_TOL)
 
 
 def test_kama_fit_animated_interpolates_failed_frames(sample_fit, tmp_path, monkeypatch):
@@ -240,4 +243,4 @@ def test_kama_fit_animated_interpolates_failed_frames(sample_fit, tmp_path, monk
     assert m.num_frames == 6 and fit.status[2] == "failed: degenerate"
     np.testing.assert_allclose(m.root_positions[2], (m.root_positions[1] + m.root_positions[3]) / 2, atol=2e-6)
     ok = [0, 1, 3, 4, 5]
-    np.testing.assert_allclose(m.joint_positions()[ok], _skeleton_model(fit, ok), atol=2e-6)
+    np.testing.assert_allclose(m.joint_positions()[ok], _skeleton_model(fit, ok), atol=CHAIN_TOL)

@@ -6,7 +6,6 @@ import torch
 
 from kama.camera import Intrinsics, project
 from kama.eval.noise import (
-    NOISE_LEVELS,
     OFFSET_MAGNITUDES,
     NoiseModel,
     apply_noise,

@@ -8,9 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import io
-import json
 import pathlib
-import re
 import socket
 import sys
 import time
@@ -100,7 +98,10 @@ def _check_upright_body(img, fit, fov, aspect, rect, frame=0, min_cover=0.8, onl
     head, ankles = kp[names.index("nose")], kp[[names.index("left_ankle"), names.index("right_ankle")]]
     assert head[1] < ankles[:, 1].min() - 0.25 * rect[3], (head, ankles)  # upright, as projected
     top = px[np.argmin(px[:, 1])]
-    assert _at(skin, (top + [0, 4])[None])[0] and not _at(skin, (top - [0, 12])[None])[0]
+    # the topmost surface point may be a raised fingertip, a few pixels wide: body pixels within
+    # 3 px of just below it, none a little further above
+    below = top + np.stack(np.meshgrid(np.arange(-3, 4), np.arange(1, 8)), -1).reshape(-1, 2)
+    assert _at(skin, below).any() and not _at(skin, (top - [0, 12])[None])[0]
     if not only_body:
         return
     left, t0, w, h = rect

@@ -65,10 +65,11 @@ def add_parser(sub):
                         "checked but cannot be fitted: the fit needs 3D keypoints (see docs/keypoint-format.md)")
     p.add_argument("--keypoint-set", default=None, help="the keypoint set the file must hold (checked)")
     p.add_argument("--twist", default="hinge", choices=A.TWISTS, help=A.TWIST_HELP)
-    p.add_argument("--shape", default="estimate", choices=("estimate", "estimate-one", "mean"),
+    p.add_argument("--shape", default=None, choices=("estimate", "estimate-one", "mean"),
                    help="the body's proportions for the articulation: estimate (default: each frame's from its "
-                        "segment lengths), estimate-one (one shape for all frames: one person), mean (the "
-                        "body's mean shape); sets without limb keypoints use the mean")
+                        "segment lengths), estimate-one (one shape for all frames: one person; the default with "
+                        "--animated, whose files hold one body), mean (the body's mean shape); sets without limb "
+                        "keypoints use the mean")
     A.add_refine(p)
     p.set_defaults(iterations=None)  # the default depends on the path: see --sequence
     A.add_device(p)
@@ -228,8 +229,11 @@ def _fit_sequence(args, source, body, kset, n_mesh, tmp: pathlib.Path) -> dict:
 
 
 def _shape_mode(args, kset: str) -> str:
-    """--shape, or "mean" for a keypoint set without the segments the estimate measures."""
-    shape = getattr(args, "shape", "mean")
+    """--shape (its default: see add_parser), or "mean" for a keypoint set without the segments the
+    estimate measures."""
+    shape = getattr(args, "shape", None)
+    if shape is None:  # one animated body is one person: one shape for all frames
+        shape = "estimate-one" if getattr(args, "animated", False) else "estimate"
     if shape != "mean" and not has_segments(kset):
         return "mean"
     return shape

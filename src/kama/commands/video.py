@@ -113,7 +113,7 @@ def run(args) -> int:
     )
     with staged_folder(out, command="kama video") as tmp:
         write_outputs(result, tmp, progress=True)
-    info, K, m, t = result.info, result.intrinsics, result.metrics, result.timings_ms
+    info, K, m = result.info, result.intrinsics, result.metrics
     F = len(result.fit)
     print(f"fitted {result.fit.body.name} to {m['frames_fitted']} of {F} frame(s) of {args.video} "
           f"({info.width}x{info.height}, {info.fps:g} fps, every {result.every}; f = {K.fx:.0f} px from "
