@@ -581,24 +581,9 @@ def _gaps(ok: torch.Tensor):
     return runs
 
 
-def _bridge_pose(pose: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
-    """Frames not ok get the per-bone slerp of the fitted frames around them (held at the ends)."""
-    if ok.all() or not ok.any():
-        return pose
-    out = pose.clone()
-    for a, b, before, after in _gaps(ok):
-        if before < 0:
-            out[a:b + 1] = pose[after]
-        elif after is None:
-            out[a:b + 1] = pose[before]
-        else:
-            steps = torch.arange(1, b - a + 2, dtype=pose.dtype, device=pose.device) / (after - before)
-            out[a:b + 1] = roma.rotvec_slerp(pose[before], pose[after], steps)
-    return out
-
-
-def _bridge_linear(v: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
-    """Frames not ok get the linear interpolation of the fitted frames around them."""
+def _bridge(v: torch.Tensor, ok: torch.Tensor, mix) -> torch.Tensor:
+    """Frames not ok get mix(before, after, w) of the fitted frames around them (w in (0, 1), one
+    per missing frame), held at the clip's ends."""
     if ok.all() or not ok.any():
         return v
     out = v.clone()
@@ -608,9 +593,22 @@ def _bridge_linear(v: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
         elif after is None:
             out[a:b + 1] = v[before]
         else:
-            w = (torch.arange(1, b - a + 2, dtype=v.dtype, device=v.device) / (after - before)).view(-1, *[1] * (v.dim() - 1))
-            out[a:b + 1] = (1 - w) * v[before] + w * v[after]
+            w = torch.arange(1, b - a + 2, dtype=v.dtype, device=v.device) / (after - before)
+            out[a:b + 1] = mix(v[before], v[after], w)
     return out
+
+
+def _bridge_pose(pose: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
+    """Frames not ok get the per-bone slerp of the fitted frames around them (held at the ends)."""
+    return _bridge(pose, ok, roma.rotvec_slerp)
+
+
+def _bridge_linear(v: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
+    """Frames not ok get the linear interpolation of the fitted frames around them."""
+    def lerp(x, y, w):
+        w = w.view(-1, *[1] * (v.dim() - 1))
+        return (1 - w) * x + w * y
+    return _bridge(v, ok, lerp)
 
 
 def _blend_rotvec(r0: torch.Tensor, r1: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
