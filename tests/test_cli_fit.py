@@ -244,3 +244,10 @@ def test_degenerate_frames_from_the_articulation(tmp_path, capsys):
     code, out = fit(tmp_path, "--no-refine", src=save_keypoints(tmp_path / "all.json", d), out="all")
     assert code == 3 and json.loads((out / "summary.json").read_text())["frames_failed"] == 6
     assert "6 of 6 frame(s) failed" in capsys.readouterr().out
+
+
+def test_two_starts_option(tmp_path):
+    code, out = fit(tmp_path, "--init", "fit+mean", "--meshes", "none", out="two")
+    assert code == 0
+    back = load_fit(out / "params.npz")
+    assert "init fit+mean" in back.method and np.isfinite(back.pose.numpy()).all()

@@ -10,6 +10,7 @@ import torch
 
 import kama
 from kama.bodies.smpl import SMPLBody
+from kama.errors import InputError
 from kama.geometry import swing_twist_angles
 from kama.refine import POSE_STAGES, default_weights, initial_state, perspective, refine, set_up, solver_threads
 from kama.refine.terms import loss_terms, residuals
@@ -283,3 +284,21 @@ def test_small_batches_run_on_one_thread():
     X = body(vertices=False).keypoints
     refine(kama.articulate(X, body=body), X, solver="lm", iterations=2)
     assert torch.get_num_threads() == before
+
+
+def test_two_starts_keep_the_lower_objective_per_frame(anny32):
+    """init="fit+mean": per frame the lower final objective of the articulation's start and the
+    prior's mean-pose start, never above either."""
+    body = anny32
+    sc = random_scene(body, 6, generator=5, twist=True, bones="all")
+    X = body(pose=sc.pose.float(), shape=sc.shape.float(), translation=sc.translation.float(), vertices=False).keypoints
+    fit = kama.articulate(X, body=body)
+    problem = set_up(fit, X)
+    both = refine(fit, X, init="fit+mean")
+    one = {init: refine(fit, X, init=init) for init in ("fit", "mean")}
+    obj = {k: residuals(problem, f.pose, f.keypoints, f.shape).total() for k, f in {**one, "both": both}.items()}
+    assert torch.all(obj["both"] <= torch.minimum(obj["fit"], obj["mean"]) + 1e-6)
+    for i, start in enumerate(both.extras["start"]):
+        assert torch.equal(both.pose[i], one[start].pose[i])
+    with pytest.raises(InputError, match="needs the articulation"):
+        refine(None, X, body=body, init="fit+mean")

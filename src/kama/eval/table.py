@@ -71,6 +71,8 @@ METHODS: tuple[Method, ...] = (
     Method("ref_pose", "refine: + L_pose", (100.4, 53.0), refine={"losses": ("2d", "3d", "pose"), "init": "fit"}),
     Method("ref_full", "refine: + L_shape (full)", (97.0, 51.1), refine={"losses": FULL, "init": "fit"}),
     Method("ref_noinit", "refine without initialisation (full loss)", (106.6, 56.4), refine={"losses": FULL, "init": "none"}),
+    Method("ref_twostarts", "refine from the articulation and from the prior's mean (lower objective per frame)",
+           None, refine={"losses": FULL, "init": "fit+mean"}),
     Method("smplify3d", "SMPLify3D (mean-pose init, full loss)", (100.7, 55.8), refine={"losses": FULL, "init": "mean"}),
     Method("smplify2d", "SMPLify2D (mean-pose init, no L3D)", (115.0, 69.3), refine={"losses": ("2d", "pose", "shape"), "init": "mean"}),
 )
@@ -215,7 +217,7 @@ def run_methods(
                 fit, dt = art(m.twist)
             else:
                 init = m.refine["init"]
-                base, dt = art(m.twist) if init == "fit" else (None, 0.0)
+                base, dt = art(m.twist) if init.startswith("fit") else (None, 0.0)
                 t0 = time.perf_counter()
                 fit = refine(base, x3, c, keypoints2d=x2, camera=cam[sl], iterations=iterations,
                              body=body, losses=m.refine["losses"], init=init, pose_prior=pose_prior,

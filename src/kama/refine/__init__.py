@@ -9,6 +9,8 @@ solver: `lm` (Levenberg-Marquardt on the residuals, Jacobians from the kinematic
 
 from __future__ import annotations
 
+import dataclasses
+
 from typing import Sequence
 
 import torch
@@ -96,8 +98,10 @@ def refine(
         body, keypoint_set: when `fit` is None (default anny, kama26).
         losses: subset of ("2d", "3d", "pose", "shape") for the ablation.
         init: "fit" (start from `fit`), "none" (zero pose; root, scale, translation from a
-            Procrustes of the rest keypoints), or "mean" (SMPLify-style: the prior's mean pose,
-            then the same Procrustes).
+            Procrustes of the rest keypoints), "mean" (SMPLify-style: the prior's mean pose,
+            then the same Procrustes), or "fit+mean" (both "fit" and "mean", each with its own
+            iteration budget, keeping per frame the lower final objective; `extras["start"]`
+            says which; about 3x the time of "fit" with LM).
         pose_prior: a GMMPosePrior, a path (.npz of ours or SMPLify's gmm_08.pkl), None for
             the body's own prior (`body.parts.pose_prior`), or False for none (the joint limits stay).
         lr: Adam's learning rate; optimise_shape: False keeps the start's shape.
@@ -123,10 +127,42 @@ def refine(
         solver = default_solver(problem.body)
     if weights is None:
         problem.weights = default_weights(solver)
-    if iterations is None:
-        iterations = FAR_START_ITERATIONS if solver == "lm" and init != "fit" else DEFAULT_ITERATIONS[solver]
+    def budget(start: str) -> int:
+        if iterations is not None:
+            return iterations
+        return FAR_START_ITERATIONS if solver == "lm" and start != "fit" else DEFAULT_ITERATIONS[solver]
+
     with torch_threads(solver_threads(problem.batch, problem.body.device)):
-        return _solve(problem, fit, init, iterations, solver, lr, optimise_shape, alignment_refresh, return_history)
+        if init != TWO_STARTS:
+            return _solve(problem, fit, init, budget(init), solver, lr, optimise_shape, alignment_refresh, return_history)
+        if fit is None:
+            raise InputError(f"init {TWO_STARTS!r} needs the articulation's fit to start from")
+        # the articulation's start and the prior's mean pose end in different minima where the
+        # keypoints leave the torso's and limbs' split of rotations open; per frame the lower
+        # objective wins (BENCHMARKS.md, "Evaluation with the current defaults")
+        a = _solve(problem, fit, "fit", budget("fit"), solver, lr, optimise_shape, alignment_refresh, False)
+        m = _solve(problem, fit, "mean", budget("mean"), solver, lr, optimise_shape, alignment_refresh, False)
+        pick = residuals(problem, m.pose, m.keypoints, m.shape).total() < residuals(problem, a.pose, a.keypoints, a.shape).total()
+        return _pick_frames(a, m, pick, method=a.method.replace("init fit", f"init {TWO_STARTS}"))
+
+
+#: refine's init that runs both the articulation's start and the prior's mean pose (SMPLify's),
+#: keeping per frame the one with the lower final objective
+TWO_STARTS = "fit+mean"
+
+
+def _pick_frames(a: Fit, b: Fit, pick: torch.Tensor, method: str) -> Fit:
+    """Fit a, with the frames where `pick` is True taken from b (per-frame fields and extras)."""
+    def choose(x, y):
+        if torch.is_tensor(x) and torch.is_tensor(y) and x.shape == y.shape and x.dim() >= 1 and x.shape[0] == len(pick):
+            return torch.where(pick.view(-1, *[1] * (x.dim() - 1)).to(x.device), y, x)
+        return x
+
+    fields = {k: choose(getattr(a, k), getattr(b, k)) for k in
+              ("pose", "shape", "scale", "translation", "keypoints", "residuals", "target", "confidence")}
+    extras = {k: choose(v, b.extras.get(k)) for k, v in a.extras.items()}
+    extras["start"] = ["mean" if p else "fit" for p in pick.tolist()]
+    return dataclasses.replace(a, method=method, extras=extras, **fields)
 
 
 #: below this many frames a CPU refinement runs on one torch thread: its tensors are too small
@@ -190,7 +226,7 @@ def make_fit(problem: Problem, state: State, method: str, extras: dict | None = 
 
 
 __all__ = [
-    "ALL_LOSSES", "ANNY_PRIOR_BONES", "DEFAULT_ITERATIONS", "DEFAULT_SOLVER", "FAR_START_ITERATIONS", "LM_BODIES", "INITS", "LMResult", "POSE_STAGES", "Residuals", "SOLVERS", "SOLVER_WEIGHTS", "SMPL_BODY_JOINTS", "GMMPosePrior", "Problem", "RefineWeights",
+    "ALL_LOSSES", "ANNY_PRIOR_BONES", "TWO_STARTS", "DEFAULT_ITERATIONS", "DEFAULT_SOLVER", "FAR_START_ITERATIONS", "LM_BODIES", "INITS", "LMResult", "POSE_STAGES", "Residuals", "SOLVERS", "SOLVER_WEIGHTS", "SMPL_BODY_JOINTS", "GMMPosePrior", "Problem", "RefineWeights",
     "State", "camera_tensor", "default_solver", "default_weights", "initial_state", "load_pose_prior", "loss_terms", "make_fit", "perspective",
     "prior_mean_pose", "procrustes_init", "refine", "residuals", "set_up", "solve_adam", "solve_lm", "solve_staged", "solver_threads",
 ]
