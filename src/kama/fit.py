@@ -7,6 +7,7 @@ import os
 import pathlib
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 from kama.bodies import BODIES, SkinnedBody, load_body
@@ -51,6 +52,13 @@ class Fit:
 
     def __len__(self) -> int:
         return self.pose.shape[0]
+
+    @property
+    def ok(self) -> np.ndarray:
+        """(B,) bool: the frames whose status is "ok" (every frame when `status` is None)."""
+        if self.status is None:
+            return np.ones(len(self), dtype=bool)
+        return np.array([s == "ok" for s in self.status], dtype=bool)
 
     def vertices(self, frames=None, chunk_size: int = 256) -> torch.Tensor:
         """(B, V, 3) the fitted meshes (computed on demand, chunk by chunk)."""

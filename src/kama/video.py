@@ -36,7 +36,6 @@ keypoints and of BlazePose's own 2D landmarks (the plain mapping to kama26), ins
 
 from __future__ import annotations
 
-import errno
 import logging
 import math
 import os
@@ -55,6 +54,7 @@ from kama.errors import InputError
 from kama.fit import Fit
 from kama.image_pipeline import CONFIDENT, place_keypoints, resolve_intrinsics
 from kama.io import CameraIntrinsics
+from kama.io.atomic import checked_input_file
 from kama.keypoints.conventions import convert
 from kama.render import render_mesh
 from kama.runtime import torch_threads
@@ -100,17 +100,7 @@ def _open(path):
     """cv2.VideoCapture of `path`, after the checks that give clear errors."""
     cv2 = _cv2()
     p = pathlib.Path(path)
-    try:
-        st = p.stat()
-    except FileNotFoundError:
-        raise FileNotFoundError(f"video file not found: {p}") from None
-    except OSError as exc:
-        why = "a loop of symbolic links" if exc.errno == errno.ELOOP else (exc.strerror or str(exc))
-        raise InputError(f"cannot open video {p}: {why}") from None
-    if p.is_dir():
-        raise InputError(f"expected a video file but {p} is a directory")
-    if st.st_size == 0:
-        raise InputError(f"video file is empty (0 bytes): {p}")
+    checked_input_file(p, "video")
     if not os.access(p, os.R_OK):
         raise PermissionError(f"cannot read video file {p}: permission denied")
     cap = cv2.VideoCapture(str(p))
@@ -230,7 +220,7 @@ class VideoResult:
     @property
     def ok(self) -> np.ndarray:
         """(F,) bool: frames with a detection and a fit (status "ok")."""
-        return np.array([s == "ok" for s in self.fit.status], dtype=bool)
+        return self.fit.ok
 
 
 def fit_video(

@@ -272,20 +272,14 @@ def _write_animation(folder: pathlib.Path, body, fps: float, every_frame: bool =
     of every frame (a sequence fit, whose failed frames carry interpolated parameters), and
     animation.bvh of the fitted frames (it interpolates the others the same way)."""
     fit = load_fit(folder / "params.npz", body=body)
-    ok = np.flatnonzero(_ok_mask(fit))
+    ok = np.flatnonzero(fit.ok)
     frames = np.arange(len(fit)) if every_frame else ok
     save_skinned_glb(folder / "animation.glb", fit, frames=frames, fps=fps)
     save_bvh(folder / "animation.bvh", fit, frames=ok, fps=fps)
 
 
-def _ok_mask(fit) -> np.ndarray:
-    if fit.status is None:
-        return np.ones(len(fit), dtype=bool)
-    return np.array([s == "ok" for s in fit.status], dtype=bool)
-
-
 def _accumulate(stats: dict, fit, start: int) -> None:
-    ok = _ok_mask(fit)
+    ok = fit.ok
     stats["ok"] += int(ok.sum())
     for i in np.flatnonzero(~ok):
         stats["n_failed"] += 1
@@ -300,7 +294,7 @@ def _accumulate(stats: dict, fit, start: int) -> None:
 
 def _write_meshes(fit, start: int, n_mesh: int, formats, folder, save_meshes, frame: str) -> int:
     """Meshes of this chunk's frames among the first n_mesh, failed frames skipped."""
-    ok = _ok_mask(fit)
+    ok = fit.ok
     local = [i for i in range(min(len(fit), max(0, n_mesh - start))) if ok[i]]
     for b in range(0, len(local), MESH_BATCH):
         frames = local[b : b + MESH_BATCH]

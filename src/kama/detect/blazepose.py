@@ -28,7 +28,6 @@ Output conventions (all checked against the model's output on a real photo, see 
 from __future__ import annotations
 
 import contextlib
-import errno
 import logging
 import math
 import os
@@ -41,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from kama.errors import InputError
+from kama.io.atomic import checked_input_file
 from kama.keypoints.conventions import convert
 
 log = logging.getLogger(__name__)
@@ -115,26 +115,12 @@ class Detection:
         return p3, p2, conf
 
 
-def _not_found(path: Path) -> FileNotFoundError:
-    return FileNotFoundError(f"image file not found: {path}")
-
-
 def _open(path) -> "PIL.Image.Image":  # noqa: F821
     """Open an image file lazily (header only) with clear errors for the usual problems."""
     from PIL import Image, UnidentifiedImageError
 
     p = Path(path)
-    try:
-        st = p.stat()
-    except FileNotFoundError:
-        raise _not_found(p) from None
-    except OSError as exc:
-        why = "a loop of symbolic links" if exc.errno == errno.ELOOP else (exc.strerror or str(exc))
-        raise InputError(f"cannot open image {p}: {why}") from None
-    if p.is_dir():
-        raise InputError(f"expected an image file but {p} is a directory")
-    if st.st_size == 0:
-        raise InputError(f"image file is empty (0 bytes): {p}")
+    checked_input_file(p, "image")
     try:
         im = Image.open(p)
     except UnidentifiedImageError:
@@ -374,18 +360,31 @@ def detect(image, model_complexity: int = 1, segmentation: bool = True) -> Detec
     if result.pose_landmarks is None or result.pose_world_landmarks is None:
         log.info("no person found in the %dx%d%s image", W, H, " greyscale" if grey else "")
         return None
-    img_lm = result.pose_landmarks.landmark
-    world = result.pose_world_landmarks.landmark
-    p2 = np.array([[lm.x * W, lm.y * H] for lm in img_lm], dtype=np.float32)
-    p3 = np.array([[lm.x, lm.y, lm.z] for lm in world], dtype=np.float32)
-    vis = np.clip(np.array([lm.visibility for lm in img_lm], dtype=np.float32), 0.0, 1.0)
+    return detection_from(result, W, H, segmentation)
+
+
+def landmark_arrays(image_landmarks, world_landmarks, mask, width: int, height: int):
+    """MediaPipe's landmark lists as arrays: 2D pixels (33, 2), metric 3D about the hips' midpoint
+    (33, 3), visibility in [0, 1] (33,), and the person mask (H, W) in [0, 1] or None."""
+    p2 = np.array([[lm.x * width, lm.y * height] for lm in image_landmarks], dtype=np.float32)
+    p3 = np.array([[lm.x, lm.y, lm.z] for lm in world_landmarks], dtype=np.float32)
+    vis = np.clip(np.array([lm.visibility for lm in image_landmarks], dtype=np.float32), 0.0, 1.0)
     p3 -= 0.5 * (p3[_LEFT_HIP] + p3[_RIGHT_HIP])
-    mask = None
-    if segmentation and result.segmentation_mask is not None:
-        mask = np.clip(np.asarray(result.segmentation_mask, dtype=np.float32), 0.0, 1.0)
-        if mask.shape != (H, W):
-            raise RuntimeError(f"MediaPipe returned a {mask.shape} mask for a {H}x{W} image")
-    return Detection(landmarks3d=p3, landmarks2d=p2, visibility=vis, mask=mask, image_size=(W, H))
+    if mask is not None:
+        mask = np.clip(np.asarray(mask, dtype=np.float32), 0.0, 1.0)
+        if mask.shape != (height, width):
+            raise RuntimeError(f"MediaPipe returned a {mask.shape} mask for a {height}x{width} image")
+    return p2, p3, vis, mask
+
+
+def detection_from(result, width: int, height: int, segmentation: bool) -> Detection | None:
+    """The Detection of a MediaPipe Pose result (None when it found nobody)."""
+    if result.pose_landmarks is None or result.pose_world_landmarks is None:
+        return None
+    mask = getattr(result, "segmentation_mask", None) if segmentation else None
+    p2, p3, vis, mask = landmark_arrays(result.pose_landmarks.landmark, result.pose_world_landmarks.landmark,
+                                        mask, width, height)
+    return Detection(landmarks3d=p3, landmarks2d=p2, visibility=vis, mask=mask, image_size=(width, height))
 
 
 def _process(rgb: np.ndarray, model_complexity: int, segmentation: bool, thresholds: tuple[float, float]):

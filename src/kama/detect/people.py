@@ -42,13 +42,12 @@ import numpy as np
 from kama.detect.blazepose import (
     BLAZEPOSE33_NAMES,
     _GREY_THRESHOLDS,
-    _LEFT_HIP,
-    _RIGHT_HIP,
     _THRESHOLDS,
     Detection,
     _as_rgb,
     _is_grey,
     _stderr_to_log,
+    landmark_arrays,
 )
 from kama.errors import InputError
 
@@ -273,16 +272,8 @@ def _landmarks(graph, rgb: np.ndarray, proto, score: float, segmentation: bool) 
     out = graph.process({"image": rgb, "detection": proto})
     if out.landmarks is None or out.world_landmarks is None:
         return None
-    img_lm = out.landmarks.landmark
-    p2 = np.array([[lm.x * W, lm.y * H] for lm in img_lm], dtype=np.float32)
-    p3 = np.array([[lm.x, lm.y, lm.z] for lm in out.world_landmarks.landmark], dtype=np.float32)
-    vis = np.clip(np.array([lm.visibility for lm in img_lm], dtype=np.float32), 0.0, 1.0)
-    p3 -= 0.5 * (p3[_LEFT_HIP] + p3[_RIGHT_HIP])
-    mask = None
-    if segmentation and out.segmentation_mask is not None:
-        mask = np.clip(np.asarray(out.segmentation_mask, dtype=np.float32), 0.0, 1.0).copy()
-        if mask.shape != (H, W):
-            raise RuntimeError(f"MediaPipe returned a {mask.shape} mask for a {H}x{W} image")
+    p2, p3, vis, mask = landmark_arrays(out.landmarks.landmark, out.world_landmarks.landmark,
+                                        out.segmentation_mask if segmentation else None, W, H)
     r = out.roi
     roi = (r.x_center * W, r.y_center * H, r.width * W, r.rotation)
     seen = vis >= 0.5 if (vis >= 0.5).sum() >= 3 else np.ones(33, bool)

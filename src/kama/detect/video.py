@@ -19,13 +19,9 @@ from __future__ import annotations
 
 import logging
 
-import numpy as np
-
-from kama.detect.blazepose import _THRESHOLDS, Detection, _as_rgb, _stderr_to_log, mediapipe_pose_module
+from kama.detect.blazepose import _THRESHOLDS, Detection, _as_rgb, _stderr_to_log, detection_from, mediapipe_pose_module
 
 log = logging.getLogger(__name__)
-
-_LEFT_HIP, _RIGHT_HIP = 23, 24
 
 
 class VideoTracker:
@@ -105,19 +101,10 @@ class VideoTracker:
                 if self._pose is None:
                     self._pose = self._mp_pose(**self._settings)
                 result = self._process(rgb, seconds)
-        if result.pose_landmarks is None or result.pose_world_landmarks is None:
-            return None
-        self._quiet_after -= 1
-        img_lm = result.pose_landmarks.landmark
-        world = result.pose_world_landmarks.landmark
-        p2 = np.array([[lm.x * W, lm.y * H] for lm in img_lm], dtype=np.float32)
-        p3 = np.array([[lm.x, lm.y, lm.z] for lm in world], dtype=np.float32)
-        vis = np.clip(np.array([lm.visibility for lm in img_lm], dtype=np.float32), 0.0, 1.0)
-        p3 -= 0.5 * (p3[_LEFT_HIP] + p3[_RIGHT_HIP])
-        mask = None
-        if self.segmentation and getattr(result, "segmentation_mask", None) is not None:
-            mask = np.clip(np.asarray(result.segmentation_mask, dtype=np.float32), 0.0, 1.0)
-        return Detection(landmarks3d=p3, landmarks2d=p2, visibility=vis, mask=mask, image_size=(W, H))
+        detection = detection_from(result, W, H, self.segmentation)
+        if detection is not None:
+            self._quiet_after -= 1
+        return detection
 
 
 __all__ = ["VideoTracker"]

@@ -11,6 +11,7 @@ instead of being decompressed.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import math
 import os
@@ -90,6 +91,25 @@ def limit_error(what: str, needed: int, limit: int) -> ResourceLimitError:
         f"if the file is genuine, raise the limit with {MAX_INPUT_BYTES_ENV} (e.g. "
         f"{MAX_INPUT_BYTES_ENV}=8G) or the max_bytes argument"
     )
+
+
+def checked_input_file(path, what: str) -> os.stat_result:
+    """The stat of an input file, after the checks with clear messages: FileNotFoundError
+    ("<what> file not found"), InputError for a loop of symbolic links or another unreadable
+    path, a directory, or an empty file. `what` names the kind ("image", "video")."""
+    p = pathlib.Path(path)
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{what} file not found: {p}") from None
+    except OSError as exc:
+        why = "a loop of symbolic links" if exc.errno == errno.ELOOP else (exc.strerror or str(exc))
+        raise InputError(f"cannot open {what} {p}: {why}") from None
+    if p.is_dir():
+        raise InputError(f"expected {'an' if what[:1] in 'aeiou' else 'a'} {what} file but {p} is a directory")
+    if st.st_size == 0:
+        raise InputError(f"{what} file is empty (0 bytes): {p}")
+    return st
 
 
 def check_file_size(path, limit: int, what: str = "file") -> int:

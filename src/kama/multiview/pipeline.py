@@ -207,7 +207,7 @@ class MultiviewResult:
     @property
     def ok(self) -> np.ndarray:
         """(F,) bool: frames with a fit of their own (not bridged)."""
-        return np.array([s == "ok" for s in (self.fit.status or ["ok"] * len(self.fit))], dtype=bool)
+        return self.fit.ok
 
     def to_world(self, x: np.ndarray) -> np.ndarray:
         """Fit-frame points (..., 3) -> the calibration's world (metres)."""

@@ -75,9 +75,7 @@ class Layer:
 
     @property
     def ok(self) -> np.ndarray:
-        if self.fit.status is None:
-            return np.ones(len(self.fit), dtype=bool)
-        return np.array([s == "ok" for s in self.fit.status], dtype=bool)
+        return self.fit.ok
 
     def keypoints(self) -> tuple[np.ndarray, np.ndarray]:
         """(target, fitted): (F, K, 3) input and fitted keypoints in the viewer's frame (NaN missing)."""
