@@ -14,6 +14,8 @@ Stages (each timed in `ImageResult.timings_ms`):
    (kama.camera.solve_translation) on all 33 landmarks weighted by visibility.
 5. articulate: kama.articulate on the camera-space kama26 points.
 6. refine (optional): kama.refine.refine with L2D against the 2D keypoints.
+7. silhouette (optional, `silhouette=True`): kama.refine.silhouette's short stage that also fits
+   the mesh's outline to MediaPipe's person segmentation (pose and placement).
 
 Every person (`fit_people`, what `kama image` runs): kama.detect.people finds everyone
 (BlazePose's detector on the photo and its tiles, the landmark model on each person's crop),
@@ -46,6 +48,7 @@ from kama.detect.people import detect_people, separate
 from kama.keypoints import get_keypoint_set
 from kama.keypoints.conventions import convert
 from kama.refine import refine as refine_fit
+from kama.refine.silhouette import person_targets, refine_silhouette
 from kama.render import draw_keypoints, edges_from_parents, render_mask, render_mesh, render_side_view
 from kama.errors import InputError
 from kama.fit import Fit
@@ -239,6 +242,7 @@ def fit_image(
     correction="default",
     check_people: bool = True,
     threads: int | None = 1,
+    silhouette: bool | None = None,
 ) -> ImageResult:
     """Fit a body mesh to the most prominent person in a photo (MediaPipe's single-person
     graph; `fit_people` fits everyone).
@@ -253,6 +257,8 @@ def fit_image(
         device: torch device.
         correction: "default", a Correction, or None (plain BlazePose -> kama26 mapping).
         check_people: look for a second person (one more detection) and add a note if found.
+        silhouette: after the refinement, a short stage that also fits the mesh's outline to
+            MediaPipe's segmentation (kama.refine.silhouette); None: SILHOUETTE_DEFAULT.
         threads: torch CPU threads for the articulation and refinement (restored afterwards).
             One body means tiny tensors, where thread hand-offs cost more than they save:
             measured 24 ms per refinement step on 1 thread vs 190 ms on 2 on this busy 2-core
@@ -299,7 +305,8 @@ def fit_image(
         notes.append("part of the body is outside the image: those keypoints are the detector's guesses")
 
     with torch_threads(threads if str(device) == "cpu" else None):
-        fit, final = _fit_body(body, model_path, device, p3, p2, conf, K, refine, iterations, timings)
+        fit, final = _fit_body(body, model_path, device, p3, p2, conf, K, refine, iterations, timings,
+                               masks=[det.mask] if _silhouette_on(silhouette) else None)
     return ImageResult(
         fit=final, articulated=fit, intrinsics=K, intrinsics_source=source, detection=det,
         keypoints3d=p3, keypoints2d=p2, confidence=conf, image=image, path=str(path),
@@ -307,7 +314,18 @@ def fit_image(
     )
 
 
-def _fit_body(body, model_path, device, p3, p2, conf, K, refine, iterations, timings):
+#: whether fit_image and fit_people run the silhouette stage when not told: off, since on the
+#: benchmark photos it raised the IoU by 0.002-0.03 for 0.25-0.4 s of CPU per person and up to
+#: 0.8 px of median reprojection (BENCHMARKS.md, "Silhouette term")
+SILHOUETTE_DEFAULT = False
+
+
+def _silhouette_on(silhouette: bool | None) -> bool:
+
+    return SILHOUETTE_DEFAULT if silhouette is None else bool(silhouette)
+
+
+def _fit_body(body, model_path, device, p3, p2, conf, K, refine, iterations, timings, masks=None):
 
     t0 = time.perf_counter()
     b = body if not isinstance(body, str) else load_body(body, path=model_path, device=device)
@@ -324,7 +342,21 @@ def _fit_body(body, model_path, device, p3, p2, conf, K, refine, iterations, tim
         u = torch.as_tensor(np.nan_to_num(p2), dtype=dtype, device=b.device)
         final = refine_fit(fit, X, c, keypoints2d=u, camera=K, iterations=iterations)
     timings["refine"] = (time.perf_counter() - t0) * 1000
+    if masks is not None and refine and iterations != 0 and any(m is not None for m in masks):
+        t0 = time.perf_counter()
+        final = _silhouette_stage(final, X, c, u, K, masks)
+        timings["silhouette"] = (time.perf_counter() - t0) * 1000
     return fit, final
+
+
+def _silhouette_stage(fit: Fit, X, c, u, K: Intrinsics, masks) -> Fit:
+    """The silhouette stage on every person with a mask (kama.refine.silhouette): each person's
+    mask kept where their projected body is the nearest and the masks of people in front allowed."""
+    with torch.no_grad():
+        uv = project(fit.vertices().detach().cpu().double(), K).numpy()
+    depths = fit.translation[:, 2].detach().cpu().tolist()
+    targets = person_targets(masks, list(uv), depths, device=fit.body.device, dtype=fit.body.dtype)
+    return refine_silhouette(fit, X, c, u, K, targets)
 
 
 def _names():
@@ -467,6 +499,7 @@ def fit_people(
     max_people: int | None = None,
     person: int | None = None,
     threads: int | None = 1,
+    silhouette: bool | None = None,
 ) -> SceneResult:
     """Fit a body mesh to every person in a photo, all in the photo's camera space.
 
@@ -481,6 +514,8 @@ def fit_people(
     Args: as fit_image, plus
         max_people: fit at most this many (the largest), None for all.
         person: fit only this one (index in the largest-first order of everyone found).
+        silhouette: the silhouette stage (as fit_image), each person against their own crop's
+            mask, split from their neighbours' by the nearest projected body.
     Raises:
         ValueError (InputError) for bad input, nobody in the photo, or a `person` index
         beyond the people found; also when every body found was refused.
@@ -538,7 +573,8 @@ def fit_people(
     timings["keypoints"] = (time.perf_counter() - t0) * 1000
     P3, P2, CONF = np.stack(P3), np.stack(P2), np.stack(CONF)
     with torch_threads(threads if str(device) == "cpu" else None):
-        fit, final = _fit_body(body, model_path, device, P3, P2, CONF, K, refine, iterations, timings)
+        fit, final = _fit_body(body, model_path, device, P3, P2, CONF, K, refine, iterations, timings,
+                               masks=[d.mask for d in order] if _silhouette_on(silhouette) else None)
     results = []
     for i, det in enumerate(order):
         unseen = extras[i]

@@ -22,6 +22,7 @@ the photo, --person out of range) is a one-line error and exit code 2 (kama.cli)
 
 from __future__ import annotations
 
+import argparse
 import json
 import pathlib
 
@@ -58,6 +59,9 @@ def add_parser(sub):
     p.add_argument("--person", type=A.non_negative_int, default=None,
                    help="fit only this person: index in the largest-first order (0 = the most prominent)")
     A.add_refine(p)
+    p.add_argument("--silhouette", action=argparse.BooleanOptionalAction, default=None,
+                   help="after the refinement, also fit the mesh's outline to MediaPipe's person segmentation "
+                        "(pose and placement only; default: kama.image_pipeline.SILHOUETTE_DEFAULT)")
     p.add_argument("--no-correction", action="store_true",
                    help="copy BlazePose landmarks onto kama26 without the learned correction")
     p.add_argument("--body", default="anny", help="body model (see `kama bodies`)")
@@ -141,6 +145,7 @@ def run(args) -> int:
         args.image, focal=args.focal, camera=camera or None, refine=args.refine,
         iterations=args.iterations, body=args.body, device=args.device, model_path=args.model_path,
         correction=None if args.no_correction else "default", max_people=args.max_people, person=args.person,
+        silhouette=args.silhouette,
     )
     pictures = render_scene(scene)
     metrics = [alignment_metrics(r, mask=pictures["masks"][i]) for i, r in enumerate(scene.people)]
