@@ -30,17 +30,11 @@ from common import machine  # noqa: E402
 
 CONFIGS = {
     "default": {},
-    "pose+translation": {"free": ("pose", "translation")},
-    "no shape": {"free": ("pose", "translation", "scale")},
-    "coverage 1": {"weights": {"coverage": 1.0}},
-    "coverage 0.1": {"weights": {"coverage": 0.1}},
+    "+ scale": {"free": ("pose", "translation", "scale")},
+    "+ scale + shape": {"free": ("pose", "translation", "scale", "shape")},
     "inside only": {"weights": {"coverage": 0.0}},
-    "30 it": {"steps": 30},
-    "p+t inside robust 60": {"free": ("pose", "translation"), "weights": {"inside_robust_px": 60.0}},
-    "p+t inside 3": {"free": ("pose", "translation"), "weights": {"inside": 3.0}},
-    "p+t 8 it": {"free": ("pose", "translation"), "steps": 8},
-    "p+t inside only": {"free": ("pose", "translation"), "weights": {"coverage": 0.0}},
-    "p+t coverage 0.1": {"free": ("pose", "translation"), "weights": {"coverage": 0.1}},
+    "coverage 1": {"weights": {"coverage": 1.0}},
+    "8 it": {"steps": 8},
 }
 
 
@@ -78,7 +72,7 @@ def evaluate(results, fit, masks_fn):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--configs", default=",".join(CONFIGS))
+    ap.add_argument("--configs", default=",".join(CONFIGS), help="comma-separated names of CONFIGS")
     ap.add_argument("--overlays", default=None, help="write before/after overlays into this folder")
     args = ap.parse_args()
     from PIL import Image
@@ -94,7 +88,8 @@ def main():
         photos = {"messi5 (fit_image)": MESSI}
         photos.update(_people_photos(d))
         fit_people(MESSI, iterations=2, silhouette=False)  # warm-up
-        print("\n| photo | person | config | IoU | reprojection mean / median px | rest volume L | waist m | ms per person |")
+        print("\n| photo | person | config | IoU | reprojection mean / median px | rest volume L | waist m "
+              "| ms per person |")
         print("|---|---|---|---|---|---|---|---|")
         for name, path in photos.items():
             if name.startswith("messi5 (fit_image)"):
@@ -121,7 +116,8 @@ def main():
             t_targets = (time.perf_counter() - t0) * 1000
             base = evaluate(results, fit, mask_of)
             for i, row in enumerate(base):
-                print(f"| {name} | {i} | off | {row[0]:.3f} | {row[1]:.2f} / {row[2]:.2f} | {row[3]:.1f} | {row[4]:.3f} | - |")
+                print(f"| {name} | {i} | off | {row[0]:.3f} | {row[1]:.2f} / {row[2]:.2f} | {row[3]:.1f} "
+                      f"| {row[4]:.3f} | - |")
             fits = {}
             for cfg in configs:
                 spec = dict(CONFIGS[cfg])

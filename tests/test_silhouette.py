@@ -8,6 +8,7 @@ import torch
 from scipy import ndimage
 
 from kama.camera import Intrinsics
+from kama.cli import build_parser
 from kama.synth import random_scene
 from kama.fit import Fit
 from kama.refine.silhouette import (
@@ -167,3 +168,10 @@ def test_bad_input_is_refused(truth):
         refine_silhouette(start, kp, None, perspective(kp, CAM), CAM, [None], free=("hands",))
     with pytest.raises(ValueError, match=r"\(H, W\)"):
         make_target(np.zeros(5, bool), height_px=10.0)
+
+
+def test_cli_flag_reaches_the_pipeline():
+    parser = build_parser()
+    assert parser.parse_args(["image", "a.jpg", "--silhouette"]).silhouette is True
+    assert parser.parse_args(["image", "a.jpg", "--no-silhouette"]).silhouette is False
+    assert parser.parse_args(["image", "a.jpg"]).silhouette is None  # the library's default

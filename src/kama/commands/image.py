@@ -29,7 +29,14 @@ import pathlib
 import numpy as np
 
 from kama.commands import args as A
-from kama.image_pipeline import PERSON_COLOURS, alignment_metrics, fit_people, render_scene, render_views
+from kama.image_pipeline import (
+    PERSON_COLOURS,
+    SILHOUETTE_DEFAULT,
+    alignment_metrics,
+    fit_people,
+    render_scene,
+    render_views,
+)
 from kama.io import CameraIntrinsics, KeypointData, save_keypoints, save_mesh
 from kama.io.atomic import atomic_path
 from kama.io.gltf import _CV_CAMERA_ROTATION, perspective_camera, scene_glb_bytes, vertex_normals
@@ -61,7 +68,7 @@ def add_parser(sub):
     A.add_refine(p)
     p.add_argument("--silhouette", action=argparse.BooleanOptionalAction, default=None,
                    help="after the refinement, also fit the mesh's outline to MediaPipe's person segmentation "
-                        "(pose and placement only; default: kama.image_pipeline.SILHOUETTE_DEFAULT)")
+                        f"(pose and placement; default: {'on' if SILHOUETTE_DEFAULT else 'off'})")
     p.add_argument("--no-correction", action="store_true",
                    help="copy BlazePose landmarks onto kama26 without the learned correction")
     p.add_argument("--body", default="anny", help="body model (see `kama bodies`)")
