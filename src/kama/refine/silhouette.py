@@ -77,7 +77,8 @@ class SilhouetteTarget:
 
     outside: (H, W) float tensor, pixels: each pixel's distance to the allowed region (0 on it).
     contour: (N, 2) float tensor, pixels (u, v), pixel centres at +0.5: sampled outline points.
-    height_px: the body's projected height the margins are fractions of.
+    height_px: the body's projected size (pixels; person_targets: the larger side of its box),
+        which the margins are fractions of.
     """
 
     outside: torch.Tensor
@@ -203,8 +204,9 @@ def person_targets(masks: Sequence[np.ndarray | None], vertices_uv: Sequence[np.
         # an outline point next to masked pixels that are not this person's own (a neighbour, a
         # part cut off by the box) is an occlusion or a cut, not the body's edge
         foreign = (on[i] | (np.any([on[j] for j in others], axis=0) if others else False)) & ~own
-        out.append(make_target(own, height_px=float(hi[1] - lo[1]), allowed=allowed, foreign=foreign,
-                               device=device, dtype=dtype))
+        # the body's size in the picture: the larger side of its box (a lying body is wide, not tall)
+        size = max(float(np.max(hi - lo)), 1.0)
+        out.append(make_target(own, height_px=size, allowed=allowed, foreign=foreign, device=device, dtype=dtype))
     return out
 
 
@@ -417,7 +419,8 @@ def _solve(problem, start: State, targets, steps, weights, free_names, history) 
                    vertices=True, keypoint_set=problem.keypoint_set, alignment=alignment)
         terms = loss_terms(problem, pose, out.keypoints, shape)
         uv = perspective(out.vertices, problem.cam)
-        per_frame = [silhouette_terms(t, uv[b], pix[b], K, weights, sampling, nearest[b]) for b, t in enumerate(targets)]
+        per_frame = [silhouette_terms(t, uv[b], pix[b], K, weights, sampling, nearest[b])
+                     for b, t in enumerate(targets)]
         nearest = [f["nearest"] for f in per_frame]
         for name in ("inside", "coverage"):
             terms[name] = torch.stack([f[name] for f in per_frame])
