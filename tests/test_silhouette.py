@@ -83,7 +83,7 @@ def test_a_displaced_and_rotated_body_moves_back_to_its_mask(truth):
     err_after = (verts - out.vertices).norm(dim=-1).mean().item()
     after_mask = fill_mask(perspective(verts, CAM)[0].detach().numpy(), K.width, K.height)
     iou_before, iou_after = iou(fill_mask(uv0, K.width, K.height), mask), iou(after_mask, mask)
-    # measured: mean vertex error 164 -> 31 mm, IoU 0.36 -> 0.89, side offset 120 -> 10 mm
+    # measured: mean vertex error 164 -> 31 mm, IoU 0.36 -> 0.89, side offset 120 -> 13 mm
     assert err_after < 0.3 * err_before, (err_before, err_after)
     assert iou_after > iou_before + 0.3 and iou_after > 0.8, (iou_before, iou_after)
     dx = (fitted.translation - trans)[0, 0].abs().item()

@@ -315,7 +315,7 @@ def fit_image(
 
 
 #: whether fit_image and fit_people run the silhouette stage when not told: off, since on the
-#: benchmark photos it raised the IoU by 0.002-0.03 for 0.25-0.4 s of CPU per person and up to
+#: benchmark photos it raised the IoU by 0.002-0.03 for 0.2-0.3 s of CPU per person and up to
 #: 0.8 px of median reprojection (BENCHMARKS.md, "Silhouette term")
 SILHOUETTE_DEFAULT = False
 
