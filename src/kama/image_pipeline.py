@@ -258,7 +258,8 @@ def fit_image(
         correction: "default", a Correction, or None (plain BlazePose -> kama26 mapping).
         check_people: look for a second person (one more detection) and add a note if found.
         silhouette: after the refinement, a short stage that also fits the mesh's outline to
-            MediaPipe's segmentation (kama.refine.silhouette); None: SILHOUETTE_DEFAULT.
+            MediaPipe's segmentation (kama.refine.silhouette; only with the refinement on);
+            None: SILHOUETTE_DEFAULT.
         threads: torch CPU threads for the articulation and refinement (restored afterwards).
             One body means tiny tensors, where thread hand-offs cost more than they save:
             measured 24 ms per refinement step on 1 thread vs 190 ms on 2 on this busy 2-core
