@@ -69,6 +69,9 @@ _BODY_LANDMARKS = _body_landmark_mask()
 # Keypoints at or above this confidence count as "confident" in the alignment metrics.
 CONFIDENT = 0.5
 
+#: the refinement's weights on photos (None: the solver's defaults, kama.refine.default_weights)
+PHOTO_WEIGHTS = None
+
 
 @dataclass
 class ImageResult:
@@ -307,7 +310,7 @@ def fit_image(
     )
 
 
-def _fit_body(body, model_path, device, p3, p2, conf, K, refine, iterations, timings):
+def _fit_body(body, model_path, device, p3, p2, conf, K, refine, iterations, timings, weights=None):
 
     t0 = time.perf_counter()
     b = body if not isinstance(body, str) else load_body(body, path=model_path, device=device)
@@ -322,7 +325,8 @@ def _fit_body(body, model_path, device, p3, p2, conf, K, refine, iterations, tim
     if refine and iterations != 0:
 
         u = torch.as_tensor(np.nan_to_num(p2), dtype=dtype, device=b.device)
-        final = refine_fit(fit, X, c, keypoints2d=u, camera=K, iterations=iterations)
+        final = refine_fit(fit, X, c, keypoints2d=u, camera=K, iterations=iterations,
+                           weights=PHOTO_WEIGHTS if weights is None else weights)
     timings["refine"] = (time.perf_counter() - t0) * 1000
     return fit, final
 

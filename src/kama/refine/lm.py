@@ -51,6 +51,8 @@ from kama.refine.terms import (
     keypoint_residuals,
     limit_residuals,
     prior_residuals,
+    ray_directions,
+    ray_weighting,
     residuals,
     shape_residuals,
 )
@@ -302,8 +304,12 @@ class _Objective:
         M = xh.new_zeros(b, K, 3, 3)
         q = xh.new_zeros(b, K, 3)
         if "3d" in res:
-            M.diagonal(dim1=-2, dim2=-1).add_((p.weights.w3d * sub.c).unsqueeze(-1))
-            q += (p.weights.w3d * sub.c).sqrt().unsqueeze(-1) * res["3d"]
+            w3 = p.weights.w3d * sub.c
+            M.diagonal(dim1=-2, dim2=-1).add_(w3.unsqueeze(-1))
+            q += w3.sqrt().unsqueeze(-1) * ray_weighting(sub, res["3d"])
+            if p.weights.ray != 1.0:  # W^T W = I - (1 - ray) n n^T (kama.refine.terms.ray_weighting)
+                n = ray_directions(sub.x)
+                M -= ((1.0 - p.weights.ray) * w3)[..., None, None] * (n.unsqueeze(-1) * n.unsqueeze(-2))
         if "2d" in res:
             z = xh[..., 2]
             inv = 1.0 / z.clamp_min(_MIN_DEPTH)

@@ -9,6 +9,7 @@ the rest keypoints; `init="mean"`: the same from the pose prior's mean pose, SMP
 from __future__ import annotations
 
 import functools
+import math
 import pathlib
 from dataclasses import dataclass
 from typing import Sequence
@@ -38,6 +39,10 @@ class RefineWeights:
     w_pose: float = 0.5
     w_shape: float = 0.5
     limit_weight: float = 1000.0
+    #: the weight of the 3D residual's component along the camera ray through the target
+    #: keypoint, relative to the two across it (1: isotropic; below 1 the 2D term and the
+    #: priors decide the depth a monocular lifter guesses: kama.refine.terms)
+    ray: float = 1.0
 
     @classmethod
     def paper(cls) -> "RefineWeights":
@@ -182,6 +187,8 @@ def set_up(
 ) -> Problem:
     """Validate the inputs and gather the problem (see `kama.refine.refine` for the arguments)."""
     weights = weights or RefineWeights()
+    if not (math.isfinite(weights.ray) and weights.ray >= 0):
+        raise InputError(f"the ray weight must be a finite number >= 0, got {weights.ray!r}")
     losses = tuple(losses)
     unknown = set(losses) - set(ALL_LOSSES)
     if unknown:

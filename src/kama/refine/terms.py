@@ -49,9 +49,26 @@ def perspective(points: torch.Tensor, cam: torch.Tensor, min_depth: float = 1e-3
     return project_per_frame(points, cam, min_depth)
 
 
+def ray_directions(x: torch.Tensor) -> torch.Tensor:
+    """(B, K, 3) camera-space points -> unit vectors from the camera centre through them (zero
+    for a point at the centre, e.g. a missing keypoint's zeros)."""
+    return x / x.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+
+
+def ray_weighting(problem: Problem, v: torch.Tensor) -> torch.Tensor:
+    """(B, K, 3) -> W v with W = I - (1 - sqrt(ray)) n n^T, n the ray through each target
+    keypoint: |W e|^2 = |e across the ray|^2 + ray * (e along it)^2 (W is symmetric)."""
+    a = problem.weights.ray
+    if a == 1.0:
+        return v
+    n = ray_directions(problem.x)
+    return v - (1.0 - math.sqrt(a)) * (v * n).sum(-1, keepdim=True) * n
+
+
 def keypoints_3d(problem: Problem, xh: torch.Tensor) -> torch.Tensor:
-    """(B,) weighted L3D of the body's keypoints xh (B, K, 3)."""
-    return problem.weights.w3d * (problem.c * (xh - problem.x).square().sum(-1)).sum(-1)
+    """(B,) weighted L3D of the body's keypoints xh (B, K, 3) (the along-ray part weighted by
+    `ray`, see ray_weighting)."""
+    return problem.weights.w3d * (problem.c * ray_weighting(problem, xh - problem.x).square().sum(-1)).sum(-1)
 
 
 def reprojection_2d(problem: Problem, xh: torch.Tensor) -> torch.Tensor:
@@ -121,7 +138,7 @@ def keypoint_residuals(problem: Problem, xh: torch.Tensor) -> dict[str, torch.Te
     active ones): their squares sum to keypoints_3d and reprojection_2d."""
     out = {}
     if "3d" in problem.losses:
-        out["3d"] = (problem.weights.w3d * problem.c).sqrt().unsqueeze(-1) * (xh - problem.x)
+        out["3d"] = (problem.weights.w3d * problem.c).sqrt().unsqueeze(-1) * ray_weighting(problem, xh - problem.x)
     if problem.use2d:
         scale = (problem.weights.w2d * problem.c2).sqrt() * problem.pix_scale
         out["2d"] = scale.unsqueeze(-1) * (perspective(xh, problem.cam) - problem.u)
@@ -174,5 +191,6 @@ def residuals(problem: Problem, pose: torch.Tensor, xh: torch.Tensor, shape: tor
 
 __all__ = [
     "Residuals", "has_gmm", "keypoint_residuals", "keypoints_3d", "limit_residuals", "loss_terms", "perspective",
-    "pose_prior", "prior_residuals", "reprojection_2d", "residuals", "shape_prior", "shape_residuals",
+    "pose_prior", "prior_residuals", "ray_directions", "ray_weighting", "reprojection_2d", "residuals", "shape_prior",
+    "shape_residuals",
 ]
