@@ -18,11 +18,14 @@ Compared, on the keypoints the triangulation has (mm, camera frame, x right, y d
 - root-relative MPJPE (both translated to their mid-hip),
 - root depth error |z_root - z_root_ref| and relative depth error mean_k |dz_k - dz_k_ref|,
   dz_k = z_k - z_root (the depth ordering the lifter decides),
-- reprojection px (mean over confident keypoints, against the detection),
-for (a) BlazePose's lifted keypoints as placed, (b) the articulation, (c) the refinement with
-the weights given by --baseline (RefineWeights(), the solver defaults before the photo path had
-its own), (d) the photo path's defaults (kama.image_pipeline.PHOTO_WEIGHTS), and any
---try w2d=..,w3d=..,ray=.. variants.
+- reprojection px (mean over the keypoints with confidence >= 0.5, against the detection),
+for (a) BlazePose's lifted keypoints as placed (place_keypoints; "_turned": turned onto the ray
+through the person, the default), (b) the articulation, (c) the refinement as the photo path ran
+it before it had its own weights and the turn (LM's defaults), (d) the photo path's defaults
+(kama.image_pipeline.PHOTO_WEIGHTS and the turn), and any --try variants of (d). The same rows
+against the 4-view fit's keypoints (params.npz: the body fitted to the triangulation), whose
+keypoint definitions are the body's, like the single-view fits', where the triangulation's are
+BlazePose's (a body fitted to the triangulated points themselves is 27 mm PA-MPJPE from them).
 
     python -m kama.cli multiview --calib Demo_Batch/calibration/Calib.qca.txt Demo_Batch/Trial_2/videos \\
         -o out/mv --every 2 --no-overlays
@@ -47,6 +50,7 @@ from kama.camera import Intrinsics
 from kama.detect import detect
 from kama.image_pipeline import PHOTO_WEIGHTS, place_keypoints, unseen_keypoints
 from kama.image_pipeline import _fit_body
+from kama.io.params import load_params
 from kama.keypoints import get_keypoint_set
 from kama.multiview.calibration import read_calibration
 from kama.multiview.pipeline import find_videos, match_views
@@ -157,28 +161,54 @@ def parse_weights(text: str) -> tuple[str, dict]:
     return text, fields
 
 
-def run(cache: dict, variants: dict, body: str = "anny", views=None) -> dict:
-    """Fit every view-frame with every variant; returns {label: metrics}."""
+def multiview_fit_keypoints(mv: pathlib.Path, frames: np.ndarray) -> np.ndarray | None:
+    """(F, 26, 3) world metres: the keypoints of the 4-view fit (params.npz, the body fitted to
+    the triangulation over the clip), on `frames`; None without a params.npz. The same body and
+    keypoint definitions as a single-view fit, where the triangulation has BlazePose's."""
+    path = mv / "params.npz"
+    if not path.is_file():
+        return None
+    d = load_params(path)
+    ff = d["meta"]["fit_frame"]
+    R, centre = np.asarray(ff["R_fit"]), np.asarray(ff["centre"])
+    ids = list(np.asarray(d["frame_ids"]))
+    x = np.asarray(d["keypoints"], dtype=np.float64)[[ids.index(int(i)) for i in frames]]
+    return x @ R + centre  # X = R^T x + centre
+
+
+def run(cache: dict, variants: dict, body: str = "anny", views=None, reference=None) -> dict:
+    """Fit every view-frame with every variant {label: (turn, weights)} (turn: place_keypoints'
+    turn onto the ray; weights: RefineWeights, None for the photo path's PHOTO_WEIGHTS);
+    returns {label: metrics} against the triangulation (or `reference`, (F, 26, 3) world
+    metres, when given), with rows "a_lifted[_turned]" and "b_articulation[_turned]" too."""
     V, F = cache["vis"].shape[:2]
-    ref_world = cache["reference"]
-    table: dict = {}
-    preds: dict = {k: [] for k in ("a_lifted", "b_articulation", *variants)}
-    refs, p2s, confs, Ks, skipped = [], [], [], [], 0
+    ref_world = cache["reference"] if reference is None else reference
+    turns = sorted({turn for turn, _ in variants.values()})
+    tag = {False: "", True: "_turned"}
+    rows = [f"{x}{tag[t]}" for x in ("a_lifted", "b_articulation") for t in turns]
+    preds: dict = {k: [] for k in (*rows, *variants)}
+    p2s: dict = {k: [] for k in preds}
+    refs, confs, Ks, skipped = [], [], [], 0
     t_fit = {k: 0.0 for k in variants}
     for v in range(V) if views is None else views:
         K = cache["K"][v]
         W, H = (int(x) for x in cache["size"][v])
         intr = Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), W, H)
         ref_cam = ref_world @ cache["R"][v].T + cache["t"][v]
-        P3, P2, C, idx = [], [], [], []
+        inputs: dict = {t: ([], [], []) for t in turns}
+        idx = []
         for k in range(F):
             if not np.isfinite(cache["vis"][v, k]).all():
                 continue
-            p3, p2, conf, _ = place_keypoints(cache["l3"][v, k], cache["l2"][v, k], cache["vis"][v, k], intr)
-            conf = conf.copy()
-            for j in unseen_keypoints(p2, conf, W, H):
-                conf[j] = 0.0
+            placed = {}
+            for t in turns:
+                p3, p2, conf, _ = place_keypoints(cache["l3"][v, k], cache["l2"][v, k], cache["vis"][v, k], intr, turn=t)
+                conf = conf.copy()
+                for j in unseen_keypoints(p2, conf, W, H):
+                    conf[j] = 0.0
+                placed[t] = (p3, p2, conf)
             # the same person as the triangulation? (the crop may still hold someone else)
+            _, p2, conf = placed[turns[0]]
             q = ref_cam[k]
             have = np.isfinite(q).all(-1) & (conf >= 0.5)
             if have.sum() < 3:
@@ -186,39 +216,37 @@ def run(cache: dict, variants: dict, body: str = "anny", views=None) -> dict:
                 continue
             uvq = q[have, :2] / q[have, 2:3] * K[[0, 1], [0, 1]] + K[:2, 2]
             err = np.median(np.linalg.norm(uvq - p2[have], axis=-1))
-            height = np.ptp(p2[have, 1])
-            if err > max(30.0, 0.15 * height):
+            if err > max(30.0, 0.15 * np.ptp(p2[have, 1])):
                 skipped += 1
                 continue
-            P3.append(p3)
-            P2.append(p2)
-            C.append(conf)
+            for t in turns:
+                for a, x in zip(inputs[t], placed[t]):
+                    a.append(x)
             idx.append(k)
         if not idx:
             continue
-        P3, P2, C = np.stack(P3), np.stack(P2), np.stack(C)
+        inputs = {t: tuple(np.stack(a) for a in x) for t, x in inputs.items()}
         refs.append(ref_cam[idx])
-        p2s.append(P2)
-        confs.append(C)
+        confs.append(inputs[turns[0]][2])
         Ks.append(np.repeat(K[None], len(idx), 0))
-        preds["a_lifted"].append(P3)
-        articulated = None
-        for label, weights in variants.items():
+        articulated = {}
+        for label, (t, weights) in variants.items():
+            P3, P2, C = inputs[t]
             t0 = time.perf_counter()
-            timings: dict = {}
-            w = default_weights("lm") if weights is False else weights  # None: the photo path's
-            art, final = _fit_body(body, None, "cpu", P3, P2, C, intr, True, None, timings, weights=w)
+            art, final = _fit_body(body, None, "cpu", P3, P2, C, intr, True, None, {}, weights=weights)
             t_fit[label] += time.perf_counter() - t0
-            if articulated is None:
-                articulated = art.keypoints.detach().double().numpy()
+            articulated.setdefault(t, art.keypoints.detach().double().numpy())
             preds[label].append(final.keypoints.detach().double().numpy())
-        preds["b_articulation"].append(articulated)
-    ref = np.concatenate(refs)
-    p2 = np.concatenate(p2s)
-    conf = np.concatenate(confs)
-    Ks = np.concatenate(Ks)
+            p2s[label].append(P2)
+        for t in turns:
+            preds[f"a_lifted{tag[t]}"].append(inputs[t][0])
+            preds[f"b_articulation{tag[t]}"].append(articulated[t])
+            p2s[f"a_lifted{tag[t]}"].append(inputs[t][1])
+            p2s[f"b_articulation{tag[t]}"].append(inputs[t][1])
+    ref, conf, Ks = np.concatenate(refs), np.concatenate(confs), np.concatenate(Ks)
+    table: dict = {}
     for label, ps in preds.items():
-        pred = np.concatenate(ps)
+        pred, p2 = np.concatenate(ps), np.concatenate(p2s[label])
         m = metrics(pred, ref)
         m["reprojection_px"] = float(np.mean([_reprojection(pred[i], p2[i], conf[i], Ks[i]) for i in range(len(pred))]))
         if label in t_fit:
@@ -235,7 +263,8 @@ def main() -> None:
     ap.add_argument("--calib", help="the calibration file")
     ap.add_argument("--cache", help="detections .npz: read when present, else written")
     ap.add_argument("--try", dest="tries", action="append", default=[],
-                    help="a weight variant, e.g. 'w2d=4,ray=0.05' (RefineWeights fields)")
+                    help="a variant of the photo path's weights, e.g. 'w2d=4,ray=0.05' (RefineWeights fields; "
+                         "turn=0: without the turn onto the ray)")
     ap.add_argument("--views", type=int, nargs="*", default=None, help="camera indices (default all)")
     ap.add_argument("--json", help="write the table here")
     args = ap.parse_args()
@@ -248,21 +277,28 @@ def main() -> None:
         cache = detect_all(mv, args.data, args.calib)
         if args.cache:
             np.savez(args.cache, **cache)
-    variants = {"c_solver_defaults": False, "d_photo_defaults": None}
+    # (c): what the photo path did before it had its own weights and the turn; (d): its defaults
+    variants = {"c_refined_before": (False, default_weights("lm")), "d_photo_defaults": (True, None)}
     for text in args.tries:
         label, fields = parse_weights(text)
-        variants[label] = dataclasses.replace(PHOTO_WEIGHTS or default_weights("lm"), **fields)
+        turn = bool(fields.pop("turn", 1.0))
+        variants[label] = (turn, dataclasses.replace(PHOTO_WEIGHTS.get("lm", default_weights("lm")), **fields))
     torch.set_num_threads(1)
-    table = run(cache, variants, views=args.views)
-    print(f"{'variant':28s} {'PA-MPJPE':>9s} {'MPJPE-rr':>9s} {'root dz':>8s} {'rel dz':>7s} {'reproj px':>9s} {'n':>4s}")
-    for label, m in table.items():
-        if label.startswith("_"):
-            continue
-        print(f"{label:28s} {m['pa_mpjpe']:9.1f} {m['mpjpe_rr']:9.1f} {m['root_depth']:8.1f} {m['rel_depth']:7.1f} "
-              f"{m['reprojection_px']:9.1f} {m['n']:4d}")
-    print(f"view-frames left out (someone else / too few keypoints): {table['_skipped_view_frames']}")
+    tables = {"triangulation": run(cache, variants, views=args.views)}
+    fitted = multiview_fit_keypoints(mv, cache["frames"])
+    if fitted is not None:
+        tables["4-view fit"] = run(cache, variants, views=args.views, reference=fitted)
+    for ref, table in tables.items():
+        print(f"against the {ref}:")
+        print(f"{'variant':28s} {'PA-MPJPE':>9s} {'MPJPE-rr':>9s} {'root dz':>8s} {'rel dz':>7s} {'reproj px':>9s} {'n':>4s}")
+        for label, m in table.items():
+            if label.startswith("_"):
+                continue
+            print(f"{label:28s} {m['pa_mpjpe']:9.1f} {m['mpjpe_rr']:9.1f} {m['root_depth']:8.1f} {m['rel_depth']:7.1f} "
+                  f"{m['reprojection_px']:9.1f} {m['n']:4d}")
+        print(f"view-frames left out (someone else / too few keypoints): {table['_skipped_view_frames']}")
     if args.json:
-        pathlib.Path(args.json).write_text(json.dumps(table, indent=1))
+        pathlib.Path(args.json).write_text(json.dumps(tables, indent=1))
 
 
 if __name__ == "__main__":

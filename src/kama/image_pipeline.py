@@ -45,6 +45,7 @@ from kama.detect import correction as C
 from kama.detect.people import detect_people, separate
 from kama.keypoints import get_keypoint_set
 from kama.keypoints.conventions import convert
+from kama.refine import RefineWeights, default_solver
 from kama.refine import refine as refine_fit
 from kama.render import draw_keypoints, edges_from_parents, render_mask, render_mesh, render_side_view
 from kama.errors import InputError
@@ -69,8 +70,17 @@ _BODY_LANDMARKS = _body_landmark_mask()
 # Keypoints at or above this confidence count as "confident" in the alignment metrics.
 CONFIDENT = 0.5
 
-#: the refinement's weights on photos (None: the solver's defaults, kama.refine.default_weights)
-PHOTO_WEIGHTS = None
+#: the refinement's weights on photos, per solver (a solver not listed: its defaults,
+#: kama.refine.default_weights). LM's with the pose prior at 8 (4) and the shape prior at 4
+#: (0.5): the lifted keypoints' errors are mostly in depth, and a body held nearer the priors
+#: follows less of them. On Pose2Sim's Trial_2 (4 calibrated views, 200 single-view fits with
+#: the true focal length, BENCHMARKS.md "Single view against the triangulation"), with the turn
+#: onto the ray (place_keypoints): PA-MPJPE 69.3 -> 68.5 mm, root-relative MPJPE 151 -> 143 mm,
+#: relative depth error 92 -> 83 mm, reprojection 7.7 -> 7.5 px; messi5 2.5 -> 2.8 px, IoU 0.69
+#: either way. Down-weighting the 3D term along the camera ray (RefineWeights.ray < 1) made
+#: every one of those worse there: the depth the 2D term and the priors give is worse than
+#: BlazePose's.
+PHOTO_WEIGHTS = {"lm": RefineWeights(w_pose=8.0, w_shape=4.0)}
 
 
 @dataclass
@@ -156,12 +166,32 @@ def resolve_intrinsics(width: int, height: int, path=None, focal=None, camera=No
     return K, source
 
 
-def place_keypoints(landmarks3d, landmarks2d, visibility, intrinsics: Intrinsics, correction="default"):
+def ray_rotation(direction) -> np.ndarray:
+    """(3, 3) the smallest rotation taking the optical axis (0, 0, 1) onto `direction` (3,)."""
+    n = np.asarray(direction, dtype=np.float64)
+    n = n / np.linalg.norm(n)
+    v = np.array([-n[1], n[0], 0.0])  # (0, 0, 1) x n
+    s2, c = float(v @ v), float(n[2])
+    if s2 < 1e-18:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    V = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    return np.eye(3) + V + V @ V * ((1.0 - c) / s2)
+
+
+def place_keypoints(landmarks3d, landmarks2d, visibility, intrinsics: Intrinsics, correction="default",
+                    turn: bool = True):
     """BlazePose landmarks -> camera-space kama26 keypoints.
 
     The translation comes from the detector's own landmarks (3D root-relative + 2D, consistent
     pairs); the correction then moves points in 3D and the 2D targets move by the projection of
     that change, so the 2D detections stay the evidence and the corrected points stay consistent.
+
+    BlazePose lifts the person as seen by a camera looking straight at its crop; a person off
+    the optical axis is seen along the ray through them, so with `turn` the lifted body is
+    turned by the rotation from the optical axis onto the ray through its root (ray_rotation;
+    up to ~15 degrees at the edge of a phone photo). On Pose2Sim's Trial_2 (4 calibrated views,
+    BENCHMARKS.md "Single view against the triangulation") this cut the lifted keypoints'
+    relative depth error from 89 to 75 mm and the root-relative MPJPE from 152 to 135 mm.
 
     Args:
         landmarks3d: (33, 3) BlazePose world landmarks (metres, root-relative, camera axes).
@@ -169,6 +199,7 @@ def place_keypoints(landmarks3d, landmarks2d, visibility, intrinsics: Intrinsics
         intrinsics: the camera.
         correction: "default" (the shipped one), a kama.detect.correction.Correction, or None
             for the plain mapping (head top and small toes missing).
+        turn: turn the lifted body onto the ray through it (above).
     Returns:
         points3d (26, 3) metres camera space (NaN = missing), points2d (26, 2) pixels,
         confidence (26,), translation (3,) metres.
@@ -182,6 +213,9 @@ def place_keypoints(landmarks3d, landmarks2d, visibility, intrinsics: Intrinsics
     # weigh the solve toward the hands and face
     w = vis * _BODY_LANDMARKS
     t = solve_translation(torch.as_tensor(P3), torch.as_tensor(P2), intrinsics, weights=torch.as_tensor(w))[0].numpy()
+    if turn:
+        P3 = P3 @ ray_rotation(t).T
+        t = solve_translation(torch.as_tensor(P3), torch.as_tensor(P2), intrinsics, weights=torch.as_tensor(w))[0].numpy()
     if correction is None:
         p3 = C.plain_kama26(P3[None])[0]
         conf = C.plain_confidence(vis[None])[0]
@@ -325,8 +359,9 @@ def _fit_body(body, model_path, device, p3, p2, conf, K, refine, iterations, tim
     if refine and iterations != 0:
 
         u = torch.as_tensor(np.nan_to_num(p2), dtype=dtype, device=b.device)
-        final = refine_fit(fit, X, c, keypoints2d=u, camera=K, iterations=iterations,
-                           weights=PHOTO_WEIGHTS if weights is None else weights)
+        if weights is None:
+            weights = PHOTO_WEIGHTS.get(default_solver(b))
+        final = refine_fit(fit, X, c, keypoints2d=u, camera=K, iterations=iterations, weights=weights)
     timings["refine"] = (time.perf_counter() - t0) * 1000
     return fit, final
 
