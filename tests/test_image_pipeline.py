@@ -119,7 +119,8 @@ def test_place_keypoints_recovers_the_translation_and_keeps_2d():
     t = np.array([0.2, -0.1, 3.5])
     uv = project(torch.as_tensor(P + t), K).numpy()
     vis = np.full(33, 0.9)
-    p3, p2, conf, t_hat = place_keypoints(P, uv, vis, K, correction=None)
+    # the body as lifted, not turned onto the ray (the turn: tests/test_depth_weighting.py)
+    p3, p2, conf, t_hat = place_keypoints(P, uv, vis, K, correction=None, turn=False)
     assert np.allclose(t_hat, t, atol=1e-9)
     plain = ~np.isnan(p3).any(-1)
     assert plain.sum() == 23 and not plain[KP["head_top"]]
@@ -130,12 +131,12 @@ def test_place_keypoints_recovers_the_translation_and_keeps_2d():
     assert np.allclose(p2[KP["neck"]], 0.5 * (uv[L["left_shoulder"]] + uv[L["right_shoulder"]]))
     assert (conf[~plain] == 0).all()
     # the identity correction is the plain mapping plus stand-ins, in 3D and in 2D
-    q3, q2, qc, _ = place_keypoints(P, uv, vis, K, correction=C.identity_correction())
+    q3, q2, qc, _ = place_keypoints(P, uv, vis, K, correction=C.identity_correction(), turn=False)
     assert np.allclose(q3[plain], p3[plain]) and np.allclose(q2[plain], p2[plain], atol=1e-6)
     assert np.allclose(q3[KP["head_top"]], 0.5 * (P[L["left_ear"]] + P[L["right_ear"]]) + t)
     assert qc[KP["head_top"]] == pytest.approx(0.9)
     # the learned one moves 2D targets exactly by the projection of its 3D change
-    r3, r2, _, _ = place_keypoints(P, uv, vis, K)
+    r3, r2, _, _ = place_keypoints(P, uv, vis, K, turn=False)
     assert np.isfinite(r3).all()
     shift2 = project(torch.as_tensor(r3), K).numpy() - project(torch.as_tensor(q3), K).numpy()
     assert np.allclose(r2, q2 + shift2, atol=1e-6)
