@@ -2,7 +2,8 @@
 
     L = w2d L2D + w3d L3D + w_pose L_pose + w_shape L_shape
 
-- L3D = sum_k psi_k |x_k - x_hat_k|^2, metres^2 (camera space);
+- L3D = sum_k psi_k |x_k - x_hat_k|^2, metres^2 (camera space); with RefineWeights.ray != 1
+  the error's component along the camera ray through x_k counts `ray` times (ray_weighting);
 - L2D = sum_k psi_k |P(x_k) - P(x_hat_k)|^2 in pixels^2 *of a camera with a 1000 px focal
   length*: pixel errors are multiplied by 1000 / f so that one weight suits any image size;
 - L_pose = GMM negative log-likelihood of the body's joint rotations (the body's own prior, or
