@@ -11,9 +11,10 @@ Stages (each timed in `ImageResult.timings_ms`):
 3. detect: BlazePose GHUM 3D (kama.detect); no person -> ValueError "no person found in ...".
 4. keypoints: BlazePose's root-relative world landmarks -> kama26 with the learned correction
    (kama.detect.correction), placed in camera space by a 2D-3D least-squares translation
-   (kama.camera.solve_translation) on all 33 landmarks weighted by visibility.
+   (kama.camera.solve_translation) on all 33 landmarks weighted by visibility, the lifted body
+   turned onto the ray through it (place_keypoints).
 5. articulate: kama.articulate on the camera-space kama26 points.
-6. refine (optional): kama.refine.refine with L2D against the 2D keypoints.
+6. refine (optional): kama.refine.refine with L2D against the 2D keypoints (PHOTO_WEIGHTS).
 
 Every person (`fit_people`, what `kama image` runs): kama.detect.people finds everyone
 (BlazePose's detector on the photo and its tiles, the landmark model on each person's crop),
