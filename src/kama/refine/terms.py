@@ -2,7 +2,8 @@
 
     L = w2d L2D + w3d L3D + w_pose L_pose + w_shape L_shape
 
-- L3D = sum_k psi_k |x_k - x_hat_k|^2, metres^2 (camera space);
+- L3D = sum_k psi_k |x_k - x_hat_k|^2, metres^2 (camera space); with RefineWeights.ray != 1
+  the error's component along the camera ray through x_k counts `ray` times (ray_weighting);
 - L2D = sum_k psi_k |P(x_k) - P(x_hat_k)|^2 in pixels^2 *of a camera with a 1000 px focal
   length*: pixel errors are multiplied by 1000 / f so that one weight suits any image size;
 - L_pose = GMM negative log-likelihood of the body's joint rotations (the body's own prior, or
@@ -49,9 +50,26 @@ def perspective(points: torch.Tensor, cam: torch.Tensor, min_depth: float = 1e-3
     return project_per_frame(points, cam, min_depth)
 
 
+def ray_directions(x: torch.Tensor) -> torch.Tensor:
+    """(B, K, 3) camera-space points -> unit vectors from the camera centre through them (zero
+    for a point at the centre, e.g. a missing keypoint's zeros)."""
+    return x / x.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+
+
+def ray_weighting(problem: Problem, v: torch.Tensor) -> torch.Tensor:
+    """(B, K, 3) -> W v with W = I - (1 - sqrt(ray)) n n^T, n the ray through each target
+    keypoint: |W e|^2 = |e across the ray|^2 + ray * (e along it)^2 (W is symmetric)."""
+    a = problem.weights.ray
+    if a == 1.0:
+        return v
+    n = ray_directions(problem.x)
+    return v - (1.0 - math.sqrt(a)) * (v * n).sum(-1, keepdim=True) * n
+
+
 def keypoints_3d(problem: Problem, xh: torch.Tensor) -> torch.Tensor:
-    """(B,) weighted L3D of the body's keypoints xh (B, K, 3)."""
-    return problem.weights.w3d * (problem.c * (xh - problem.x).square().sum(-1)).sum(-1)
+    """(B,) weighted L3D of the body's keypoints xh (B, K, 3) (the along-ray part weighted by
+    `ray`, see ray_weighting)."""
+    return problem.weights.w3d * (problem.c * ray_weighting(problem, xh - problem.x).square().sum(-1)).sum(-1)
 
 
 def reprojection_2d(problem: Problem, xh: torch.Tensor) -> torch.Tensor:
@@ -121,7 +139,7 @@ def keypoint_residuals(problem: Problem, xh: torch.Tensor) -> dict[str, torch.Te
     active ones): their squares sum to keypoints_3d and reprojection_2d."""
     out = {}
     if "3d" in problem.losses:
-        out["3d"] = (problem.weights.w3d * problem.c).sqrt().unsqueeze(-1) * (xh - problem.x)
+        out["3d"] = (problem.weights.w3d * problem.c).sqrt().unsqueeze(-1) * ray_weighting(problem, xh - problem.x)
     if problem.use2d:
         scale = (problem.weights.w2d * problem.c2).sqrt() * problem.pix_scale
         out["2d"] = scale.unsqueeze(-1) * (perspective(xh, problem.cam) - problem.u)
@@ -174,5 +192,6 @@ def residuals(problem: Problem, pose: torch.Tensor, xh: torch.Tensor, shape: tor
 
 __all__ = [
     "Residuals", "has_gmm", "keypoint_residuals", "keypoints_3d", "limit_residuals", "loss_terms", "perspective",
-    "pose_prior", "prior_residuals", "reprojection_2d", "residuals", "shape_prior", "shape_residuals",
+    "pose_prior", "prior_residuals", "ray_directions", "ray_weighting", "reprojection_2d", "residuals", "shape_prior",
+    "shape_residuals",
 ]
