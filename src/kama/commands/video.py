@@ -1,8 +1,10 @@
 """`kama video clip.mp4 -o out/`: a video -> one body mesh per frame, tracked, animated outputs.
 
-Writes animation.glb (one skinned body, the first track's shape baked in, animated over the
-frames with a fit at their times in the clip, with the video's perspective camera, so a glTF
-viewer can play it from the camera's view), animation.bvh (the same motion, kama.io.bvh),
+Writes animation.glb (one skinned body per track, each with its own shape and skin, animated
+over its own fitted frames at their times in the clip and hidden outside them (its root scaled
+to zero), with the video's perspective camera, so a glTF viewer can play it from the camera's
+view), animation.bvh (the motion of every fitted frame on one skeleton, the first track's: BVH
+holds one skeleton, so the bone lengths stay the first person's across tracks; kama.io.bvh),
 params.npz (the fit of every selected frame in the
 "kama-fit" format, docs/params-format.md; frames without a detection have status "failed: no
 person detected"; under "meta" the video, frame rate, frame indices, times, tracks, notes,
@@ -23,7 +25,7 @@ import numpy as np
 from kama.commands import args as A
 from kama.errors import InputError
 from kama.io.bvh import save_bvh
-from kama.io.gltf import save_skinned_glb
+from kama.io.gltf import save_skinned_tracks_glb
 from kama.io.params import fit_twist
 from kama.io.staging import check_output_folder, staged_folder
 from kama.video import SMOOTHING, fit_video, render_video
@@ -77,13 +79,20 @@ def add_parser(sub):
     p.set_defaults(func=run)
 
 
+def frames_per_track(result) -> list[np.ndarray]:
+    """The fitted frames of each track (status "ok"), tracks in order, empty ones left out."""
+    ok = result.ok
+    tracks = [np.flatnonzero(ok & (result.tracks == t)) for t in range(int(result.tracks.max()) + 1)]
+    return [t for t in tracks if len(t)]
+
+
 def write_outputs(result, folder: pathlib.Path, progress: bool = False) -> None:
     """Write the output files of a VideoResult into `folder` (which must exist)."""
     fit = result.fit
     ok_idx = np.flatnonzero(result.ok)
     render_video(result, folder / "overlay.mp4", folder / "side.mp4", progress=progress)
     t0 = time.perf_counter()
-    save_skinned_glb(folder / "animation.glb", fit, frames=ok_idx, fps=result.fps)
+    save_skinned_tracks_glb(folder / "animation.glb", fit, frames_per_track(result), fps=result.fps)
     # the same motion as BVH: the frames between fitted ones are interpolated as in the GLB
     save_bvh(folder / "animation.bvh", fit, frames=ok_idx, fps=result.fps)
     fit.twist = fit_twist(fit)

@@ -287,11 +287,7 @@ def _placement(scale: float, translation: np.ndarray) -> np.ndarray:
     return W
 
 
-def skinned_glb_bytes(fit, frames=None, fps: float = 30.0, camera: dict | None = None) -> bytes:
-    """The skinned GLB of a fit (see the section comment): the first selected frame's shape baked
-    in, node poses of the first selected frame, and with more than one frame an animation with
-    one rotation channel per bone and the root's translation and scale, frame k's key at time
-    k / fps (k: the frame's index in the fit, so skipped frames leave a gap)."""
+def _frame_list(fit, frames) -> list[int]:
     n = len(fit)
     idx = list(range(n)) if frames is None else [int(k) for k in np.asarray(frames).reshape(-1)]
     if not idx:
@@ -299,8 +295,23 @@ def skinned_glb_bytes(fit, frames=None, fps: float = 30.0, camera: dict | None =
     bad = [k for k in idx if not 0 <= k < n]
     if bad:
         raise ValueError(f"frame {bad[0]} out of range for a fit of {n} frame(s)")
-    if not (fps > 0 and math.isfinite(fps)):
-        raise ValueError(f"fps must be positive, got {fps}")
+    if any(b <= a for a, b in zip(idx, idx[1:])):
+        raise ValueError("animation frames must be increasing")
+    return idx
+
+
+def _add_skinned_body(ch: "_Chunks", doc: dict, fit, idx: list[int], fps: float, first_node: int, names: tuple,
+                      span: tuple[int, int] | None = None) -> list[int]:
+    """Append one skinned body to `doc` (nodes, mesh, skin, material; animation samplers and
+    channels in doc["_samplers"] / doc["_channels"]): the shape of fit frame idx[0] baked in,
+    node poses of that frame, frame k's key at time k / fps. Its nodes start at `first_node`:
+    the mesh, the root placement, then one node per bone. Returns the scene's root nodes.
+
+    span: the (first, last) fit frame of the whole animation when it is longer than this body's
+    frames: the body is hidden (its root scaled to zero, a STEP channel) at the animation's
+    times before its first frame and from one frame after its last, and its nodes' static TRS
+    are the animation's at the start (so a body that enters later is hidden in a still view)."""
+    mesh_name, root_name = names
     body = fit.body
     pose = fit.pose[idx].detach().double().cpu()
     scale = fit.scale[idx].detach().double().cpu().numpy().reshape(-1)
@@ -319,7 +330,6 @@ def skinned_glb_bytes(fit, frames=None, fps: float = 30.0, camera: dict | None =
     normals = vertex_normals(verts, faces)
     ibm = rig["inverse_bind"] @ np.linalg.inv(W0)
 
-    ch = _Chunks()
     pos = ch.add(verts.astype("<f4"), _FLOAT, "VEC3", _ARRAY_BUFFER, bounds=True)
     nrm = ch.add(normals.astype("<f4"), _FLOAT, "VEC3", _ARRAY_BUFFER)
     jdt = "<u1" if J <= 256 else "<u2"
@@ -330,66 +340,128 @@ def skinned_glb_bytes(fit, frames=None, fps: float = 30.0, camera: dict | None =
                  _ELEMENT_ARRAY_BUFFER)
     ibm_acc = ch.add(np.transpose(ibm, (0, 2, 1)).reshape(J, 16).astype("<f4"), _FLOAT, "MAT4")  # column-major
 
-    first = 2  # node 0: the mesh, node 1: the root placement, then one node per bone
+    before = span is not None and span[0] < idx[0]
+    after = span is not None and idx[-1] < span[1]
+    mesh_node, root_node, bones = first_node, first_node + 1, first_node + 2
     children = [[] for _ in range(J)]
     for c, p in enumerate(body.parents):
         if p >= 0:
-            children[p].append(first + c)
-    nodes = [
-        {"name": "body", "mesh": 0, "skin": 0},
-        {"name": "root", "rotation": [1.0, 0.0, 0.0, 0.0], "scale": [float(scale[0])] * 3,
-         "translation": (_FLIP * trans[0]).tolist(), "children": [first]},
-    ]
+            children[p].append(bones + c)
+    nodes = doc["nodes"]
+    nodes.append({"name": mesh_name, "mesh": len(doc["meshes"]), "skin": len(doc["skins"])})
+    nodes.append({"name": root_name, "rotation": [1.0, 0.0, 0.0, 0.0],
+                  "scale": [0.0 if before else float(scale[0])] * 3,
+                  "translation": (_FLIP * trans[0]).tolist(), "children": [bones]})
     for c, name in enumerate(body.joint_names):
         node = {"name": str(name), "translation": rig["offsets"][c].tolist(), "rotation": quats[0, c].tolist()}
         if children[c]:
             node["children"] = children[c]
         nodes.append(node)
-    doc = {
-        "asset": {"version": "2.0", "generator": "kama"},
-        "scene": 0,
-        "scenes": [{"nodes": [0, 1]}],
-        "nodes": nodes,
-        "meshes": [{"name": "body", "primitives": [{
-            "attributes": {"POSITION": pos, "NORMAL": nrm, "JOINTS_0": jnt, "WEIGHTS_0": wgt},
-            "indices": ind, "material": 0, "mode": _TRIANGLES}]}],
-        "skins": [{"name": "skeleton", "inverseBindMatrices": ibm_acc, "skeleton": 1,
-                   "joints": list(range(first, first + J))}],
-        "materials": [{"name": "skin", "pbrMetallicRoughness": {
-            "baseColorFactor": [0.8, 0.72, 0.66, 1.0], "metallicFactor": 0.0, "roughnessFactor": 0.7}}],
-    }
-    if len(idx) > 1:
-        if any(b <= a for a, b in zip(idx, idx[1:])):
-            raise ValueError("animation frames must be increasing")
-        times = ch.add((np.asarray(idx, dtype=np.float64) / fps).astype("<f4"), _FLOAT, "SCALAR", bounds=True)
-        samplers, channels = [], []
+    material = len(doc["materials"])
+    doc["meshes"].append({"name": mesh_name, "primitives": [{
+        "attributes": {"POSITION": pos, "NORMAL": nrm, "JOINTS_0": jnt, "WEIGHTS_0": wgt},
+        "indices": ind, "material": material, "mode": _TRIANGLES}]})
+    doc["skins"].append({"name": "skeleton" if mesh_name == "body" else f"{mesh_name} skeleton",
+                         "inverseBindMatrices": ibm_acc, "skeleton": root_node,
+                         "joints": list(range(bones, bones + J))})
+    doc["materials"].append({"name": "skin" if mesh_name == "body" else f"{mesh_name} skin", "pbrMetallicRoughness": {
+        "baseColorFactor": [0.8, 0.72, 0.66, 1.0], "metallicFactor": 0.0, "roughnessFactor": 0.7}})
 
-        def channel(node: int, path: str, values: np.ndarray, kind: str) -> None:
-            samplers.append({"input": times, "output": ch.add(values.astype("<f4"), _FLOAT, kind),
-                             "interpolation": "LINEAR"})
+    if len(idx) > 1 or before or after:
+        samplers, channels = doc["_samplers"], doc["_channels"]
+        times = ch.add((np.asarray(idx, dtype=np.float64) / fps).astype("<f4"), _FLOAT, "SCALAR", bounds=True)
+
+        def channel(node: int, path: str, values: np.ndarray, kind: str, at: int = times,
+                    interpolation: str = "LINEAR") -> None:
+            samplers.append({"input": at, "output": ch.add(values.astype("<f4"), _FLOAT, kind),
+                             "interpolation": interpolation})
             channels.append({"sampler": len(samplers) - 1, "target": {"node": node, "path": path}})
 
-        channel(1, "translation", trans * _FLIP, "VEC3")
-        channel(1, "scale", np.repeat(scale[:, None], 3, 1), "VEC3")
+        channel(root_node, "translation", trans * _FLIP, "VEC3")
+        scales = np.repeat(scale[:, None], 3, 1)
+        if before or after:
+            # visibility: zero scale outside the body's own frames, switched without blending
+            keys = np.asarray(idx, dtype=np.float64)
+            if before:
+                keys, scales = np.r_[span[0], keys], np.r_[np.zeros((1, 3)), scales]
+            if after:
+                keys, scales = np.r_[keys, idx[-1] + 1], np.r_[scales, np.zeros((1, 3))]
+            at = ch.add((keys / fps).astype("<f4"), _FLOAT, "SCALAR", bounds=True)
+            channel(root_node, "scale", scales, "VEC3", at=at, interpolation="STEP")
+        else:
+            channel(root_node, "scale", scales, "VEC3")
         for c in range(J):
-            channel(first + c, "rotation", np.ascontiguousarray(quats[:, c]), "VEC4")
+            channel(bones + c, "rotation", np.ascontiguousarray(quats[:, c]), "VEC4")
+    return [mesh_node, root_node]
+
+
+def _skinned_doc(fit, tracks: list[list[int]], fps: float, camera: dict | None, names) -> bytes:
+    if not (fps > 0 and math.isfinite(fps)):
+        raise ValueError(f"fps must be positive, got {fps}")
+    ch = _Chunks()
+    doc = {"asset": {"version": "2.0", "generator": "kama"}, "scene": 0, "scenes": [{"nodes": []}], "nodes": [],
+           "meshes": [], "skins": [], "materials": [], "_samplers": [], "_channels": []}
+    span = (min(t[0] for t in tracks), max(t[-1] for t in tracks)) if len(tracks) > 1 else None
+    for t, idx in enumerate(tracks):
+        doc["scenes"][0]["nodes"] += _add_skinned_body(ch, doc, fit, idx, fps, len(doc["nodes"]), names[t], span)
+    samplers, channels = doc.pop("_samplers"), doc.pop("_channels")
+    if channels:
         doc["animations"] = [{"name": "fit", "samplers": samplers, "channels": channels}]
     if camera is not None:
-        nodes.append({"name": "camera", "camera": 0})
-        doc["scenes"][0]["nodes"].append(len(nodes) - 1)
+        doc["nodes"].append({"name": "camera", "camera": 0})
+        doc["scenes"][0]["nodes"].append(len(doc["nodes"]) - 1)
         doc["cameras"] = [camera]
     doc["accessors"], doc["bufferViews"] = ch.accessors, ch.views
     return _pack_glb(doc, ch.binary())
+
+
+def skinned_glb_bytes(fit, frames=None, fps: float = 30.0, camera: dict | None = None) -> bytes:
+    """The skinned GLB of a fit (see the section comment): the first selected frame's shape baked
+    in, node poses of the first selected frame, and with more than one frame an animation with
+    one rotation channel per bone and the root's translation and scale, frame k's key at time
+    k / fps (k: the frame's index in the fit, so skipped frames leave a gap)."""
+    return _skinned_doc(fit, [_frame_list(fit, frames)], fps, camera, [("body", "root")])
+
+
+def skinned_tracks_glb_bytes(fit, tracks, fps: float = 30.0, camera: dict | None = None) -> bytes:
+    """One GLB with one skinned body per track, e.g. the people a video's tracks follow.
+
+    tracks: a sequence of increasing fit-frame lists, one per body. Track t's body has the shape
+    of its own first frame and its own skin, root ("root{t}") and bone nodes (named as the body's
+    joints), animated over its own frames at times k / fps, all in one animation; with several
+    tracks each body is hidden (root scaled to zero) outside its first to last frame, so a
+    viewer plays each person only while they are tracked. One track gives the same file as
+    `skinned_glb_bytes`.
+    """
+    lists = [_frame_list(fit, t) for t in tracks]
+    if not lists:
+        raise ValueError("no tracks to export")
+    if len(lists) == 1:
+        return _skinned_doc(fit, lists, fps, camera, [("body", "root")])
+    return _skinned_doc(fit, lists, fps, camera, [(f"body{t}", f"root{t}") for t in range(len(lists))])
+
+
+def _camera_of(fit) -> dict | None:
+    cam = fit.camera
+    return perspective_camera(cam.fy, cam.width, cam.height) if cam is not None and cam.height is not None \
+        and cam.width is not None else None
 
 
 def save_skinned_glb(path, fit, frames=None, fps: float = 30.0):
     """Write a fit as one skinned (and, for several frames, animated) GLB in glTF's axes, with
     the fit's camera when it has the image size; see `skinned_glb_bytes`. Written atomically."""
     path = pathlib.Path(path)
-    cam = fit.camera
-    camera = perspective_camera(cam.fy, cam.width, cam.height) if cam is not None and cam.height is not None \
-        and cam.width is not None else None
-    data = skinned_glb_bytes(fit, frames=frames, fps=fps, camera=camera)
+    data = skinned_glb_bytes(fit, frames=frames, fps=fps, camera=_camera_of(fit))
+    with atomic_path(path) as tmp:
+        pathlib.Path(tmp).write_bytes(data)
+    return path
+
+
+def save_skinned_tracks_glb(path, fit, tracks, fps: float = 30.0):
+    """Write one skinned, animated body per track into one GLB (see `skinned_tracks_glb_bytes`),
+    with the fit's camera when it has the image size. Written atomically."""
+    path = pathlib.Path(path)
+    data = skinned_tracks_glb_bytes(fit, tracks, fps=fps, camera=_camera_of(fit))
     with atomic_path(path) as tmp:
         pathlib.Path(tmp).write_bytes(data)
     return path
