@@ -198,9 +198,16 @@ def score(body, params_path, truth: dict) -> dict:
     triple = ok[2:] & ok[1:-1] & ok[:-2]
     e_acc[1:-1] = torch.where(triple, (accel(rel) - accel(grel)).norm(dim=-1).mean(-1) * 1000, float("nan"))
     e_accv[1:-1] = torch.where(triple, (accel(vrel) - accel(gvrel)).norm(dim=-1).mean(-1) * 1000, float("nan"))
+    # the fit's own targets (BlazePose's landmarks, corrected and placed): their acceleration
+    # error about the eval joints' mean (the targets have no body root), where all are present
+    x = fit.target.detach().double()[:, ev]
+    g = gkp[:, ev]
+    ea = (accel(x - x.mean(1, keepdim=True)) - accel(g - g.mean(1, keepdim=True))).norm(dim=-1).mean(-1) * 1000
+    e_in = nan.clone()
+    e_in[1:-1] = torch.where(triple & torch.isfinite(ea), ea, float("nan"))
     status = list(fit.status or ["ok"] * F)
     return {"mpve": e_mpve.numpy(), "pa_mpjpe": e_pa.numpy(), "root": e_root.numpy(), "accel": e_acc.numpy(),
-            "accel_v": e_accv.numpy(), "ok": int(ok.sum()), "frames": F,
+            "accel_v": e_accv.numpy(), "accel_input": e_in.numpy(), "ok": int(ok.sum()), "frames": F,
             "missing": sum(s.startswith("failed: no person") for s in status)}
 
 
@@ -249,7 +256,7 @@ def main() -> None:
                 print(f"  {truth['name']} ({truth['F']} frames, f {truth['cam'].fx:.0f} px, depth "
                       f"{truth['root'][:, 2].mean():.1f} m) {s}: MPVE {_mean([r], 'mpve'):.1f}, PA-MPJPE "
                       f"{_mean([r], 'pa_mpjpe'):.1f}, root {_mean([r], 'root'):.0f}, accel {_mean([r], 'accel'):.1f}, "
-                      f"accel-v {_mean([r], 'accel_v'):.1f}, missing {r['missing']}, load {os.getloadavg()[0]:.1f}",
+                      f"accel-v {_mean([r], 'accel_v'):.1f}, targets' accel {_mean([r], 'accel_input'):.1f}, missing {r['missing']}, load {os.getloadavg()[0]:.1f}",
                       file=sys.stderr, flush=True)
     finally:
         if not args.keep:
@@ -257,6 +264,7 @@ def main() -> None:
     frames = sum(r["frames"] for r in rows[smoothings[0]])
     print(f"{len(pick)} clips ({', '.join(str(r['frames']) for r in rows[smoothings[0]])} frames, {frames} in all), "
           f"{W}x{H} at {FPS:g} fps")
+    print(f"the fit's targets (BlazePose, corrected and placed): accel {_mean(rows[smoothings[0]], 'accel_input'):.1f}")
     print("| smoothing | MPVE | PA-MPJPE | root | accel | accel-v | frames fitted / missing | s/frame (whole command) | load |")
     print("|---|---|---|---|---|---|---|---|---|")
     for s in smoothings:
