@@ -30,6 +30,7 @@ from kama.sequence import BRIDGED  # noqa: E402
 from kama.video import (  # noqa: E402
     MISSING,
     _second_difference,
+    choose_tracks,
     fit_video,
     frame_range,
     overlay_frame,
@@ -248,6 +249,24 @@ def test_tracks_split_at_jumps_and_long_gaps():
     assert split_tracks(dets, fps=30).tolist() == [0, 0, -1, 0, 0, 1, 1]
     # at 1 fps the same gap lasts 2 s: a new track
     assert split_tracks(dets, fps=1).tolist() == [0, 0, -1, 1, 1, 2, 2]
+
+
+def test_choose_tracks_keeps_the_followed_person():
+    # track 0: 3 detections of a small person; track 1: 2 of a tall one (another person, far right)
+    dets = [_det((100, 200), 80), _det((105, 200), 80), _det((110, 200), 80), _det((500, 200), 300),
+            _det((505, 200), 300)]
+    tracks = split_tracks(dets, fps=30)
+    assert tracks.tolist() == [0, 0, 0, 1, 1]
+    assert choose_tracks(tracks, dets, "all").tolist() == [0, 0, 0, 1, 1]
+    assert choose_tracks(tracks, dets, "longest").tolist() == [0, 0, 0, -1, -1]
+    assert choose_tracks(tracks, dets, "largest").tolist() == [-1, -1, -1, 0, 0]
+    with pytest.raises(ValueError, match="track must be one of"):
+        choose_tracks(tracks, dets, "nearest")
+
+
+def test_bad_track_choice_exits_2(numbered, tmp_path):
+    code, _, err = _run("video", str(numbered), "-o", str(tmp_path / "out"), "--track", "nearest")
+    assert code == 2 and "--track" in err and not (tmp_path / "out").exists()
 
 
 def test_second_difference():

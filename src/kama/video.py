@@ -63,6 +63,10 @@ from kama.sequence import BRIDGED, SMOOTHINGS, fit_sequence
 log = logging.getLogger(__name__)
 
 MISSING = "failed: no person detected"
+NOT_FOLLOWED = "failed: another person (not the followed track)"
+# which tracks to fit (--track): every one, the one with the most detections, or the one whose
+# landmarks are tallest on average (the person nearest the camera or most in view)
+TRACK_CHOICES = ("all", "longest", "largest")
 SMOOTHING = SMOOTHINGS
 MAX_FPS = 1000.0
 # a new track starts when the hip midpoint moves by more than this many body heights (the
@@ -239,6 +243,7 @@ def fit_video(
     correction="default",
     progress: bool = False,
     threads: int | None = 1,
+    track: str = "all",
 ) -> VideoResult:
     """Fit a body mesh to every selected frame of a video (the tracked person).
 
@@ -257,6 +262,9 @@ def fit_video(
             setting). One thread by default, as for a photo: on a shared 2-core machine two
             threads made the fit of Sports2D's demo (230 frames) 15 times slower
             (BENCHMARKS.md, "Video front end").
+        track: which tracks to fit (TRACK_CHOICES, see `choose_tracks`): "all" (default), or
+            only the "longest" or the "largest" one; the other tracks' frames get the status
+            NOT_FOLLOWED and no mesh.
     Returns:
         VideoResult.
     Raises:
@@ -267,6 +275,8 @@ def fit_video(
         smoothing = "temporal" if refine else "filter"
     if smoothing not in SMOOTHING:
         raise InputError(f"smoothing must be one of {', '.join(SMOOTHING)}, got {smoothing!r}")
+    if track not in TRACK_CHOICES:
+        raise InputError(f"track must be one of {', '.join(TRACK_CHOICES)}, got {track!r}")
     timings = {"decode": 0.0, "detect": 0.0}
     notes: list[str] = []
     info = probe_video(path, fps)
@@ -329,12 +339,21 @@ def fit_video(
     if n_tracks > 1:
         notes.append(f"{n_tracks} tracks: BlazePose lost or switched the person {n_tracks - 1} time(s); each track "
                      "is fitted on its own (BlazePose follows one person at a time)")
+    followed = choose_tracks(tracks, dets, track)
+    dropped = (tracks >= 0) & (followed < 0)
+    if dropped.any():
+        notes.append(f"--track {track}: fitted 1 of the {n_tracks} tracks (frames {int(np.flatnonzero(followed >= 0)[0])}"
+                     f"-{int(np.flatnonzero(followed >= 0)[-1])}); {int(dropped.sum())} frame(s) of the others "
+                     f"marked '{NOT_FOLLOWED}'")
+    tracks = followed
 
     t0 = time.perf_counter()
     with torch_threads(threads if torch.device(device).type == "cpu" else None):
         fit = _fit_all(p3, p2, conf, tracks, K, body, model_path, device, refine, iterations, smoothing,
                        info.fps / every, progress)
     timings["fit"] = (time.perf_counter() - t0) * 1000
+    if dropped.any():
+        fit.status = [NOT_FOLLOWED if d else st for d, st in zip(dropped, fit.status)]
     fit.camera = CameraIntrinsics(K.fx, K.fy, K.cx, K.cy, K.width, K.height)
     fit.frame_ids = [int(i) for i in indices]
     result = VideoResult(
@@ -366,6 +385,28 @@ def split_tracks(dets, fps: float = 30.0) -> np.ndarray:
         out[k] = track
         prev, last = (hip, height), k
     return out
+
+
+def choose_tracks(tracks: np.ndarray, dets, mode: str = "all") -> np.ndarray:
+    """(F,) track numbers with only the followed track(s) kept (the others' frames -1).
+
+    mode "all": every track, unchanged; "longest": the track with the most detections;
+    "largest": the track whose landmarks' bounding-box height (px) is largest on average, the
+    person nearest the camera or most in view. Ties go to the earlier track; the kept track is
+    renumbered 0."""
+    tracks = np.asarray(tracks)
+    if mode not in TRACK_CHOICES:
+        raise InputError(f"track must be one of {', '.join(TRACK_CHOICES)}, got {mode!r}")
+    n = int(tracks.max()) + 1 if tracks.size else 0
+    if mode == "all" or n <= 1:
+        return tracks.copy()
+    if mode == "longest":
+        value = np.array([(tracks == t).sum() for t in range(n)], dtype=np.float64)
+    else:
+        heights = np.array([float(np.ptp(np.asarray(d.landmarks2d)[:, 1])) if d is not None else np.nan for d in dets])
+        value = np.array([np.nanmean(heights[tracks == t]) for t in range(n)])
+    keep = int(np.argmax(value))  # the first of equal values
+    return np.where(tracks == keep, 0, -1).astype(tracks.dtype)
 
 
 # ----------------------------------------------------------------------------------- fitting
@@ -624,8 +665,9 @@ def render_video(result: VideoResult, overlay_path, side_path, progress: bool = 
                 else:  # a wild frame reaching behind the side camera
                     side.write(_label(np.full((Kside.height, Kside.width, 3), 255, np.uint8), "out of view"))
             else:
-                overlay.write(_label(rgb, "no person detected"))
-                side.write(_label(np.full((Kside.height, Kside.width, 3), 255, np.uint8), "no person detected"))
+                text = "another person (not followed)" if fit.status[k] == NOT_FOLLOWED else "no person detected"
+                overlay.write(_label(rgb, text))
+                side.write(_label(np.full((Kside.height, Kside.width, 3), 255, np.uint8), text))
             k += 1
             bar.update(1)
     finally:
@@ -639,5 +681,5 @@ def render_video(result: VideoResult, overlay_path, side_path, progress: bool = 
     return {"overlay": overlay.count, "side": side.count}
 
 
-__all__ = ["MISSING", "SMOOTHING", "VideoInfo", "VideoResult", "fit_video", "frame_range", "probe_video",
+__all__ = ["MISSING", "NOT_FOLLOWED", "SMOOTHING", "TRACK_CHOICES", "choose_tracks", "VideoInfo", "VideoResult", "fit_video", "frame_range", "probe_video",
            "read_frames", "render_video", "side_camera", "split_tracks", "video_metrics"]

@@ -28,7 +28,7 @@ from kama.io.bvh import save_bvh
 from kama.io.gltf import save_skinned_tracks_glb
 from kama.io.params import fit_twist
 from kama.io.staging import check_output_folder, staged_folder
-from kama.video import SMOOTHING, fit_video, render_video
+from kama.video import SMOOTHING, TRACK_CHOICES, fit_video, render_video
 
 OUTPUT_FILES = ("animation.glb", "animation.bvh", "params.npz", "overlay.mp4", "side.mp4", "manifest.json")
 
@@ -67,6 +67,10 @@ def add_parser(sub):
                    help="temporal smoothing per track (kama.sequence): temporal (default with the refinement: "
                         "an acceleration term), filter (One-Euro-filtered keypoints; the default with "
                         "--no-refine), none (per frame)")
+    p.add_argument("--track", choices=TRACK_CHOICES, default="all",
+                   help="whom to fit when BlazePose switches between people (the clip splits into tracks): all "
+                        "(default: every track, each with its own body in animation.glb), longest (the track "
+                        "with the most detections) or largest (the person tallest in the image on average)")
     p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
                    help="refine the articulation against the 3D and 2D keypoints (default: on)")
     p.add_argument("--iterations", type=A.non_negative_int, default=None,
@@ -118,7 +122,7 @@ def run(args) -> int:
     result = fit_video(
         args.video, focal=args.focal, start=args.start, end=args.end, every=args.every, fps=args.fps,
         refine=args.refine, iterations=args.iterations, smoothing=args.smoothing, body=args.body,
-        model_path=args.model_path, device=args.device, progress=True,
+        model_path=args.model_path, device=args.device, progress=True, track=args.track,
     )
     with staged_folder(out, command="kama video") as tmp:
         write_outputs(result, tmp, progress=True)
