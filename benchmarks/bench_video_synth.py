@@ -22,7 +22,9 @@ eval joints), the root's camera-space position error ("root", absolute placement
 focal), and the acceleration error as video mesh-recovery papers report it: |a_pred - a_true| with
 a_t = p_{t+1} - 2 p_t + p_{t-1} (mm/frame^2 at 30 fps) of the root-relative 14 eval joints
 ("accel") and of the root-relative vertices ("accel-v"), over the frames whose two neighbours are
-"ok" too. "missing": frames without a detection (BlazePose found nobody).
+"ok" too. For scale, two references on the same frames: the fit's own targets (BlazePose's
+landmarks, corrected and placed, about the eval joints' mean) and a motionless body (|a_true|,
+the true motion's own acceleration). "missing": frames without a detection (BlazePose found nobody).
 """
 
 from __future__ import annotations
@@ -203,11 +205,14 @@ def score(body, params_path, truth: dict) -> dict:
     x = fit.target.detach().double()[:, ev]
     g = gkp[:, ev]
     ea = (accel(x - x.mean(1, keepdim=True)) - accel(g - g.mean(1, keepdim=True))).norm(dim=-1).mean(-1) * 1000
+    # the ground truth's own acceleration: the error of a body that does not move at all
+    e_gt = nan.clone()
+    e_gt[1:-1] = torch.where(triple, accel(grel).norm(dim=-1).mean(-1) * 1000, float("nan"))
     e_in = nan.clone()
     e_in[1:-1] = torch.where(triple & torch.isfinite(ea), ea, float("nan"))
     status = list(fit.status or ["ok"] * F)
     return {"mpve": e_mpve.numpy(), "pa_mpjpe": e_pa.numpy(), "root": e_root.numpy(), "accel": e_acc.numpy(),
-            "accel_v": e_accv.numpy(), "accel_input": e_in.numpy(), "ok": int(ok.sum()), "frames": F,
+            "accel_v": e_accv.numpy(), "accel_input": e_in.numpy(), "accel_true": e_gt.numpy(), "ok": int(ok.sum()), "frames": F,
             "missing": sum(s.startswith("failed: no person") for s in status)}
 
 
@@ -256,7 +261,7 @@ def main() -> None:
                 print(f"  {truth['name']} ({truth['F']} frames, f {truth['cam'].fx:.0f} px, depth "
                       f"{truth['root'][:, 2].mean():.1f} m) {s}: MPVE {_mean([r], 'mpve'):.1f}, PA-MPJPE "
                       f"{_mean([r], 'pa_mpjpe'):.1f}, root {_mean([r], 'root'):.0f}, accel {_mean([r], 'accel'):.1f}, "
-                      f"accel-v {_mean([r], 'accel_v'):.1f}, targets' accel {_mean([r], 'accel_input'):.1f}, missing {r['missing']}, load {os.getloadavg()[0]:.1f}",
+                      f"accel-v {_mean([r], 'accel_v'):.1f}, targets' accel {_mean([r], 'accel_input'):.1f}, true accel {_mean([r], 'accel_true'):.1f}, missing {r['missing']}, load {os.getloadavg()[0]:.1f}",
                       file=sys.stderr, flush=True)
     finally:
         if not args.keep:
@@ -264,7 +269,8 @@ def main() -> None:
     frames = sum(r["frames"] for r in rows[smoothings[0]])
     print(f"{len(pick)} clips ({', '.join(str(r['frames']) for r in rows[smoothings[0]])} frames, {frames} in all), "
           f"{W}x{H} at {FPS:g} fps")
-    print(f"the fit's targets (BlazePose, corrected and placed): accel {_mean(rows[smoothings[0]], 'accel_input'):.1f}")
+    print(f"the fit's targets (BlazePose, corrected and placed): accel {_mean(rows[smoothings[0]], 'accel_input'):.1f}; "
+          f"a motionless body (the true motion's own acceleration): accel {_mean(rows[smoothings[0]], 'accel_true'):.1f}")
     print("| smoothing | MPVE | PA-MPJPE | root | accel | accel-v | frames fitted / missing | s/frame (whole command) | load |")
     print("|---|---|---|---|---|---|---|---|---|")
     for s in smoothings:
