@@ -19,7 +19,8 @@ Stages (each timed in `VideoResult.timings_ms`):
 4. tracks: the detections are split into tracks where the hips jump by more than a body height
    from the last detection (BlazePose re-detecting someone else: Sports2D's demo switches
    between its two people twice) or after a second without one. Each track is fitted on its
-   own, so no body or smoothing spans two people.
+   own, so no body or smoothing spans two people; `track` ("longest", "largest") keeps only one
+   of them (choose_tracks), the others' frames are marked NOT_FOLLOWED.
 5. fit: kama.sequence.fit_sequence per track: one body (shape, scale) per track, temporal
    smoothing ("temporal": an acceleration term in the refinement; "filter": One-Euro-filtered
    keypoints; "none": per frame), the 2D keypoints in the refinement, the short gaps inside a
