@@ -307,7 +307,7 @@ def fit_image(
     )
 
 
-def _fit_body(body, model_path, device, p3, p2, conf, K, refine, iterations, timings):
+def _fit_body(body, model_path, device, p3, p2, conf, K, refine, iterations, timings, robust=None):
 
     t0 = time.perf_counter()
     b = body if not isinstance(body, str) else load_body(body, path=model_path, device=device)
@@ -322,7 +322,7 @@ def _fit_body(body, model_path, device, p3, p2, conf, K, refine, iterations, tim
     if refine and iterations != 0:
 
         u = torch.as_tensor(np.nan_to_num(p2), dtype=dtype, device=b.device)
-        final = refine_fit(fit, X, c, keypoints2d=u, camera=K, iterations=iterations)
+        final = refine_fit(fit, X, c, keypoints2d=u, camera=K, iterations=iterations, robust=robust)
     timings["refine"] = (time.perf_counter() - t0) * 1000
     return fit, final
 
@@ -467,6 +467,7 @@ def fit_people(
     max_people: int | None = None,
     person: int | None = None,
     threads: int | None = 1,
+    robust: str | None = None,
 ) -> SceneResult:
     """Fit a body mesh to every person in a photo, all in the photo's camera space.
 
@@ -481,6 +482,7 @@ def fit_people(
     Args: as fit_image, plus
         max_people: fit at most this many (the largest), None for all.
         person: fit only this one (index in the largest-first order of everyone found).
+        robust: the refinement's robust data terms (kama.refine.refine's `robust`).
     Raises:
         ValueError (InputError) for bad input, nobody in the photo, or a `person` index
         beyond the people found; also when every body found was refused.
@@ -538,7 +540,7 @@ def fit_people(
     timings["keypoints"] = (time.perf_counter() - t0) * 1000
     P3, P2, CONF = np.stack(P3), np.stack(P2), np.stack(CONF)
     with torch_threads(threads if str(device) == "cpu" else None):
-        fit, final = _fit_body(body, model_path, device, P3, P2, CONF, K, refine, iterations, timings)
+        fit, final = _fit_body(body, model_path, device, P3, P2, CONF, K, refine, iterations, timings, robust)
     results = []
     for i, det in enumerate(order):
         unseen = extras[i]

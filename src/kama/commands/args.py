@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 
 from kama.io.mesh import DEFAULT_FRAME, MESH_FORMATS, MESH_FRAMES
+from kama.refine import ROBUST_KERNELS
 from kama.view.report import write_report
 
 TWISTS = ("hinge", "top-down", "local", "keep")
@@ -114,6 +115,14 @@ def add_refine(p: argparse.ArgumentParser) -> None:
                    help="refine the articulation against the keypoints with the pose/shape priors (default: on; "
                         "--no-refine gives the closed-form articulation alone)")
     p.add_argument("--iterations", type=non_negative_int, default=None, help="refinement iterations (default: the solver's, kama.refine.DEFAULT_ITERATIONS)")
+
+
+def add_robust(p: argparse.ArgumentParser) -> None:
+    """--robust: the refinement's robust data terms (kama.refine.robust)."""
+    p.add_argument("--robust", default=None, choices=ROBUST_KERNELS,
+                   help="robust 3D/2D keypoint terms in the refinement, so that a few wild keypoints do not drag "
+                        "the body: gm (Geman-McClure) or huber (default: none, plain squares; "
+                        "BENCHMARKS.md, \"Robust data terms\")")
 
 
 def add_html(p: argparse.ArgumentParser) -> None:

@@ -75,6 +75,7 @@ def add_parser(sub):
                         "--animated, whose files hold one body), mean (the body's mean shape); sets without limb "
                         "keypoints use the mean")
     A.add_refine(p)
+    A.add_robust(p)
     p.set_defaults(iterations=None)  # the default depends on the path: see --sequence
     A.add_device(p)
     p.add_argument("--format", default=["obj"], type=A.mesh_formats,
@@ -143,6 +144,8 @@ def run(args, fitter=None) -> int:
         raise InputError(f"{args.keypoints} holds no frames")
     if not (args.fps > 0 and math.isfinite(args.fps)):
         raise InputError(f"--fps must be a positive number, got {args.fps}")
+    if getattr(args, "robust", None) and args.sequence:
+        raise InputError("--robust applies to the per-frame refinement, not to --sequence")
     try:
         body = load_body(args.body, path=args.model_path, device=args.device)
     except KeyError as e:  # a model file lacking keys
@@ -260,7 +263,7 @@ def fit_chunk(args, data, body, kset, camera, start=0):
 
         k2 = None if data.keypoints2d is None else torch.as_tensor(data.keypoints2d)
         fit = refine(fit, kp, conf, keypoints2d=k2, camera=camera, iterations=_iterations(args),
-                     init=getattr(args, "init", "fit"))
+                     init=getattr(args, "init", "fit"), robust=getattr(args, "robust", None))
         if fit.status is None:
             fit.status = status
     fit.twist, fit.camera, fit.frame_ids = args.twist, camera, None

@@ -58,6 +58,7 @@ def add_parser(sub):
     p.add_argument("--person", type=A.non_negative_int, default=None,
                    help="fit only this person: index in the largest-first order (0 = the most prominent)")
     A.add_refine(p)
+    A.add_robust(p)
     p.add_argument("--no-correction", action="store_true",
                    help="copy BlazePose landmarks onto kama26 without the learned correction")
     p.add_argument("--body", default="anny", help="body model (see `kama bodies`)")
@@ -141,6 +142,7 @@ def run(args) -> int:
         args.image, focal=args.focal, camera=camera or None, refine=args.refine,
         iterations=args.iterations, body=args.body, device=args.device, model_path=args.model_path,
         correction=None if args.no_correction else "default", max_people=args.max_people, person=args.person,
+        robust=args.robust,
     )
     pictures = render_scene(scene)
     metrics = [alignment_metrics(r, mask=pictures["masks"][i]) for i, r in enumerate(scene.people)]

@@ -50,7 +50,7 @@ class Method:
 
     key: short id; label: the row's text; paper: (MPVE, PA-MPJPE) mm of the paper's 3DPW row;
     twist: articulation variant ("hinge" = the default, "top-down", "local" or "keep" = no removal);
-    refine: None (articulation only) or the refine() keyword arguments (losses, init).
+    refine: None (articulation only) or the refine() keyword arguments (losses, init, robust).
     """
 
     key: str
@@ -70,6 +70,8 @@ METHODS: tuple[Method, ...] = (
     Method("ref_2d3d", "refine: L2D + L3D", (115.8, 63.5), refine={"losses": ("2d", "3d"), "init": "fit"}),
     Method("ref_pose", "refine: + L_pose", (100.4, 53.0), refine={"losses": ("2d", "3d", "pose"), "init": "fit"}),
     Method("ref_full", "refine: + L_shape (full)", (97.0, 51.1), refine={"losses": FULL, "init": "fit"}),
+    Method("ref_robust", "refine, full loss, robust (Geman-McClure) data terms", None,
+           refine={"losses": FULL, "init": "fit", "robust": "gm"}),
     Method("ref_noinit", "refine without initialisation (full loss)", (106.6, 56.4), refine={"losses": FULL, "init": "none"}),
     Method("ref_twostarts", "refine from the articulation and from the prior's mean (lower objective per frame)",
            None, refine={"losses": FULL, "init": "fit+mean"}),
@@ -221,7 +223,7 @@ def run_methods(
                 t0 = time.perf_counter()
                 fit = refine(base, x3, c, keypoints2d=x2, camera=cam[sl], iterations=iterations,
                              body=body, losses=m.refine["losses"], init=init, pose_prior=pose_prior,
-                             weights=weights, solver=solver)
+                             weights=weights, solver=solver, robust=m.refine.get("robust"))
                 dt += time.perf_counter() - t0
                 if "iterations" in fit.extras:
                     iters[m.key].append(fit.extras["iterations"])

@@ -4,7 +4,8 @@ translation against 3D (and optionally 2D) keypoints with pose and shape priors.
 Split at its seams: `problem` (validated inputs, the body's priors, the start), `terms` (the
 loss terms, eq. 6-9, with units and weights, and the same objective as residuals), and the
 solver: `lm` (Levenberg-Marquardt on the residuals, Jacobians from the kinematic chain) or
-`adam` (the paper's Adam, kept for the ablation).
+`adam` (the paper's Adam, kept for the ablation); `robust` (robust data terms, optional: one
+wild keypoint does not drag the body).
 """
 
 from __future__ import annotations
@@ -36,7 +37,9 @@ from kama.refine.problem import (
     procrustes_init,
     set_up,
 )
-from kama.refine.terms import Residuals, loss_terms, perspective, residuals
+from kama.refine.robust import check_robust, keypoint_weights, solve_irls
+from kama.refine.robust import objective as robust_objective
+from kama.refine.terms import ROBUST_KERNELS, Residuals, loss_terms, perspective, residuals
 from kama.runtime import torch_threads
 
 SOLVERS = ("lm", "adam")
@@ -80,6 +83,7 @@ def refine(
     alignment_refresh: int = 10,
     return_history: bool = False,
     solver: str | None = None,
+    robust: str | None = None,
 ) -> Fit:
     """Refine a fit (or start from scratch) against 3D and optionally 2D keypoints.
 
@@ -113,6 +117,13 @@ def refine(
             "lm" (Levenberg-Marquardt, kama.refine.lm.solve_staged;
             `extras["iterations"]` and `extras["converged"]` give per frame how many iterations
             it used in all and whether its last stage met its tolerance) or "adam" (the paper's).
+        robust: None (squares: the paper's data terms), "gm" (Geman-McClure) or "huber": robust
+            3D and 2D data terms, with the scales `weights.robust_scale_3d` (metres) and
+            `robust_scale_2d` (pixels at a 1000 px focal length) divided by sqrt(confidence)
+            (kama.refine.robust). LM gets there by re-weighting (the plain stages, then up to 3
+            short re-weighted held-shape solves on the frames whose weights still move), Adam
+            minimises them directly. `extras["robust_weights"]` (B, K): each keypoint's 3D weight in (0, 1]
+            at the end (near 0: taken for an outlier), "robust_weights_2d" the 2D ones.
     Returns:
         A new Fit (method "refined ..."), in the body's dtype and device.
     """
@@ -127,6 +138,7 @@ def refine(
         solver = default_solver(problem.body)
     if weights is None:
         problem.weights = default_weights(solver)
+    problem.robust = check_robust(robust, problem.weights)
     def budget(start: str) -> int:
         if iterations is not None:
             return iterations
@@ -142,7 +154,7 @@ def refine(
         # objective wins (BENCHMARKS.md, "Evaluation with the current defaults")
         a = _solve(problem, fit, "fit", budget("fit"), solver, lr, optimise_shape, alignment_refresh, False)
         m = _solve(problem, fit, "mean", budget("mean"), solver, lr, optimise_shape, alignment_refresh, False)
-        pick = residuals(problem, m.pose, m.keypoints, m.shape).total() < residuals(problem, a.pose, a.keypoints, a.shape).total()
+        pick = robust_objective(problem, m.pose, m.keypoints, m.shape) < robust_objective(problem, a.pose, a.keypoints, a.shape)
         return _pick_frames(a, m, pick, method=a.method.replace("init fit", f"init {TWO_STARTS}"))
 
 
@@ -182,7 +194,14 @@ def _solve(problem, fit, init, iterations, solver, lr, optimise_shape, alignment
     history = [] if return_history else None
     extras = {"history": history} if return_history else {}
     if solver == "lm":
-        result = solve_staged(problem, start, iterations, optimise_shape, history=history)
+        def solve(p, s):
+            return solve_staged(p, s, iterations, optimise_shape, history=history)
+
+        if problem.robust is None or iterations == 0:
+            result = solve(problem, start)
+        else:
+            result, more = solve_irls(problem, start, solve)
+            extras.update(more)
         state = result.state
         extras.update(iterations=result.iterations, converged=result.converged)
         label = f"LM, at most {iterations} it"
@@ -191,6 +210,13 @@ def _solve(problem, fit, init, iterations, solver, lr, optimise_shape, alignment
     else:
         state = solve_adam(problem, start, iterations, lr, optimise_shape, alignment_refresh, history)
         label = f"{iterations} it"
+        if problem.robust is not None:
+            w3, w2 = keypoint_weights(problem, make_fit(problem, state, "").keypoints)
+            extras["robust_weights"] = torch.ones_like(problem.c) if w3 is None else w3
+            if w2 is not None:
+                extras["robust_weights_2d"] = w2
+    if problem.robust is not None:
+        label += f", robust {problem.robust}"
     return make_fit(problem, state, method=f"refined ({'+'.join(problem.losses)}, init {init}, {label})",
                     extras=extras, template=fit)
 
@@ -227,6 +253,6 @@ def make_fit(problem: Problem, state: State, method: str, extras: dict | None = 
 
 __all__ = [
     "ALL_LOSSES", "ANNY_PRIOR_BONES", "TWO_STARTS", "DEFAULT_ITERATIONS", "DEFAULT_SOLVER", "FAR_START_ITERATIONS", "LM_BODIES", "INITS", "LMResult", "POSE_STAGES", "Residuals", "SOLVERS", "SOLVER_WEIGHTS", "SMPL_BODY_JOINTS", "GMMPosePrior", "Problem", "RefineWeights",
-    "State", "camera_tensor", "default_solver", "default_weights", "initial_state", "load_pose_prior", "loss_terms", "make_fit", "perspective",
+    "ROBUST_KERNELS", "State", "camera_tensor", "default_solver", "default_weights", "initial_state", "load_pose_prior", "loss_terms", "make_fit", "perspective",
     "prior_mean_pose", "procrustes_init", "refine", "residuals", "set_up", "solve_adam", "solve_lm", "solve_staged", "solver_threads",
 ]

@@ -38,6 +38,10 @@ class RefineWeights:
     w_pose: float = 0.5
     w_shape: float = 0.5
     limit_weight: float = 1000.0
+    #: the robust data terms' scales (kama.refine.robust): metres in 3D, reference pixels
+    #: (1000 px focal length) in 2D, for a keypoint of confidence 1
+    robust_scale_3d: float = 0.1
+    robust_scale_2d: float = 20.0
 
     @classmethod
     def paper(cls) -> "RefineWeights":
@@ -62,7 +66,9 @@ class Problem:
     confidences (0 where missing); valid (B, K) bool. With 2D: u (B, K, 2) pixels, c2 (B, K),
     cam (B, 4) fx, fy, cx, cy and pix_scale (B, 1) = F_REF / mean focal. prior: a GMMPosePrior or
     None; limits: the body's JointLimits; shape_mean, shape_std (S,) the Gaussian shape prior.
-    bones: (N,) indices of the bones the refinement moves.
+    bones: (N,) indices of the bones the refinement moves. robust: the data terms' robust kernel
+    ("gm", "huber") or None for squares (kama.refine.robust; `loss_terms` applies it, the
+    least-squares `residuals` do not: LM reaches it by re-weighting c and c2).
     """
 
     body: SkinnedBody
@@ -81,6 +87,7 @@ class Problem:
     c2: torch.Tensor | None = None
     cam: torch.Tensor | None = None
     pix_scale: torch.Tensor | None = None
+    robust: str | None = None
 
     @property
     def batch(self) -> int:

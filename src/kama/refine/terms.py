@@ -50,15 +50,51 @@ def perspective(points: torch.Tensor, cam: torch.Tensor, min_depth: float = 1e-3
 
 
 def keypoints_3d(problem: Problem, xh: torch.Tensor) -> torch.Tensor:
-    """(B,) weighted L3D of the body's keypoints xh (B, K, 3)."""
-    return problem.weights.w3d * (problem.c * (xh - problem.x).square().sum(-1)).sum(-1)
+    """(B,) weighted L3D of the body's keypoints xh (B, K, 3) (robust with `problem.robust`)."""
+    d2 = (xh - problem.x).square().sum(-1)
+    return problem.weights.w3d * _data_cost(problem.c * d2, problem.robust, problem.weights.robust_scale_3d)
 
 
 def reprojection_2d(problem: Problem, xh: torch.Tensor) -> torch.Tensor:
-    """(B,) weighted L2D of the body's keypoints xh (B, K, 3) against the 2D targets."""
+    """(B,) weighted L2D of the body's keypoints xh (B, K, 3) against the 2D targets (robust
+    with `problem.robust`)."""
     uh = perspective(xh, problem.cam)
     d2 = ((uh - problem.u) * problem.pix_scale.unsqueeze(-1)).square().sum(-1)
-    return problem.weights.w2d * (problem.c2 * d2).sum(-1)
+    return problem.weights.w2d * _data_cost(problem.c2 * d2, problem.robust, problem.weights.robust_scale_2d)
+
+
+# ---------------------------------------------------------------- robust kernels
+# A kernel rho maps a keypoint's normalised square s = psi d^2 / sigma^2 (d its distance, psi its
+# confidence, sigma the kernel's scale) to its cost sigma^2 rho(s): rho(s) = s + O(s^2) near 0,
+# so small residuals cost what their squares do (kama.refine.robust says why and which).
+ROBUST_KERNELS = ("gm", "huber")
+
+
+def robust_rho(s: torch.Tensor, kind: str) -> torch.Tensor:
+    """(...) normalised squares s >= 0 -> rho(s): "gm" (Geman-McClure) s / (1 + s), bounded by
+    1; "huber" s up to 1, then 2 sqrt(s) - 1 (a distance's cost grows linearly beyond sigma)."""
+    if kind == "gm":
+        return s / (1.0 + s)
+    if kind == "huber":
+        return torch.where(s <= 1.0, s, 2.0 * s.clamp_min(1.0).sqrt() - 1.0)
+    raise ValueError(f"unknown robust kernel {kind!r}; choose from {', '.join(ROBUST_KERNELS)}")
+
+
+def robust_weight(s: torch.Tensor, kind: str) -> torch.Tensor:
+    """(...) normalised squares -> d rho / d s in (0, 1], the iteratively re-weighted least
+    squares weight: "gm" 1 / (1 + s)^2, "huber" min(1, 1 / sqrt(s))."""
+    if kind == "gm":
+        return (1.0 + s).reciprocal().square()
+    if kind == "huber":
+        return s.clamp_min(1.0).rsqrt()
+    raise ValueError(f"unknown robust kernel {kind!r}; choose from {', '.join(ROBUST_KERNELS)}")
+
+
+def _data_cost(sq: torch.Tensor, kind: str | None, sigma: float) -> torch.Tensor:
+    """(B, K) confidence-weighted squares -> (B,) their sum, through the kernel when `kind`."""
+    if kind is None:
+        return sq.sum(-1)
+    return (sigma * sigma * robust_rho(sq / (sigma * sigma), kind)).sum(-1)
 
 
 def pose_prior(problem: Problem, pose: torch.Tensor) -> torch.Tensor:
@@ -173,6 +209,6 @@ def residuals(problem: Problem, pose: torch.Tensor, xh: torch.Tensor, shape: tor
 
 
 __all__ = [
-    "Residuals", "has_gmm", "keypoint_residuals", "keypoints_3d", "limit_residuals", "loss_terms", "perspective",
+    "ROBUST_KERNELS", "Residuals", "robust_rho", "robust_weight", "has_gmm", "keypoint_residuals", "keypoints_3d", "limit_residuals", "loss_terms", "perspective",
     "pose_prior", "prior_residuals", "reprojection_2d", "residuals", "shape_prior", "shape_residuals",
 ]
