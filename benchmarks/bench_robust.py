@@ -78,7 +78,7 @@ def main() -> None:
     prior = load_pose_prior(body)
     solver = args.solver or default_solver(body)
     base = default_weights(solver)
-    rows = [("plain", None, base)]
+    rows = [("plain", False, base)]
     for kernel in args.kernels.split(","):
         for sc in args.scales.split(","):
             s3, s2 = (float(v) for v in sc.split(":"))

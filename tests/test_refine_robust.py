@@ -64,7 +64,7 @@ def test_one_wild_wrist_drags_the_robust_lm_fit_less(anny32):
     # point in a plausible pose: then no kernel can tell it from the others)
     X, Xw, uv, cam = _scene(anny32, seed=4, wild=0.4)
     fit = kama.articulate(Xw, body=anny32)
-    plain = refine(fit, Xw, keypoints2d=uv, camera=cam, solver="lm")
+    plain = refine(fit, Xw, keypoints2d=uv, camera=cam, solver="lm", robust=False)
     drag = {None: _drag(plain, X)}
     for kind in ROBUST_KERNELS:
         rob = refine(fit, Xw, keypoints2d=uv, camera=cam, solver="lm", robust=kind)
@@ -109,7 +109,7 @@ def test_exact_keypoints_give_the_plain_result(anny32, solver):
     uv = perspective(X, cam)
     fit = kama.articulate(X, body=anny32)
     its = None if solver == "lm" else 40
-    plain = refine(fit, X, keypoints2d=uv, camera=cam, solver=solver, iterations=its)
+    plain = refine(fit, X, keypoints2d=uv, camera=cam, solver=solver, iterations=its, robust="none")
     for kind in ROBUST_KERNELS:
         rob = refine(fit, X, keypoints2d=uv, camera=cam, solver=solver, iterations=its, robust=kind)
         if solver == "lm":
@@ -138,16 +138,25 @@ def test_robust_adam_loss_is_finite_and_drags_less(anny32):
     assert (terms["3d"] <= plain_terms["3d"] + 1e-6).all()
     w = problem.weights
     assert (terms["3d"] <= w.w3d * w.robust_scale_3d ** 2 * problem.c.sum(1) + 1e-6).all()
-    plain = refine(fit, Xw, keypoints2d=uv, camera=cam, solver="adam", iterations=40)
+    plain = refine(fit, Xw, keypoints2d=uv, camera=cam, solver="adam", iterations=40, robust=False)
     rob = refine(fit, Xw, keypoints2d=uv, camera=cam, solver="adam", iterations=40, robust="gm")
     assert torch.isfinite(rob.extras["robust_weights"]).all()
     assert _drag(rob, X) < _drag(plain, X), (_drag(rob, X), _drag(plain, X))
 
 
+def test_each_solver_has_its_default(anny32):
+    X, _, _, _ = _scene(anny32, B=1)
+    fit = kama.articulate(X, body=anny32)
+    assert "robust gm" in refine(fit, X).method  # anny: LM, Geman-McClure
+    assert "robust" not in refine(fit, X, robust=False).method
+    assert "robust" not in refine(fit, X, solver="adam", iterations=1).method
+    assert "robust huber" in refine(fit, X, solver="adam", iterations=1, robust="huber").method
+
+
 def test_bad_robust_options_are_refused(anny32):
     X, _, _, _ = _scene(anny32, B=1)
     fit = kama.articulate(X, body=anny32)
-    with pytest.raises(InputError, match="robust must be None or one of 'gm', 'huber', got 'cauchy'"):
+    with pytest.raises(InputError, match="robust must be False, 'none' or one of 'gm', 'huber', got 'cauchy'"):
         refine(fit, X, robust="cauchy")
     with pytest.raises(InputError, match="robust_scale_3d must be a finite number > 0"):
         refine(fit, X, robust="gm", weights=RefineWeights(robust_scale_3d=0.0))

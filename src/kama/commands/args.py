@@ -119,10 +119,11 @@ def add_refine(p: argparse.ArgumentParser) -> None:
 
 def add_robust(p: argparse.ArgumentParser) -> None:
     """--robust: the refinement's robust data terms (kama.refine.robust)."""
-    p.add_argument("--robust", default=None, choices=ROBUST_KERNELS,
+    p.add_argument("--robust", default=None, choices=(*ROBUST_KERNELS, "none"),
                    help="robust 3D/2D keypoint terms in the refinement, so that a few wild keypoints do not drag "
-                        "the body: gm (Geman-McClure) or huber (default: none, plain squares; "
-                        "BENCHMARKS.md, \"Robust data terms\")")
+                        "the body: gm (Geman-McClure), huber, or none (plain squares, the paper's); default: the "
+                        "solver's (gm with LM, anny's; none with Adam, the SMPL family's; BENCHMARKS.md, "
+                        "\"Robust data terms\")")
 
 
 def add_html(p: argparse.ArgumentParser) -> None:

@@ -144,7 +144,7 @@ def run(args, fitter=None) -> int:
         raise InputError(f"{args.keypoints} holds no frames")
     if not (args.fps > 0 and math.isfinite(args.fps)):
         raise InputError(f"--fps must be a positive number, got {args.fps}")
-    if getattr(args, "robust", None) and args.sequence:
+    if getattr(args, "robust", None) not in (None, "none") and args.sequence:
         raise InputError("--robust applies to the per-frame refinement, not to --sequence")
     try:
         body = load_body(args.body, path=args.model_path, device=args.device)

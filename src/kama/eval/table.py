@@ -50,7 +50,8 @@ class Method:
 
     key: short id; label: the row's text; paper: (MPVE, PA-MPJPE) mm of the paper's 3DPW row;
     twist: articulation variant ("hinge" = the default, "top-down", "local" or "keep" = no removal);
-    refine: None (articulation only) or the refine() keyword arguments (losses, init, robust).
+    refine: None (articulation only) or the refine() keyword arguments (losses, init, robust: the
+        data terms are squares, the paper's, unless the row names a robust kernel).
     """
 
     key: str
@@ -223,7 +224,7 @@ def run_methods(
                 t0 = time.perf_counter()
                 fit = refine(base, x3, c, keypoints2d=x2, camera=cam[sl], iterations=iterations,
                              body=body, losses=m.refine["losses"], init=init, pose_prior=pose_prior,
-                             weights=weights, solver=solver, robust=m.refine.get("robust"))
+                             weights=weights, solver=solver, robust=m.refine.get("robust", False))
                 dt += time.perf_counter() - t0
                 if "iterations" in fit.extras:
                     iters[m.key].append(fit.extras["iterations"])

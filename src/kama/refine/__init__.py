@@ -56,6 +56,19 @@ LM_BODIES = ("anny",)
 def default_solver(body: SkinnedBody) -> str:
     """The solver a refinement of `body` uses when none is named."""
     return DEFAULT_SOLVER if body.name in LM_BODIES else "adam"
+#: each solver's robust data terms when none are named (kama.refine.robust): LM's Geman-McClure
+#: terms matched the squares on ground truth and at "medium" noise (within 0.6 mm MPVE; 0.3 mm
+#: worse on cmu at "high", PA-MPJPE 2 mm better there) and cut the MPVE by 11-32 mm with 5 %
+#: wild keypoints; with Adam's 100 steps they cost 2 mm at "medium" noise (BENCHMARKS.md,
+#: "Robust data terms")
+SOLVER_ROBUST = {"lm": "gm", "adam": None}
+
+
+def default_robust(solver: str) -> str | None:
+    """The robust kernel a refinement with `solver` uses when none is named (None: squares)."""
+    return SOLVER_ROBUST[solver]
+
+
 #: iterations when none are given: Adam's fixed step count; the most iterations of LM's joint
 #: stage (kama.refine.lm.solve_staged: held-shape stages of at most POSE_STAGES around it;
 #: frames stop on convergence)
@@ -83,7 +96,7 @@ def refine(
     alignment_refresh: int = 10,
     return_history: bool = False,
     solver: str | None = None,
-    robust: str | None = None,
+    robust: str | bool | None = None,
 ) -> Fit:
     """Refine a fit (or start from scratch) against 3D and optionally 2D keypoints.
 
@@ -117,8 +130,9 @@ def refine(
             "lm" (Levenberg-Marquardt, kama.refine.lm.solve_staged;
             `extras["iterations"]` and `extras["converged"]` give per frame how many iterations
             it used in all and whether its last stage met its tolerance) or "adam" (the paper's).
-        robust: None (squares: the paper's data terms), "gm" (Geman-McClure) or "huber": robust
-            3D and 2D data terms, with the scales `weights.robust_scale_3d` (metres) and
+        robust: None (the solver's default, `default_robust`: "gm" for LM, none for Adam),
+            False or "none" (squares: the paper's data terms), "gm" (Geman-McClure) or
+            "huber": robust 3D and 2D data terms, with the scales `weights.robust_scale_3d` (metres) and
             `robust_scale_2d` (pixels at a 1000 px focal length) divided by sqrt(confidence)
             (kama.refine.robust). LM gets there by re-weighting (the plain stages, then up to 3
             short re-weighted held-shape solves on the frames whose weights still move), Adam
@@ -138,7 +152,7 @@ def refine(
         solver = default_solver(problem.body)
     if weights is None:
         problem.weights = default_weights(solver)
-    problem.robust = check_robust(robust, problem.weights)
+    problem.robust = check_robust(default_robust(solver) if robust is None else robust, problem.weights)
     def budget(start: str) -> int:
         if iterations is not None:
             return iterations
@@ -253,6 +267,6 @@ def make_fit(problem: Problem, state: State, method: str, extras: dict | None = 
 
 __all__ = [
     "ALL_LOSSES", "ANNY_PRIOR_BONES", "TWO_STARTS", "DEFAULT_ITERATIONS", "DEFAULT_SOLVER", "FAR_START_ITERATIONS", "LM_BODIES", "INITS", "LMResult", "POSE_STAGES", "Residuals", "SOLVERS", "SOLVER_WEIGHTS", "SMPL_BODY_JOINTS", "GMMPosePrior", "Problem", "RefineWeights",
-    "ROBUST_KERNELS", "State", "camera_tensor", "default_solver", "default_weights", "initial_state", "load_pose_prior", "loss_terms", "make_fit", "perspective",
+    "ROBUST_KERNELS", "SOLVER_ROBUST", "State", "camera_tensor", "default_robust", "default_solver", "default_weights", "initial_state", "load_pose_prior", "loss_terms", "make_fit", "perspective",
     "prior_mean_pose", "procrustes_init", "refine", "residuals", "set_up", "solve_adam", "solve_lm", "solve_staged", "solver_threads",
 ]

@@ -58,11 +58,12 @@ _FRAME_FIELDS = ("x", "c", "valid", "u", "c2", "cam", "pix_scale")
 
 
 def check_robust(kind, weights) -> str | None:
-    """The robust kernel's name checked (None: plain squares), and the weights' scales with it."""
-    if kind is None:
+    """The robust kernel's name checked (None, False or "none": plain squares, returned as None),
+    and the weights' scales with it."""
+    if kind is None or kind is False or kind == "none":
         return None
     if kind not in ROBUST_KERNELS:
-        raise InputError(f"robust must be None or one of {', '.join(map(repr, ROBUST_KERNELS))}, got {kind!r}")
+        raise InputError(f"robust must be False, 'none' or one of {', '.join(map(repr, ROBUST_KERNELS))}, got {kind!r}")
     for name in ("robust_scale_3d", "robust_scale_2d"):
         v = getattr(weights, name)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):

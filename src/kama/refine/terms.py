@@ -10,6 +10,10 @@
 - L_shape = squared Mahalanobis distance of the shape from the body's Gaussian shape prior
   (anny: fitted to anny's adult shape distribution; SMPL family: |betas|^2).
 
+With a robust kernel (`Problem.robust`, kama.refine.robust) each keypoint's square in L3D and L2D
+becomes sigma^2 rho(psi d^2 / sigma^2): the same near zero, bounded (Geman-McClure) or growing
+linearly in the distance (Huber) beyond the scale sigma.
+
 The paper's weights are w1 = 500 (L3D), w2 = 4.78 (L_beta), w3 = 5 (L_theta) with L2D at weight
 1. Its units are not stated; taken literally with the units above, 500 m^-2 makes a 1 cm 3D error
 cost as much as a 0.22 px reprojection error, and the prior would outweigh both data terms. The
