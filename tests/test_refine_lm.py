@@ -254,10 +254,11 @@ def test_baselines_and_held_shape_run_with_lm(anny32):
     sc = random_scene(body, 3, generator=6, twist=True, bones="all")
     X = body(pose=sc.pose.float(), shape=sc.shape.float(), translation=sc.translation.float(), vertices=False).keypoints
     for init in ("none", "mean"):
-        r = refine(None, X, body=body, init=init, solver="lm", iterations=8)
+        # (squares: the robust terms' re-weighting adds its own iterations to the budget)
+        r = refine(None, X, body=body, init=init, solver="lm", iterations=8, robust=False)
         assert torch.isfinite(r.pose).all() and (r.extras["iterations"] <= 8 + sum(POSE_STAGES)).all()
     fit = kama.articulate(X, body=body)
-    held = refine(fit, X, solver="lm", optimise_shape=False, iterations=8)
+    held = refine(fit, X, solver="lm", optimise_shape=False, iterations=8, robust=False)
     assert torch.equal(held.shape, fit.shape) and (held.extras["iterations"] <= 8).all()
     zero = refine(fit, X, solver="lm", iterations=0)
     assert torch.equal(zero.pose, fit.pose)

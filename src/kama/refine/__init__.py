@@ -110,6 +110,7 @@ def refine(
             shape together, between held-shape stages of at most POSE_STAGES iterations; frames
             stop when converged; with `optimise_shape` False the one stage's most);
             None: 100 for Adam; for LM 2, or FAR_START_ITERATIONS (10) from init "none" / "mean".
+            LM's robust re-weighting (`robust`) adds at most 9 held-shape iterations.
         weights: RefineWeights (None: the solver's defaults, `default_weights`; units and why
             they differ: kama.refine.terms).
         body, keypoint_set: when `fit` is None (default anny, kama26).
@@ -132,12 +133,14 @@ def refine(
             it used in all and whether its last stage met its tolerance) or "adam" (the paper's).
         robust: None (the solver's default, `default_robust`: "gm" for LM, none for Adam),
             False or "none" (squares: the paper's data terms), "gm" (Geman-McClure) or
-            "huber": robust 3D and 2D data terms, with the scales `weights.robust_scale_3d` (metres) and
-            `robust_scale_2d` (pixels at a 1000 px focal length) divided by sqrt(confidence)
-            (kama.refine.robust). LM gets there by re-weighting (the plain stages, then up to 3
-            short re-weighted held-shape solves on the frames whose weights still move), Adam
-            minimises them directly. `extras["robust_weights"]` (B, K): each keypoint's 3D weight in (0, 1]
-            at the end (near 0: taken for an outlier), "robust_weights_2d" the 2D ones.
+            "huber": robust 3D and 2D data terms, with the scales `weights.robust_scale_3d`
+            (metres) and `robust_scale_2d` (pixels at a 1000 px focal length) divided by
+            sqrt(confidence) (kama.refine.robust). LM gets there by re-weighting (the plain
+            stages, then up to 3 re-weighted held-shape solves of at most 3 iterations each, on
+            the frames whose weights still move; `extras["iterations"]` counts them), Adam
+            minimises them directly. `extras["robust_weights"]` (B, K): each keypoint's 3D
+            weight in (0, 1] at the end (near 0: taken for an outlier), "robust_weights_2d"
+            the 2D ones.
     Returns:
         A new Fit (method "refined ..."), in the body's dtype and device.
     """

@@ -28,9 +28,13 @@ held-shape solves (`IRLS_POSE_ITERATIONS`) from the previous result with each ke
 confidence multiplied by the kernel's weight d rho / d s at the previous residuals (in (0, 1]);
 a fixed point is a stationary point of the robust objective (in the pose, scale and
 translation; the shape is the plain solve's, which the wild keypoints move little: they are a
-few of many). A frame whose weights all moved by less
-than `IRLS_TOLERANCE` since its last solve is done; the others are solved again (the rounds run
-on those frames alone).
+few of many). A frame whose weights all moved by less than `IRLS_TOLERANCE` since its last
+solve is done; the others are solved again (the rounds run on those frames alone). On exact
+keypoints no weight moves that far, and the result is the plain solve's.
+
+Defaults (kama.refine.SOLVER_ROBUST): "gm" with LM (anny's solver), none with Adam, whose 100
+steps from the articulation's start stop short when the kernel cuts the pull of keypoints that
+start beyond their scale (at "high" noise most of them). Measured in BENCHMARKS.md.
 """
 
 from __future__ import annotations
@@ -149,7 +153,7 @@ def solve_irls(problem: Problem, start: State, solve, rounds: int = IRLS_ROUNDS,
     result = solve(plain, start)
     state, used = result.state, result.iterations.clone()
     converged, obj = result.converged.clone(), result.objective.clone()
-    B, K = problem.c.shape
+    B = problem.c.shape[0]
     ones = torch.ones_like(problem.c)
     w3 = ones.clone()
     w2 = ones.clone() if problem.use2d else None
@@ -186,6 +190,6 @@ def solve_irls(problem: Problem, start: State, solve, rounds: int = IRLS_ROUNDS,
 
 
 __all__ = [
-    "IRLS_ROUNDS", "IRLS_TOLERANCE", "check_robust", "keypoint_weights", "normalised_squares",
+    "IRLS_POSE_ITERATIONS", "IRLS_ROUNDS", "IRLS_TOLERANCE", "check_robust", "keypoint_weights", "normalised_squares",
     "objective", "solve_irls",
 ]
