@@ -281,6 +281,7 @@ def fit_image(
     check_people: bool = True,
     threads: int | None = 1,
     silhouette: bool | None = None,
+    robust: str | None = None,
 ) -> ImageResult:
     """Fit a body mesh to the most prominent person in a photo (MediaPipe's single-person
     graph; `fit_people` fits everyone).
@@ -298,6 +299,7 @@ def fit_image(
         silhouette: after the refinement, a short stage that also fits the mesh's outline to
             MediaPipe's segmentation (kama.refine.silhouette; only with the refinement on);
             None: SILHOUETTE_DEFAULT.
+        robust: the refinement's robust data terms (kama.refine.refine's `robust`).
         threads: torch CPU threads for the articulation and refinement (restored afterwards).
             One body means tiny tensors, where thread hand-offs cost more than they save:
             measured 24 ms per refinement step on 1 thread vs 190 ms on 2 on this busy 2-core
@@ -345,7 +347,7 @@ def fit_image(
 
     with torch_threads(threads if str(device) == "cpu" else None):
         fit, final = _fit_body(body, model_path, device, p3, p2, conf, K, refine, iterations, timings,
-                               masks=[det.mask] if _silhouette_on(silhouette) else None)
+                               masks=[det.mask] if _silhouette_on(silhouette) else None, robust=robust)
     return ImageResult(
         fit=final, articulated=fit, intrinsics=K, intrinsics_source=source, detection=det,
         keypoints3d=p3, keypoints2d=p2, confidence=conf, image=image, path=str(path),
@@ -364,7 +366,7 @@ def _silhouette_on(silhouette: bool | None) -> bool:
     return SILHOUETTE_DEFAULT if silhouette is None else bool(silhouette)
 
 
-def _fit_body(body, model_path, device, p3, p2, conf, K, refine, iterations, timings, masks=None, weights=None):
+def _fit_body(body, model_path, device, p3, p2, conf, K, refine, iterations, timings, masks=None, weights=None, robust=None):
 
     t0 = time.perf_counter()
     b = body if not isinstance(body, str) else load_body(body, path=model_path, device=device)
@@ -381,7 +383,7 @@ def _fit_body(body, model_path, device, p3, p2, conf, K, refine, iterations, tim
         u = torch.as_tensor(np.nan_to_num(p2), dtype=dtype, device=b.device)
         if weights is None:
             weights = PHOTO_WEIGHTS.get(default_solver(b))
-        final = refine_fit(fit, X, c, keypoints2d=u, camera=K, iterations=iterations, weights=weights)
+        final = refine_fit(fit, X, c, keypoints2d=u, camera=K, iterations=iterations, weights=weights, robust=robust)
     timings["refine"] = (time.perf_counter() - t0) * 1000
     if masks is not None and refine and iterations != 0 and any(m is not None for m in masks):
         t0 = time.perf_counter()
@@ -541,6 +543,7 @@ def fit_people(
     person: int | None = None,
     threads: int | None = 1,
     silhouette: bool | None = None,
+    robust: str | None = None,
 ) -> SceneResult:
     """Fit a body mesh to every person in a photo, all in the photo's camera space.
 
@@ -557,6 +560,7 @@ def fit_people(
         person: fit only this one (index in the largest-first order of everyone found).
         silhouette: the silhouette stage (as fit_image), each person against their own crop's
             mask, split from their neighbours' by the nearest projected body.
+        robust: the refinement's robust data terms (kama.refine.refine's `robust`).
     Raises:
         ValueError (InputError) for bad input, nobody in the photo, or a `person` index
         beyond the people found; also when every body found was refused.
@@ -615,7 +619,8 @@ def fit_people(
     P3, P2, CONF = np.stack(P3), np.stack(P2), np.stack(CONF)
     with torch_threads(threads if str(device) == "cpu" else None):
         fit, final = _fit_body(body, model_path, device, P3, P2, CONF, K, refine, iterations, timings,
-                               masks=[d.mask for d in order] if _silhouette_on(silhouette) else None)
+                               masks=[d.mask for d in order] if _silhouette_on(silhouette) else None,
+                               robust=robust)
     results = []
     for i, det in enumerate(order):
         unseen = extras[i]

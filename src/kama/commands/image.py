@@ -69,6 +69,7 @@ def add_parser(sub):
     p.add_argument("--silhouette", action=argparse.BooleanOptionalAction, default=None,
                    help="after the refinement, also fit the mesh's outline to MediaPipe's person segmentation "
                         f"(pose and placement; default: {'on' if SILHOUETTE_DEFAULT else 'off'})")
+    A.add_robust(p)
     p.add_argument("--no-correction", action="store_true",
                    help="copy BlazePose landmarks onto kama26 without the learned correction")
     p.add_argument("--body", default="anny", help="body model (see `kama bodies`)")
@@ -153,6 +154,7 @@ def run(args) -> int:
         iterations=args.iterations, body=args.body, device=args.device, model_path=args.model_path,
         correction=None if args.no_correction else "default", max_people=args.max_people, person=args.person,
         silhouette=args.silhouette,
+        robust=args.robust,
     )
     pictures = render_scene(scene)
     metrics = [alignment_metrics(r, mask=pictures["masks"][i]) for i, r in enumerate(scene.people)]

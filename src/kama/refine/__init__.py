@@ -4,7 +4,8 @@ translation against 3D (and optionally 2D) keypoints with pose and shape priors.
 Split at its seams: `problem` (validated inputs, the body's priors, the start), `terms` (the
 loss terms, eq. 6-9, with units and weights, and the same objective as residuals), and the
 solver: `lm` (Levenberg-Marquardt on the residuals, Jacobians from the kinematic chain) or
-`adam` (the paper's Adam, kept for the ablation).
+`adam` (the paper's Adam, kept for the ablation); `robust` (robust data terms, optional: one
+wild keypoint does not drag the body).
 """
 
 from __future__ import annotations
@@ -36,7 +37,9 @@ from kama.refine.problem import (
     procrustes_init,
     set_up,
 )
-from kama.refine.terms import Residuals, loss_terms, perspective, residuals
+from kama.refine.robust import check_robust, keypoint_weights, solve_irls
+from kama.refine.robust import objective as robust_objective
+from kama.refine.terms import ROBUST_KERNELS, Residuals, loss_terms, perspective, residuals
 from kama.runtime import torch_threads
 
 SOLVERS = ("lm", "adam")
@@ -53,6 +56,19 @@ LM_BODIES = ("anny",)
 def default_solver(body: SkinnedBody) -> str:
     """The solver a refinement of `body` uses when none is named."""
     return DEFAULT_SOLVER if body.name in LM_BODIES else "adam"
+#: each solver's robust data terms when none are named (kama.refine.robust): LM's Geman-McClure
+#: terms matched the squares on ground truth and at "medium" noise (within 0.6 mm MPVE; 0.3 mm
+#: worse on cmu at "high", PA-MPJPE 2 mm better there) and cut the MPVE by 11-32 mm with 5 %
+#: wild keypoints; with Adam's 100 steps they cost 2 mm at "medium" noise (BENCHMARKS.md,
+#: "Robust data terms")
+SOLVER_ROBUST = {"lm": "gm", "adam": None}
+
+
+def default_robust(solver: str) -> str | None:
+    """The robust kernel a refinement with `solver` uses when none is named (None: squares)."""
+    return SOLVER_ROBUST[solver]
+
+
 #: iterations when none are given: Adam's fixed step count; the most iterations of LM's joint
 #: stage (kama.refine.lm.solve_staged: held-shape stages of at most POSE_STAGES around it;
 #: frames stop on convergence)
@@ -80,6 +96,7 @@ def refine(
     alignment_refresh: int = 10,
     return_history: bool = False,
     solver: str | None = None,
+    robust: str | bool | None = None,
 ) -> Fit:
     """Refine a fit (or start from scratch) against 3D and optionally 2D keypoints.
 
@@ -93,6 +110,7 @@ def refine(
             shape together, between held-shape stages of at most POSE_STAGES iterations; frames
             stop when converged; with `optimise_shape` False the one stage's most);
             None: 100 for Adam; for LM 2, or FAR_START_ITERATIONS (10) from init "none" / "mean".
+            LM's robust re-weighting (`robust`) adds at most 9 held-shape iterations.
         weights: RefineWeights (None: the solver's defaults, `default_weights`; units and why
             they differ: kama.refine.terms).
         body, keypoint_set: when `fit` is None (default anny, kama26).
@@ -113,6 +131,16 @@ def refine(
             "lm" (Levenberg-Marquardt, kama.refine.lm.solve_staged;
             `extras["iterations"]` and `extras["converged"]` give per frame how many iterations
             it used in all and whether its last stage met its tolerance) or "adam" (the paper's).
+        robust: None (the solver's default, `default_robust`: "gm" for LM, none for Adam),
+            False or "none" (squares: the paper's data terms), "gm" (Geman-McClure) or
+            "huber": robust 3D and 2D data terms, with the scales `weights.robust_scale_3d`
+            (metres) and `robust_scale_2d` (pixels at a 1000 px focal length) divided by
+            sqrt(confidence) (kama.refine.robust). LM gets there by re-weighting (the plain
+            stages, then up to 3 re-weighted held-shape solves of at most 3 iterations each, on
+            the frames whose weights still move; `extras["iterations"]` counts them), Adam
+            minimises them directly. `extras["robust_weights"]` (B, K): each keypoint's 3D
+            weight in (0, 1] at the end (near 0: taken for an outlier), "robust_weights_2d"
+            the 2D ones.
     Returns:
         A new Fit (method "refined ..."), in the body's dtype and device.
     """
@@ -127,6 +155,7 @@ def refine(
         solver = default_solver(problem.body)
     if weights is None:
         problem.weights = default_weights(solver)
+    problem.robust = check_robust(default_robust(solver) if robust is None else robust, problem.weights)
     def budget(start: str) -> int:
         if iterations is not None:
             return iterations
@@ -142,7 +171,7 @@ def refine(
         # objective wins (BENCHMARKS.md, "Evaluation with the current defaults")
         a = _solve(problem, fit, "fit", budget("fit"), solver, lr, optimise_shape, alignment_refresh, False)
         m = _solve(problem, fit, "mean", budget("mean"), solver, lr, optimise_shape, alignment_refresh, False)
-        pick = residuals(problem, m.pose, m.keypoints, m.shape).total() < residuals(problem, a.pose, a.keypoints, a.shape).total()
+        pick = robust_objective(problem, m.pose, m.keypoints, m.shape) < robust_objective(problem, a.pose, a.keypoints, a.shape)
         return _pick_frames(a, m, pick, method=a.method.replace("init fit", f"init {TWO_STARTS}"))
 
 
@@ -182,7 +211,14 @@ def _solve(problem, fit, init, iterations, solver, lr, optimise_shape, alignment
     history = [] if return_history else None
     extras = {"history": history} if return_history else {}
     if solver == "lm":
-        result = solve_staged(problem, start, iterations, optimise_shape, history=history)
+        def solve(p, s):
+            return solve_staged(p, s, iterations, optimise_shape, history=history)
+
+        if problem.robust is None or iterations == 0:
+            result = solve(problem, start)
+        else:
+            result, more = solve_irls(problem, start, solve)
+            extras.update(more)
         state = result.state
         extras.update(iterations=result.iterations, converged=result.converged)
         label = f"LM, at most {iterations} it"
@@ -191,6 +227,13 @@ def _solve(problem, fit, init, iterations, solver, lr, optimise_shape, alignment
     else:
         state = solve_adam(problem, start, iterations, lr, optimise_shape, alignment_refresh, history)
         label = f"{iterations} it"
+        if problem.robust is not None:
+            w3, w2 = keypoint_weights(problem, make_fit(problem, state, "").keypoints)
+            extras["robust_weights"] = torch.ones_like(problem.c) if w3 is None else w3
+            if w2 is not None:
+                extras["robust_weights_2d"] = w2
+    if problem.robust is not None:
+        label += f", robust {problem.robust}"
     return make_fit(problem, state, method=f"refined ({'+'.join(problem.losses)}, init {init}, {label})",
                     extras=extras, template=fit)
 
@@ -227,6 +270,6 @@ def make_fit(problem: Problem, state: State, method: str, extras: dict | None = 
 
 __all__ = [
     "ALL_LOSSES", "ANNY_PRIOR_BONES", "TWO_STARTS", "DEFAULT_ITERATIONS", "DEFAULT_SOLVER", "FAR_START_ITERATIONS", "LM_BODIES", "INITS", "LMResult", "POSE_STAGES", "Residuals", "SOLVERS", "SOLVER_WEIGHTS", "SMPL_BODY_JOINTS", "GMMPosePrior", "Problem", "RefineWeights",
-    "State", "camera_tensor", "default_solver", "default_weights", "initial_state", "load_pose_prior", "loss_terms", "make_fit", "perspective",
+    "ROBUST_KERNELS", "SOLVER_ROBUST", "State", "camera_tensor", "default_robust", "default_solver", "default_weights", "initial_state", "load_pose_prior", "loss_terms", "make_fit", "perspective",
     "prior_mean_pose", "procrustes_init", "refine", "residuals", "set_up", "solve_adam", "solve_lm", "solve_staged", "solver_threads",
 ]
