@@ -117,7 +117,7 @@ def test_a_low_ray_weight_lets_the_2d_keypoints_fix_a_wrong_depth(anny64):
     errs = {}
     for ray in (1.0, 0.01):
         w = dataclasses.replace(weights, ray=ray)
-        out = refine(kama.articulate(x, body=anny64), X, keypoints2d=uv, camera=cam, weights=w, solver="lm")
+        out = refine(kama.articulate(x, body=anny64), X, keypoints2d=uv, camera=cam, weights=w, solver="lm", robust=False)
         errs[ray] = (out.keypoints[:, wrists] - x[:, wrists]).norm(dim=-1)
     assert (errs[0.01] < 0.5 * errs[1.0]).all(), errs
 
