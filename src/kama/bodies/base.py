@@ -833,14 +833,16 @@ class SkinnedBody(torch.nn.Module):
         c = self.blend_coefficients(rows)
         return c[:B], ((c[B:].view(S, B, -1) - c[:B]) / step.T.unsqueeze(-1)).permute(1, 2, 0)
 
-    def shape_tangents(self, shape: torch.Tensor, keypoint_set: str = "kama26", alignment_rates: bool = True) -> "ShapeTangents":
+    def shape_tangents(self, shape: torch.Tensor, keypoint_set: str = "kama26", alignment_rates: bool = True,
+                       alignment: torch.Tensor | None = None) -> "ShapeTangents":
         """What d keypoint / d shape needs from the rest state, at shapes (B, S) (it depends on
         the shape only; `keypoint_jacobian` turns it into d keypoint / d shape for any pose):
         the bone alignments and their rates (right-multiplied rotation vectors, by one-sided
         differences like `blend_jacobian`; `alignment_rates=False` skips them: S + 1 times
         cheaper, and d keypoint / d shape then holds the alignments), the rest joints' and the
         skin moments' derivatives (m_kc = n_kc - a_kc h_c of each keypoint's moment pairs,
-        zero-padded per keypoint)."""
+        zero-padded per keypoint). `alignment`: the (B, J, 3, 3) alignments at `shape` when
+        already known (without the rates: not recomputed)."""
         plan = self._jacobian_plan(keypoint_set, (0,))
         B, J, S = shape.shape[0], self.num_joints, shape.shape[1]
         K, Pmax = plan["slot"].shape
@@ -850,7 +852,7 @@ class SkinnedBody(torch.nn.Module):
             dcoeffs = torch.eye(S, dtype=shape.dtype, device=shape.device).expand(B, -1, -1)
         else:
             dcoeffs = ((c[B:].view(S, B, -1) - c[:B]) / step.T.unsqueeze(-1)).permute(1, 2, 0)
-        A_all = self.bone_alignment(c if alignment_rates else c[:B])
+        A_all = alignment if alignment is not None and not alignment_rates else self.bone_alignment(c if alignment_rates else c[:B])
         alignment = alpha = None
         if A_all is not None:
             alignment = A_all[:B]
@@ -875,6 +877,7 @@ class SkinnedBody(torch.nn.Module):
         alignment: torch.Tensor | None = None,
         shape_jacobian: bool | tuple = True,
         levers: bool = True,
+        coefficients: torch.Tensor | None = None,
     ) -> KeypointJacobian:
         """Keypoints and their derivatives in the rotations of the `bones` and in the shape.
 
@@ -900,13 +903,15 @@ class SkinnedBody(torch.nn.Module):
                 `shape_tangents` (of this or a nearby shape) to reuse; False: none. With the
                 tangents' alignment rates the alignments' own change with the shape is included.
             levers: False: the keypoints alone (lever None, no rotation derivatives).
+            coefficients: (B, C) the shape's blend coefficients when already known (a solver
+                holding the shape), else computed.
         Returns:
             KeypointJacobian (positions before scale and translation).
         """
         plan = self._jacobian_plan(keypoint_set, tuple(int(b) for b in bones))
         B, J = rotations.shape[0], self.num_joints
         shape = self._shape_or_mean(shape, B).expand(B, -1)
-        coeffs = self.blend_coefficients(shape)
+        coeffs = self.blend_coefficients(shape) if coefficients is None else coefficients
         hn = torch.addmm(plan["T0"], coeffs, plan["T"])  # (B, X): rest joints, then moments
         h = hn[:, : 3 * J].view(B, J, 3)
         A = self.bone_alignment(coeffs) if alignment is None else alignment.expand(B, -1, -1, -1)
@@ -932,9 +937,13 @@ class SkinnedBody(torch.nn.Module):
             keypoints = contrib.new_zeros(B, K, 3).index_add(1, k, contrib)
             return KeypointJacobian(keypoints, None, None, None, G)
         padded = torch.cat([contrib, contrib.new_zeros(B, 1, 3)], 1).index_select(1, plan["slot"].view(-1)).view(B, K, Pmax, 3)
-        carried = plan["carry"] @ padded  # (K, N, Pmax) @ (B, K, Pmax, 3) -> (B, K, N, 3)
+        # (K, N, Pmax) @ (B, K, Pmax, 3) -> (B, K, N, 3) as one product per keypoint over the
+        # whole batch (a broadcast matmul would copy the table B times); the result keeps the
+        # (K, N, B, 3) memory order
+        N = plan["carry"].shape[1]
+        carried = torch.bmm(plan["carry"], padded.permute(1, 2, 0, 3).reshape(K, Pmax, B * 3)).view(K, N, B, 3).permute(2, 0, 1, 3)
         # the root carries the whole keypoint
-        keypoints = carried[:, :, plan["root_pos"]] if plan["root_pos"] is not None else padded.sum(2)
+        keypoints = carried[:, :, plan["root_pos"]].contiguous() if plan["root_pos"] is not None else padded.sum(2)
         lever = carried - plan["alpha"][None, :, :, None] * p.index_select(1, plan["bones"]).unsqueeze(1)
 
         extra = None

@@ -92,6 +92,14 @@ def _cholesky3(M: torch.Tensor) -> torch.Tensor:
     return torch.stack([l00, o, o, l10, l11, o, l20, l21, l22], -1).view(*M.shape)
 
 
+def _levi_civita(dtype, device) -> torch.Tensor:
+    """(3, 3, 3) eps with eps[z, x, y] = eps_xyz (the cross product's: (w x v)_x = eps_xyz w_y v_z)."""
+    eps = torch.zeros(3, 3, 3, dtype=dtype, device=device)
+    for x, y, z in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        eps[z, x, y], eps[y, x, z] = 1.0, -1.0
+    return eps
+
+
 _C1 = [1, 2, 0]  # a x b = a[C1] b[C2] - a[C2] b[C1]
 _C2 = [2, 0, 1]
 
@@ -150,6 +158,8 @@ class LMResult:
     iterations: torch.Tensor
     converged: torch.Tensor
     objective: torch.Tensor
+    #: with the shape held: the bone alignments at that shape (B, J, 3, 3), or None
+    alignment: torch.Tensor | None = None
 
 
 class _Objective:
@@ -213,6 +223,7 @@ class _Objective:
             self.shape_diag = p.weights.w_shape / std.square() if self.use_shape else torch.zeros_like(std)
             self.shape_mean = p.shape_mean.to(device=device, dtype=torch.float64)
         self.eye3 = torch.eye(3, dtype=dtype, device=device)
+        self.eps = _levi_civita(dtype, device)
         self._buffers: dict[str, torch.Tensor] = {}
 
     # ------------------------------------------------------------------ state
@@ -223,6 +234,11 @@ class _Objective:
         self.pose0 = start.pose.detach()
         self.R0 = roma.rotvec_to_rotmat(self.pose0)
         self.shape0 = start.shape.detach()
+        # a held shape's blend coefficients, the same at every iteration
+        self.coeffs0 = None
+        if not self.S:
+            with torch.no_grad():
+                self.coeffs0 = self.body.blend_coefficients(self.shape0)
 
     def pack(self, state: State) -> torch.Tensor:
         parts = [state.pose[:, self.bones].reshape(state.pose.shape[0], -1)]
@@ -245,15 +261,24 @@ class _Objective:
         free, shape, log_scale, trans = self.unpack(theta)
         return State(self.pose0.index_copy(1, self.bones, free), shape.clone(), log_scale.exp(), trans.clone())
 
-    def shape_model(self, shape: torch.Tensor, rates: bool = True) -> ShapeTangents:
+    def shape_model(self, shape: torch.Tensor, rates: bool = True, alignment: torch.Tensor | None = None) -> ShapeTangents:
         """What is held between shape refreshes, at shapes (b, S): the bone alignments and,
         when the shape is optimised, the shape tangents (`SkinnedBody.shape_tangents`; with
-        the alignments' rates when `rates`)."""
+        the alignments' rates when `rates`). `alignment`: the alignments at `shape` when
+        known (not recomputed)."""
         body = self.body
         with torch.no_grad():
             if self.S:
-                return body.shape_tangents(shape, self.problem.keypoint_set, alignment_rates=rates)
-            return ShapeTangents(shape, body.bone_alignment(body.blend_coefficients(shape)), None, None, None)
+                return body.shape_tangents(shape, self.problem.keypoint_set, alignment_rates=rates, alignment=alignment)
+            if alignment is None:
+                alignment = body.bone_alignment(body.blend_coefficients(shape))
+            return ShapeTangents(shape, alignment, None, None, None)
+
+    def _coefficients(self, rows: torch.Tensor | None) -> torch.Tensor | None:
+        """The held shape's blend coefficients of the frames `rows` (None when the shape moves)."""
+        if self.coeffs0 is None or rows is None:
+            return self.coeffs0
+        return self.coeffs0[rows]
 
     # ------------------------------------------------------------- evaluation
     def evaluate(self, theta: torch.Tensor, rows: torch.Tensor | None, model: ShapeTangents):
@@ -270,27 +295,26 @@ class _Objective:
         R0 = self.R0 if rows is None else self.R0[rows]
         R = R0.index_copy(1, self.bones, roma.rotvec_to_rotmat(free))
         kj = body.keypoint_jacobian(R, shape, self.bone_list, p.keypoint_set, alignment=model.aligned(shape),
-                                    shape_jacobian=model if self.S else False)
+                                    shape_jacobian=model if self.S else False, coefficients=self._coefficients(rows))
         s = log_scale.exp()[:, None, None]
         skp = s * kj.keypoints
         xh = skp + trans[:, None]
         K = xh.shape[1]
-        Jx = self._buffer("Jx", (b, K, 3, P))  # d xh / d theta
-        # d xh / d r_n,i = s (w_i x v_kn), w_i the i-th column of W_n = G_parent J_l(r_n)
         Gp = torch.cat([self.eye3.expand(b, 1, 3, 3), kj.global_rotations], 1).index_select(1, self.bone_parent + 1)
-        W = (Gp @ left_jacobian(free)).unsqueeze(1)  # (b, 1, N, y, i)
-        v = s.unsqueeze(-1) * kj.lever  # (b, K, N, 3)
-        Jp = Jx[..., : 3 * N].view(b, K, 3, N, 3)
-        for x in range(3):
-            x1, x2 = (x + 1) % 3, (x + 2) % 3
-            torch.mul(v[..., x2 : x2 + 1], W[..., x1, :], out=Jp[:, :, x])
-            Jp[:, :, x].addcmul_(v[..., x1 : x1 + 1], W[..., x2, :], value=-1.0)
+        W = Gp @ left_jacobian(free)  # (b, N, y, i)
+        # d xh / d theta, transposed and keypoint innermost: JT[:, p, x, k] = d xh_kx / d theta_p
+        JT = self._buffer("JT", (b, P, 3, K))
+        # d xh_k / d r_n,i = s (w_i x v_kn), w_i the i-th column of W_n = G_parent J_l(r_n):
+        # (w_i x v)_x = sum_z (T_z W)_xi v_z with T_z[x, y] = eps_xyz, per bone one
+        # (9, 3) @ (3, K) product over its keypoints, already in JT's order
+        TW = torch.einsum("zxy,bnyi->bnixz", self.eps, s.view(b, 1, 1, 1) * W).reshape(b, N, 9, 3)
+        JT[:, : 3 * N].view(b, N, 9, K).copy_(TW @ kj.lever.permute(0, 2, 3, 1))
         if kj.rotation_extra is not None:
-            Jp += s.view(b, 1, 1, 1, 1) * torch.einsum("bkxnj,bnji->bkxni", kj.rotation_extra, W.squeeze(1))
+            JT[:, : 3 * N].view(b, N, 3, 3, K).add_(s.view(b, 1, 1, 1, 1) * torch.einsum("bkxnj,bnji->bnixk", kj.rotation_extra, W))
         if self.S:
-            Jx[..., 3 * N : 3 * N + self.S] = s.unsqueeze(-1) * kj.shape
-        Jx[..., -4] = skp
-        Jx[..., -3:] = self.eye3
+            JT[:, 3 * N : 3 * N + self.S] = (s.unsqueeze(-1) * kj.shape).permute(0, 3, 2, 1)
+        JT[:, -4] = skp.transpose(1, 2)
+        JT[:, -3:] = self.eye3[:, :, None]
 
         # the data rows: 3 per keypoint in 3D (sqrt(w3d c) Jx), 2 in 2D (A Jx, A the weighted
         # projection's derivative). Their J^T J is sum_k Jx_k^T M_k Jx_k with the 3 x 3
@@ -314,10 +338,10 @@ class _Objective:
             A[..., 0, 0], A[..., 1, 1], A[..., :, 2] = fxy[..., 0], fxy[..., 1], dz
             M += A.transpose(-1, -2) @ A
             q += (A.transpose(-1, -2) @ res["2d"].unsqueeze(-1)).squeeze(-1)
-        Jw = torch.matmul(_cholesky3(M).transpose(-1, -2), Jx, out=self._buffer("Jw", (b, K, 3, P)))
-        Jf = Jw.view(b, 3 * K, P)
-        H = Jf.transpose(1, 2) @ Jf
-        g = (Jx.view(b, 3 * K, P).transpose(1, 2) @ q.view(b, 3 * K, 1)).squeeze(-1)
+        # L_k^T Jx_k: JwT[:, :, y, k] = sum_x JT[:, :, x, k] L_k[x, y]
+        Jf = torch.einsum("bpxk,bkxy->bpyk", JT, _cholesky3(M)).reshape(b, P, 3 * K)
+        H = Jf @ Jf.transpose(1, 2)
+        g = (JT.view(b, P, 3 * K) @ q.transpose(1, 2).reshape(b, 3 * K, 1)).squeeze(-1)
         sq = sum(terms.values())
         const = torch.zeros_like(sq)
 
@@ -329,10 +353,12 @@ class _Objective:
             if self.gmm:
                 y, c0, k = prior_residuals(p, pose)
                 a0 = self.prior_start
-                Hk = self.prior_hessian.index_select(0, k)  # (b, D, D)
-                d = free.reshape(b, -1)[:, a0:] - self.prior_means.index_select(0, k)
-                H[:, a0 : 3 * N, a0 : 3 * N] += Hk
-                g[:, a0 : 3 * N] += (Hk @ d.unsqueeze(-1)).squeeze(-1)
+                H[:, a0 : 3 * N, a0 : 3 * N] += self.prior_hessian.index_select(0, k)
+                # Sigma_k^-1 (x - mu_k) for every component in one product (C, b, D) @ (C, D, D)
+                # (the matrices are symmetric), then the selected one: far cheaper than b
+                # matrix-vector products
+                d = free.reshape(b, -1)[:, a0:].unsqueeze(0) - self.prior_means.unsqueeze(1)
+                g[:, a0 : 3 * N] += torch.bmm(d, self.prior_hessian)[k, torch.arange(b, device=k.device)]
                 const = c0.double()
                 pose_term = pose_term + y.double().square().sum(1)
             sq = sq + pose_term
@@ -356,7 +382,7 @@ class _Objective:
         R0 = self.R0 if rows is None else self.R0[rows]
         R = R0.index_copy(1, self.bones, roma.rotvec_to_rotmat(free))
         kp = self.body.keypoint_jacobian(R, shape, self.bone_list, p.keypoint_set, alignment=model.aligned(shape),
-                                         shape_jacobian=False, levers=False).keypoints
+                                         shape_jacobian=False, levers=False, coefficients=self._coefficients(rows)).keypoints
         xh = log_scale.exp()[:, None, None] * kp + trans[:, None]
         pose = (self.pose0 if rows is None else self.pose0[rows]).index_copy(1, self.bones, free)
         return residuals(sub, pose, xh, shape).total().double()
@@ -440,6 +466,7 @@ def solve_lm(
     damping: float = 1e-3,
     history: list | None = None,
     objective: _Objective | None = None,
+    alignment: torch.Tensor | None = None,
 ) -> LMResult:
     """Levenberg-Marquardt from `start` for at most `iterations` trial steps per frame.
 
@@ -453,6 +480,8 @@ def solve_lm(
     damping: the initial damping, relative to the diagonal of J^T J.
     history: if a list, the mean of each term over the frames is appended after every iteration.
     objective: an _Objective of this problem with the same `optimise_shape` to reuse.
+    alignment: the bone alignments (B, J, 3, 3) at the start's shape when known (a previous
+        held-shape stage's `LMResult.alignment`).
     """
     if objective is None:
         obj = _Objective(problem, start, optimise_shape)
@@ -465,8 +494,10 @@ def solve_lm(
     i0 = 3 * obj.N
     if S:
         theta[:, i0 : i0 + S] = prior_mean_start(problem, start).shape.to(theta)
+        if alignment is not None and not torch.equal(theta[:, i0 : i0 + S], start.shape.to(theta)):
+            alignment = None  # given for the start's shape, which has moved to the prior's mean
     shape_of = (lambda t: t[:, i0 : i0 + S]) if S else None
-    model = obj.shape_model(obj.unpack(theta)[1], rates=False)
+    model = obj.shape_model(obj.unpack(theta)[1], rates=False, alignment=alignment)
     # a shape-dependent model (alignments, or non-linear blend coefficients) needs refreshing
     refresh = S > 0 and (model.alignment is not None or type(problem.body).blend_coefficients is not SkinnedBody.blend_coefficients)
     ref_shape = shape_of(theta).clone() if refresh else None
@@ -591,7 +622,7 @@ def solve_lm(
         done[fin] = True
         if history is not None:
             history.append({k: float(v.mean()) for k, v in terms.items()})
-    return LMResult(obj.state(theta), used, converged, f)
+    return LMResult(obj.state(theta), used, converged, f, None if S else model.alignment)
 
 
 
@@ -628,15 +659,19 @@ def solve_staged(
     if not optimise_shape or iterations == 0:
         return solve_lm(problem, start, iterations, optimise_shape, history=history, **options)
     state = prior_mean_start(problem, start)
-    used, result = None, None
+    used, result, alignment = None, None, None
     objectives = {}
     for n, shape in ((pose_stages[0], False), (iterations, True), (pose_stages[1], False)):
         if n == 0:
             continue
         if shape not in objectives:
             objectives[shape] = _Objective(problem, state, shape)
-        result = solve_lm(problem, state, n, optimise_shape=shape, history=history, objective=objectives[shape], **options)
+        result = solve_lm(problem, state, n, optimise_shape=shape, history=history, objective=objectives[shape],
+                          alignment=alignment, **options)
         state = result.state
+        # a held-shape stage ends at its start's shape, where the next stage starts: its
+        # alignments carry over (a joint stage's shape has moved)
+        alignment = result.alignment
         used = result.iterations if used is None else used + result.iterations
     return LMResult(state, used, result.converged, result.objective)
 
