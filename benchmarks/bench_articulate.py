@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bench_articulate.py [--frames 100000] [--threads N]
         [--skip-accuracy] [--skip-exactness] [--skip-throughput] [--skip-file]
         [--single-frame-threads 1,2] [--skip-torso] [--torso-size 500] [--skip-shape]
-        [--baseline-rev caa6466]
+        [--baseline-rev caa6466] [--device cpu]
 
 1. Accuracy on 500 random plausible anny bodies (kama.synth: limb twist on, every main
    bone posed, random adult shapes, random headings), ground-truth kama26 keypoints:
@@ -146,9 +146,12 @@ def _baseline(rev: str):
     return mod
 
 
-def _interleaved(fns: dict, min_time: float) -> dict:
+def _interleaved(fns: dict, min_time: float, device: str = "cpu") -> dict:
     """Median wall and CPU seconds per call of each function, calls interleaved round-robin so
-    that a changing machine load hits them alike."""
+    that a changing machine load hits them alike (a CUDA device synchronised around each)."""
+    cuda = torch.device(device).type == "cuda"
+    if cuda:
+        fns = {k: (lambda f=f: (f(), torch.cuda.synchronize())) for k, f in fns.items()}
     for f in fns.values():
         f()
     wall = {k: [] for k in fns}
@@ -164,28 +167,36 @@ def _interleaved(fns: dict, min_time: float) -> dict:
     return {k: (med(wall[k]), med(cpu[k])) for k in fns}
 
 
-def speed(rev: str) -> None:
-    body = kama.load_body("anny", dtype=torch.float32)
+def speed(rev: str, device: str = "cpu") -> None:
+    body = kama.load_body("anny", dtype=torch.float32, device=device)
     gen = torch.Generator().manual_seed(1)
     old = _baseline(rev)
     load = os.getloadavg()
-    print(f"\n### Keypoints-only speed, current against {rev} (float32, {torch.get_num_threads()} torch threads, "
+    print(f"\n### Keypoints-only speed, current against {rev} (float32, device {device}, {torch.get_num_threads()} torch threads, "
           f"load average {load[0]:.1f} / {load[1]:.1f} on {os.cpu_count()} cores)\n")
     print("| B | path | wall ms / call (median) | CPU ms / call | bodies / s (wall) |")
     print("|---|---|---|---|---|")
     for B in (1, 4096):
-        pose = random_pose(body, B, gen, twist=True, bones="articulated").float()
-        X = body(pose=pose, vertices=False).keypoints + torch.tensor([0.0, 0.0, 4.0])
+        pose = random_pose(body, B, gen, twist=True, bones="articulated").float().to(device)
+        X = body(pose=pose, vertices=False).keypoints + torch.tensor([0.0, 0.0, 4.0], device=device)
         fns = {"current": lambda: kama.articulate(X, body=body)}
         if old is not None:
             a, b = old.articulate(X, body=body, twist="hinge"), kama.articulate(X, body=body, torso="rigid")
             print(f"(B={B}: current rigid-torso vs {rev}: max pose difference {(a.pose - b.pose).abs().max().item():.2e} rad, "
                   f"keypoints {(a.keypoints - b.keypoints).abs().max().item() * 1000:.2e} mm)")
+            try:
+                a = old.articulate(X, body=body)
+            except TypeError:  # a revision without the torso option
+                a = None
+            if a is not None:
+                b = kama.articulate(X, body=body)
+                print(f"(B={B}: current vs {rev}, both defaults: max pose difference {(a.pose - b.pose).abs().max().item():.2e} rad, "
+                      f"keypoints {(a.keypoints - b.keypoints).abs().max().item() * 1000:.2e} mm)")
             fns = {rev: lambda: old.articulate(X, body=body), "current, torso rigid": lambda: kama.articulate(X, body=body, torso="rigid"), **fns}
         if B == 4096:
-            shapes = random_shape(body, B, gen).float()
+            shapes = random_shape(body, B, gen).float().to(device)
             fns["current, 4096 distinct shapes"] = lambda: kama.articulate(X, body=body, shape=shapes)
-        res = _interleaved(fns, min_time=3.0 if B == 1 else 6.0)
+        res = _interleaved(fns, min_time=3.0 if B == 1 else 6.0, device=device)
         for label, (w, c) in res.items():
             print(f"| {B} | {label} | {w * 1000:.2f} | {c * 1000:.2f} | {B / w:,.0f} |")
     load = os.getloadavg()
@@ -273,6 +284,7 @@ def main() -> None:
     ap.add_argument("--torso-size", type=int, default=500)
     ap.add_argument("--skip-shape", action="store_true")
     ap.add_argument("--baseline-rev", default="caa6466", help="git revision whose articulation the speed section compares")
+    ap.add_argument("--device", default="cpu", help="device of the speed section (the others run on the CPU)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -283,7 +295,7 @@ def main() -> None:
     if not args.skip_exactness:
         exactness()
     if not args.skip_throughput:
-        speed(args.baseline_rev)
+        speed(args.baseline_rev, args.device)
         throughput()
     if not args.skip_torso:
         torso(args.torso_size)

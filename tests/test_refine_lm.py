@@ -302,3 +302,31 @@ def test_two_starts_keep_the_lower_objective_per_frame(anny32):
         assert torch.equal(both.pose[i], one[start].pose[i])
     with pytest.raises(InputError, match="needs the articulation"):
         refine(None, X, body=body, init="fit+mean")
+
+
+def test_held_shape_reuses_change_nothing(anny64):
+    """The held shape's blend coefficients (kept across iterations) and the bone alignments a
+    held-shape stage hands to the next one give what computing them afresh gives (float64)."""
+    problem, start = _problem(anny64, B=3)
+    start = lm.prior_mean_start(problem, start)
+    a = lm.solve_lm(problem, start, 3, optimise_shape=False)
+    assert a.alignment is not None and torch.equal(a.state.shape, start.shape)
+    assert torch.allclose(a.alignment, anny64.bone_alignment(anny64.blend_coefficients(start.shape)), atol=1e-12)
+    obj = lm._Objective(problem, a.state, optimise_shape=False)
+    theta = obj.pack(a.state)
+    model = obj.shape_model(obj.unpack(theta)[1], rates=False)
+    kept = obj.evaluate(theta, None, model)
+    obj.coeffs0 = None  # the body computes them from the shape
+    fresh = obj.evaluate(theta, None, model)
+    for x, y in zip(kept[:3], fresh[:3]):
+        assert torch.allclose(x, y, rtol=1e-12, atol=1e-12)
+    carried = lm.solve_lm(problem, a.state, 2, alignment=a.alignment)
+    own = lm.solve_lm(problem, a.state, 2)
+    assert torch.equal(carried.iterations, own.iterations)
+    for x, y in ((carried.state.pose, own.state.pose), (carried.state.shape, own.state.shape), (carried.objective, own.objective)):
+        assert torch.allclose(x, y, rtol=1e-10, atol=1e-10)
+    # alignments given for a neutral start are dropped: that start moves to the prior's mean
+    neutral = lm.State(start.pose, anny64.shape_mean.expand_as(start.shape).clone(), start.scale, start.translation)
+    bogus = torch.eye(3, dtype=anny64.dtype).expand_as(a.alignment)
+    x, y = lm.solve_lm(problem, neutral, 2, alignment=bogus), lm.solve_lm(problem, neutral, 2)
+    assert torch.allclose(x.state.pose, y.state.pose, rtol=1e-10, atol=1e-10)

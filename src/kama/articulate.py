@@ -893,8 +893,9 @@ def _rotmat_to_rotvec(R: torch.Tensor) -> torch.Tensor:
     factor = torch.where(n > 1e-7, angle / n.clamp_min(1e-30), 1.0 + n * n / 6.0)
     rv = s * factor.unsqueeze(-1)
     near_pi = c < -0.9
-    if near_pi.any():
-        rv = torch.where(near_pi.unsqueeze(-1), roma.rotmat_to_rotvec(R), rv)
+    if near_pi.any():  # roma on those rows only (it costs several times the closed form)
+        rows = near_pi.nonzero(as_tuple=True)
+        rv = rv.index_put(rows, roma.rotmat_to_rotvec(R[rows]))
     return rv
 
 
