@@ -28,6 +28,7 @@
 from __future__ import annotations
 
 import argparse
+import inspect
 import os
 import pathlib
 import subprocess
@@ -181,17 +182,13 @@ def speed(rev: str, device: str = "cpu") -> None:
         X = body(pose=pose, vertices=False).keypoints + torch.tensor([0.0, 0.0, 4.0], device=device)
         fns = {"current": lambda: kama.articulate(X, body=body)}
         if old is not None:
-            a, b = old.articulate(X, body=body, twist="hinge"), kama.articulate(X, body=body, torso="rigid")
-            print(f"(B={B}: current rigid-torso vs {rev}: max pose difference {(a.pose - b.pose).abs().max().item():.2e} rad, "
+            if "torso" in inspect.signature(old.articulate).parameters:  # the same model: compare the defaults
+                a, b, what = old.articulate(X, body=body), kama.articulate(X, body=body), "current vs {rev}, both defaults"
+            else:  # before the torso model: the rigid torso is the old model
+                a, b = old.articulate(X, body=body, twist="hinge"), kama.articulate(X, body=body, torso="rigid")
+                what = "current rigid-torso vs {rev}"
+            print(f"(B={B}: {what.format(rev=rev)}: max pose difference {(a.pose - b.pose).abs().max().item():.2e} rad, "
                   f"keypoints {(a.keypoints - b.keypoints).abs().max().item() * 1000:.2e} mm)")
-            try:
-                a = old.articulate(X, body=body)
-            except TypeError:  # a revision without the torso option
-                a = None
-            if a is not None:
-                b = kama.articulate(X, body=body)
-                print(f"(B={B}: current vs {rev}, both defaults: max pose difference {(a.pose - b.pose).abs().max().item():.2e} rad, "
-                      f"keypoints {(a.keypoints - b.keypoints).abs().max().item() * 1000:.2e} mm)")
             fns = {rev: lambda: old.articulate(X, body=body), "current, torso rigid": lambda: kama.articulate(X, body=body, torso="rigid"), **fns}
         if B == 4096:
             shapes = random_shape(body, B, gen).float().to(device)
