@@ -860,7 +860,9 @@ class SkinnedBody(torch.nn.Module):
                 W = alignment.unsqueeze(0).transpose(-1, -2) @ A_all[B:].view(S, B, J, 3, 3)  # A^T A(s + h e_i)
                 vee = torch.stack([W[..., 2, 1] - W[..., 1, 2], W[..., 0, 2] - W[..., 2, 0], W[..., 1, 0] - W[..., 0, 1]], -1)
                 alpha = (0.5 * vee / step.T[:, :, None, None]).permute(1, 2, 3, 0)  # (B, J, 3, S)
-        dhn = plan["T"].T @ dcoeffs  # (B, X, S)
+        # (X, C) @ (C, B S) as one product (the broadcast (X, C) @ (B, C, S) runs B small ones)
+        C = dcoeffs.shape[1]
+        dhn = (plan["T"].T @ dcoeffs.permute(1, 0, 2).reshape(C, B * S)).view(-1, B, S).permute(1, 0, 2)  # (B, X, S)
         dh = dhn[:, : 3 * J].reshape(B, J, 3, S)
         if not plan["moments"]:
             return ShapeTangents(shape, alignment, alpha, dh, dh.new_zeros(B, K, Pmax, 3, S))
