@@ -12,7 +12,7 @@ import kama
 from kama.bodies.smpl import SMPLBody
 from kama.errors import InputError
 from kama.geometry import swing_twist_angles
-from kama.refine import POSE_STAGES, default_weights, initial_state, perspective, refine, set_up, solver_threads
+from kama.refine import POSE_STAGES, default_weights, initial_state, make_fit, perspective, refine, set_up, solver_threads
 from kama.refine.terms import loss_terms, residuals
 from kama.synth import random_scene
 
@@ -312,6 +312,9 @@ def test_held_shape_reuses_change_nothing(anny64):
     a = lm.solve_lm(problem, start, 3, optimise_shape=False)
     assert a.alignment is not None and torch.equal(a.state.shape, start.shape)
     assert torch.allclose(a.alignment, anny64.bone_alignment(anny64.blend_coefficients(start.shape)), atol=1e-12)
+    # the final fit's keypoints with the stage's alignments are those of a fresh forward
+    with_alignment = make_fit(problem, a.state, "held", alignment=a.alignment).keypoints
+    assert torch.allclose(with_alignment, make_fit(problem, a.state, "held").keypoints, rtol=0, atol=1e-12)
     obj = lm._Objective(problem, a.state, optimise_shape=False)
     theta = obj.pack(a.state)
     model = obj.shape_model(obj.unpack(theta)[1], rates=False)

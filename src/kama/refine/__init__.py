@@ -181,9 +181,10 @@ def _solve(problem, fit, init, iterations, solver, lr, optimise_shape, alignment
     start = initial_state(problem, fit, init)
     history = [] if return_history else None
     extras = {"history": history} if return_history else {}
+    alignment = None
     if solver == "lm":
         result = solve_staged(problem, start, iterations, optimise_shape, history=history)
-        state = result.state
+        state, alignment = result.state, result.alignment  # (a held last stage's: at the final shape)
         extras.update(iterations=result.iterations, converged=result.converged)
         label = f"LM, at most {iterations} it"
         if optimise_shape and iterations:
@@ -192,17 +193,18 @@ def _solve(problem, fit, init, iterations, solver, lr, optimise_shape, alignment
         state = solve_adam(problem, start, iterations, lr, optimise_shape, alignment_refresh, history)
         label = f"{iterations} it"
     return make_fit(problem, state, method=f"refined ({'+'.join(problem.losses)}, init {init}, {label})",
-                    extras=extras, template=fit)
+                    extras=extras, template=fit, alignment=alignment)
 
 
-def make_fit(problem: Problem, state: State, method: str, extras: dict | None = None, template: Fit | None = None) -> Fit:
-    """A Fit of the final state: exact keypoints (fresh bone alignments), residuals (NaN where
-    the input was missing); the start's per-frame status, camera, frame ids and twist variant
-    carried over."""
+def make_fit(problem: Problem, state: State, method: str, extras: dict | None = None, template: Fit | None = None,
+             alignment: torch.Tensor | None = None) -> Fit:
+    """A Fit of the final state: exact keypoints (fresh bone alignments, or `alignment` when
+    they are known at the state's shape), residuals (NaN where the input was missing); the
+    start's per-frame status, camera, frame ids and twist variant carried over."""
     body, x, valid = problem.body, problem.x, problem.valid
     with torch.no_grad():
         fitted = body(pose=state.pose, shape=state.shape, scale=state.scale, translation=state.translation,
-                      vertices=False, keypoint_set=problem.keypoint_set).keypoints
+                      vertices=False, keypoint_set=problem.keypoint_set, alignment=alignment).keypoints
         nan = torch.full_like(x[..., 0], float("nan"))
         residuals = torch.where(valid, (fitted - x).norm(dim=-1), nan)
     return Fit(

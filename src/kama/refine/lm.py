@@ -673,7 +673,7 @@ def solve_staged(
         # alignments carry over (a joint stage's shape has moved)
         alignment = result.alignment
         used = result.iterations if used is None else used + result.iterations
-    return LMResult(state, used, result.converged, result.objective)
+    return LMResult(state, used, result.converged, result.objective, result.alignment)
 
 
 __all__ = ["LMResult", "POSE_STAGES", "left_jacobian", "prior_mean_start", "solve_lm", "solve_staged", "swing_twist_jacobian"]
