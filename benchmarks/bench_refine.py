@@ -121,8 +121,14 @@ def _baseline(rev: str):
         _BASELINES[rev] = (_module_at(rev, "src/kama/refine/lm.py", "kama_lm_baseline"),
                            _module_at(rev, "src/kama/bodies/base.py", "kama_base_baseline"))
     lm, base = _BASELINES[rev]
+
+    def staged(*args, **kwargs):
+        result = lm.solve_staged(*args, **kwargs)
+        result.alignment = getattr(result, "alignment", None)  # (older results lack it)
+        return result
+
     saved = kr.solve_staged, SkinnedBody.keypoint_jacobian
-    kr.solve_staged, SkinnedBody.keypoint_jacobian = lm.solve_staged, base.SkinnedBody.keypoint_jacobian
+    kr.solve_staged, SkinnedBody.keypoint_jacobian = staged, base.SkinnedBody.keypoint_jacobian
     try:
         yield
     finally:
