@@ -210,6 +210,7 @@ def _solve(problem, fit, init, iterations, solver, lr, optimise_shape, alignment
     start = initial_state(problem, fit, init)
     history = [] if return_history else None
     extras = {"history": history} if return_history else {}
+    alignment = None
     if solver == "lm":
         def solve(p, s):
             return solve_staged(p, s, iterations, optimise_shape, history=history)
@@ -219,7 +220,9 @@ def _solve(problem, fit, init, iterations, solver, lr, optimise_shape, alignment
         else:
             result, more = solve_irls(problem, start, solve)
             extras.update(more)
-        state = result.state
+        # a held last stage's alignments are at the final shape; the re-weighted rounds solve
+        # subsets of the frames and leave none (make_fit recomputes them)
+        state, alignment = result.state, result.alignment
         extras.update(iterations=result.iterations, converged=result.converged)
         label = f"LM, at most {iterations} it"
         if optimise_shape and iterations:
@@ -235,17 +238,18 @@ def _solve(problem, fit, init, iterations, solver, lr, optimise_shape, alignment
     if problem.robust is not None:
         label += f", robust {problem.robust}"
     return make_fit(problem, state, method=f"refined ({'+'.join(problem.losses)}, init {init}, {label})",
-                    extras=extras, template=fit)
+                    extras=extras, template=fit, alignment=alignment)
 
 
-def make_fit(problem: Problem, state: State, method: str, extras: dict | None = None, template: Fit | None = None) -> Fit:
-    """A Fit of the final state: exact keypoints (fresh bone alignments), residuals (NaN where
-    the input was missing); the start's per-frame status, camera, frame ids and twist variant
-    carried over."""
+def make_fit(problem: Problem, state: State, method: str, extras: dict | None = None, template: Fit | None = None,
+             alignment: torch.Tensor | None = None) -> Fit:
+    """A Fit of the final state: exact keypoints (fresh bone alignments, or `alignment` when
+    they are known at the state's shape), residuals (NaN where the input was missing); the
+    start's per-frame status, camera, frame ids and twist variant carried over."""
     body, x, valid = problem.body, problem.x, problem.valid
     with torch.no_grad():
         fitted = body(pose=state.pose, shape=state.shape, scale=state.scale, translation=state.translation,
-                      vertices=False, keypoint_set=problem.keypoint_set).keypoints
+                      vertices=False, keypoint_set=problem.keypoint_set, alignment=alignment).keypoints
         nan = torch.full_like(x[..., 0], float("nan"))
         residuals = torch.where(valid, (fitted - x).norm(dim=-1), nan)
     return Fit(
