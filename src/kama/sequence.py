@@ -52,10 +52,13 @@ from kama.keypoints import get_keypoint_set
 from kama.refine import (
     ALL_LOSSES,
     RefineWeights,
+    State,
     camera_tensor,
+    default_weights,
     loss_terms,
     refine as refine_frames,
     set_up,
+    solve_lm,
     solver_threads,
 )
 from kama.runtime import torch_threads
@@ -96,11 +99,15 @@ class SequenceSettings:
     weights: the refinement's loss weights (kama.refine.RefineWeights).
     """
 
-    w_accel: float = 0.03
+    w_accel: float | None = None
+    lambda_scale: float = 1.0
+    temporal_solver: str = "lm"
+    lm_pull: float = math.inf
+    lm_iterations: int = 4
     w_pose_accel: float = 0.0
     lr_decay: bool = True
     precondition: bool = True
-    post_smooth: float = 4.0
+    post_smooth: float = 3.3
     temporal_target: str = "raw"
     temporal_start: str = "smoothed"
     filter_min_cutoff: float = 1.0
@@ -111,6 +118,7 @@ class SequenceSettings:
     shape_iterations: int = 100
     lr: float = 0.02
     weights: RefineWeights = RefineWeights()
+    lm_weights: RefineWeights | None = None
 
 
 #: frames articulated at once (the articulation is cheap; this only bounds its memory)
@@ -226,8 +234,8 @@ def fit_sequence(
             settings.temporal_start, settings.temporal_target))
         x_filt = _filtered(x, valid, fps, settings) if need_filter else x
         x_start = x_filt
+        lam = _temporal_lambdas(x, c, fps, settings) if smoothing == "temporal" else np.zeros(3)
         if smoothing == "temporal" and settings.temporal_start == "smoothed":
-            lam = settings.w_accel * fps ** 4 / settings.weights.w3d
             xs = smooth_tracks(x.detach().cpu().double().numpy(), c.detach().cpu().double().numpy(), lam)
             x_start = torch.as_tensor(xs).to(device=x.device, dtype=x.dtype)
         # the articulation's intermediates ((B, K, 3, 3) rotations per keypoint) are bounded too
@@ -246,8 +254,17 @@ def fit_sequence(
         scale = art.scale[ok].median().reshape(1)
 
     data_x = x_filt if smoothing == "filter" or (smoothing == "temporal" and settings.temporal_target == "filtered") else x
-    w_accel = settings.w_accel if smoothing == "temporal" else 0.0
-    overlap = overlap if smoothing == "temporal" else 0
+    # the acceleration term per axis, (m/frame^2)^2: lam (frames^4) relative to the data term
+    w_frames = torch.as_tensor(lam * settings.weights.w3d, dtype=body.dtype, device=body.device)
+    use_lm = smoothing == "temporal" and settings.temporal_solver == "lm"
+    u_start = u
+    if use_lm and u is not None:
+        # the 2D keypoints through the same smoother (pixels; lambdas of their own)
+        un = u.detach().cpu().double().numpy()
+        c2 = (c * torch.isfinite(u).all(-1)).detach().cpu().double().numpy()
+        lam2 = gcv_lambda(un, c2) * settings.lambda_scale if settings.w_accel is None else lam[:2]
+        u_start = torch.as_tensor(np.where(c2[..., None] > 0, smooth_tracks(un, c2, lam2), un)).to(u)
+    overlap = overlap if smoothing == "temporal" and not use_lm else 0
     trans = torch.zeros(F, 3, dtype=body.dtype, device=body.device)
     out_pose = pose.clone()
     step = chunk_size - overlap
@@ -256,9 +273,14 @@ def fit_sequence(
         e = min(F, s + chunk_size)
         sl = slice(s, e)
         with torch_threads(threads):
-            p, t = _solve_chunk(body, keypoint_set, data_x[sl], c[sl], valid[sl], ok[sl], pose[sl],
-                                None if u is None else u[sl], None if cam is None else cam[sl], shape, scale,
-                                iterations if refine else 0, w_accel, fps, settings)
+            if use_lm:
+                p, t = _solve_chunk_lm(body, keypoint_set, x[sl], c[sl], x_start[sl], valid[sl], ok[sl], pose[sl],
+                                       None if u is None else u_start[sl], None if cam is None else cam[sl], shape,
+                                       scale, settings)
+            else:
+                p, t = _solve_chunk(body, keypoint_set, data_x[sl], c[sl], valid[sl], ok[sl], pose[sl],
+                                    None if u is None else u[sl], None if cam is None else cam[sl], shape, scale,
+                                    iterations if refine else 0, w_frames, fps, settings)
         if n == 0 or overlap == 0:
             out_pose[sl], trans[sl] = p, t
         else:
@@ -274,8 +296,9 @@ def fit_sequence(
 
     out_pose = _bridge_pose(out_pose, ok)
     trans = _bridge_linear(trans, ok)
-    if smoothing == "temporal" and settings.post_smooth > 0 and refine:
-        out_pose, trans = smooth_parameters(out_pose, trans, ok, settings.post_smooth)
+    post = settings.post_smooth * float(np.median(lam))
+    if smoothing == "temporal" and post > 0 and refine:
+        out_pose, trans = smooth_parameters(out_pose, trans, ok, post)
         # the bridged frames keep the documented interpolation of their smoothed neighbours
         out_pose, trans = _bridge_pose(out_pose, ok), _bridge_linear(trans, ok)
     return _make_fit(body, keypoint_set, x, c, valid, out_pose, shape, scale, trans, art, ok, smoothing, fps,
@@ -289,6 +312,15 @@ def _load(body, device) -> SkinnedBody:
     if not isinstance(body, SkinnedBody):
         raise InputError(f"body must be a loaded body, a body name or None, got {type(body).__name__}")
     return body
+
+
+def _temporal_lambdas(x: torch.Tensor, c: torch.Tensor, fps: float, settings: SequenceSettings) -> np.ndarray:
+    """(3,) the temporal smoothing's lambda per camera axis, frames^4: `gcv_lambda` of the
+    keypoints times `SequenceSettings.lambda_scale`, or the fixed `w_accel`'s."""
+    if settings.w_accel is not None:
+        return np.full(3, settings.w_accel * fps ** 4 / settings.weights.w3d)
+    lam = gcv_lambda(x.detach().cpu().double().numpy(), c.detach().cpu().double().numpy())
+    return lam * settings.lambda_scale
 
 
 def _ok_frames(status, F: int, device) -> torch.Tensor:
@@ -362,17 +394,25 @@ def second_difference_matrix(n: int, dtype=torch.float64, device=None) -> torch.
     return D
 
 
-def smooth_tracks(x: np.ndarray, weight: np.ndarray, lam: float) -> np.ndarray:
+def smooth_tracks(x: np.ndarray, weight: np.ndarray, lam) -> np.ndarray:
     """Whittaker smoother of keypoint tracks: per keypoint and axis, the y minimising
     sum_t w_t (y_t - x_t)^2 + lam * sum_t (y_{t+1} - 2 y_t + y_{t-1})^2, i.e.
     (W + lam D^T D) y = W x, a banded solve (O(F) per track; points with weight 0 are
     interpolated by the smoothness term alone).
 
     Args:
-        x: (F, K, 3) metres (any value where weight is 0); weight: (F, K) >= 0; lam: frames^4.
+        x: (F, K, 3) metres (any value where weight is 0); weight: (F, K) >= 0; lam: frames^4,
+            one for all axes or (3,) one per axis.
     Returns:
         (F, K, 3) float64; a track with no weight at all is returned as it came.
     """
+    lam = np.asarray(lam, dtype=np.float64)
+    if lam.ndim == 1:
+        return np.concatenate([_smooth_tracks(x[..., a:a + 1], weight, float(lam[a])) for a in range(x.shape[-1])], -1)
+    return _smooth_tracks(x, weight, float(lam))
+
+
+def _smooth_tracks(x: np.ndarray, weight: np.ndarray, lam: float) -> np.ndarray:
     from scipy.linalg import solveh_banded
 
     F, K = weight.shape
@@ -399,6 +439,46 @@ def smooth_tracks(x: np.ndarray, weight: np.ndarray, lam: float) -> np.ndarray:
             continue
         out[:, k] = solveh_banded(ab, w[:, None] * x[:, k])
     return out
+
+
+#: the Whittaker lambdas (frames^4) generalised cross-validation chooses among: 1e-2 (exact
+#: keypoints: next to no smoothing) to 1e4 (a cut-off near 0.5 Hz at 30 fps), a quarter decade apart
+GCV_LAMBDAS = tuple(10.0 ** (e / 4) for e in range(-8, 17))
+
+
+def gcv_lambda(x: np.ndarray, weight: np.ndarray, lambdas=GCV_LAMBDAS) -> np.ndarray:
+    """The Whittaker smoother's lambda per axis chosen by generalised cross-validation
+    (Craven and Wahba 1979): the lam minimising V(lam) = mean_w(r^2) / (1 - tr(H_lam) / F)^2
+    over all the tracks of an axis, r the residuals of `smooth_tracks` and H_lam its hat matrix.
+    V estimates the prediction error of a left-out point, so the choice follows the evidence:
+    exact keypoints get the smallest lam (next to no smoothing), noisy ones a lam that grows
+    with the noise (per axis: a detector's depth is noisier than its image axes).
+
+    tr(H) is that of the smoother on an unbounded, uniformly weighted grid, sum over the F
+    cosine frequencies w_k = pi k / F of 1 / (1 + lam / w_mean (2 - 2 cos w_k)^2) (w_mean the
+    mean weight of the points seen); the boundaries change it by a few units, against F.
+
+    Args:
+        x: (F, K, 3) metres; weight: (F, K) >= 0 (0: missing); lambdas: the candidates, frames^4.
+    Returns:
+        (3,) float64 lambdas (frames^4); the smallest candidate when F < 8 or nothing is seen.
+    """
+    lambdas = np.asarray(lambdas, dtype=np.float64)
+    F = weight.shape[0]
+    seen = weight > 0
+    if F < 8 or seen.sum() < 8:
+        return np.full(x.shape[-1], lambdas.min())
+    x = np.where(seen[..., None], x, 0.0).astype(np.float64)
+    w = weight.astype(np.float64)
+    w_mean = w[seen].mean()
+    freq = (2 - 2 * np.cos(np.pi * np.arange(F) / F)) ** 2
+    scores = []
+    for lam in lambdas:
+        y = _smooth_tracks(x, w, float(lam))
+        rss = (w[..., None] * (y - x) ** 2).sum((0, 1)) / seen.sum()
+        trace = (1 / (1 + lam / w_mean * freq)).sum()
+        scores.append(rss / max(1 - trace / F, 1e-9) ** 2)
+    return lambdas[np.argmin(np.stack(scores), 0)]
 
 
 def smooth_parameters(pose: torch.Tensor, translation: torch.Tensor, ok: torch.Tensor, lam: float):
@@ -502,7 +582,7 @@ def _translations(body, keypoint_set, pose, shape, scale, x, c, alignment) -> to
     return ((x - kp) * w.unsqueeze(-1)).sum(1)
 
 
-def _solve_chunk(body, keypoint_set, x, c, valid, ok, pose0, u, cam, shape, scale, iterations, w_accel, fps,
+def _solve_chunk(body, keypoint_set, x, c, valid, ok, pose0, u, cam, shape, scale, iterations, w_frames, fps,
                  settings: SequenceSettings):
     """Pose (B, J, 3) and translation (B, 3) of one chunk with the body (shape, scale) fixed."""
     B = x.shape[0]
@@ -521,19 +601,19 @@ def _solve_chunk(body, keypoint_set, x, c, valid, ok, pose0, u, cam, shape, scal
     opt = torch.optim.Adam([{"params": [free], "lr": settings.lr}, {"params": [trans], "lr": settings.lr * 0.5}])
     R0 = roma.rotvec_to_rotmat(pose0)
     S, s = shape.expand(B, -1), scale.expand(B)
-    w_frames = w_accel * fps ** 4  # (m/s^2)^2 -> (m/frame^2)^2
     # Adam's steps are about lr in size whatever the gradient, so at a constant rate its last
     # iterates jitter by ~lr about the optimum in every frame independently: exactly the
     # frame-to-frame noise the smoothing removes. The rate decays (cosine) to settle them.
     base = [g["lr"] for g in opt.param_groups]
     precondition = None
-    if w_frames > 0 and B >= 3 and settings.precondition:
+    coupled = bool((w_frames > 0).any()) and B >= 3
+    if coupled and settings.precondition:
         # Sobolev gradients: the acceleration term couples neighbouring frames, which a
         # first-order solver only propagates a frame per step; applying (I + mu D^T D)^-1 along
         # time to the gradients moves whole stretches of the clip at once and keeps the steps
         # smooth in time (mu: the coupling's own ratio to the data term)
         D = second_difference_matrix(B, dtype=x.dtype, device=x.device)
-        mu = w_frames / settings.weights.w3d
+        mu = float(w_frames.median()) / settings.weights.w3d
         precondition = torch.linalg.inv(torch.eye(B, dtype=x.dtype, device=x.device) + mu * D.T @ D)
     for it in range(iterations):
         if settings.lr_decay:
@@ -547,10 +627,10 @@ def _solve_chunk(body, keypoint_set, x, c, valid, ok, pose0, u, cam, shape, scal
                   keypoint_set=keypoint_set, alignment=alignment).keypoints
         terms = loss_terms(problem, pose, xh, S)
         total = sum(t.sum() for t in terms.values())
-        if w_frames > 0 and B >= 3:
+        if coupled:
             acc = xh[2:] - 2 * xh[1:-1] + xh[:-2]
-            total = total + w_frames * acc.square().sum()
-        if settings.w_pose_accel > 0 and B >= 3 and w_frames > 0:
+            total = total + (acc.square() * w_frames).sum()
+        if settings.w_pose_accel > 0 and coupled:
             body_bones = free[:, 1:] if int(bones[0]) == 0 else free
             pacc = body_bones[2:] - 2 * body_bones[1:-1] + body_bones[:-2]
             total = total + settings.w_pose_accel * fps ** 4 * pacc.square().sum()
@@ -560,6 +640,36 @@ def _solve_chunk(body, keypoint_set, x, c, valid, ok, pose0, u, cam, shape, scal
                 v.grad = (precondition @ v.grad.reshape(B, -1)).reshape(v.shape)
         opt.step()
     return pose0.index_copy(1, bones, free.detach()), trans.detach()
+
+
+def _solve_chunk_lm(body, keypoint_set, x, c, y, valid, ok, pose0, u, cam, shape, scale, settings: SequenceSettings):
+    """Pose (B, J, 3) and translation (B, 3) of one chunk: per-frame Levenberg-Marquardt (the
+    shape held) against the keypoints pulled toward their smoothed tracks y, then the clip's
+    scale restored with the translations re-solved for it."""
+    with torch.no_grad():
+        alignment = body.bone_alignment(body.blend_coefficients(shape))
+        trans0 = _translations(body, keypoint_set, pose0, shape, scale, y, c, alignment)
+        trans0 = _bridge_linear(trans0, ok) if ok.any() else trans0
+        if settings.lm_iterations == 0 or not valid.any():
+            return pose0, trans0
+        B = x.shape[0]
+        rho = settings.lm_pull
+        if math.isinf(rho):
+            target, conf = y, c
+        else:
+            # c |xh - x|^2 + rho c |xh - y|^2 = (1 + rho) c |xh - (x + rho y) / (1 + rho)|^2 + const
+            target, conf = (x + rho * y) / (1 + rho), c
+        xin = torch.where(valid.unsqueeze(-1), target, torch.full_like(target, float("nan")))
+        weights = settings.lm_weights or default_weights("lm")
+        problem = set_up(None, xin, conf, u, cam, weights, body, keypoint_set,
+                         tuple(t for t in ALL_LOSSES if t != "shape"))
+        S, s = shape.expand(B, -1), scale.expand(B)
+        result = solve_lm(problem, State(pose0, S.clone(), s.clone(), trans0), settings.lm_iterations, optimise_shape=False)
+        pose = result.state.pose
+        # LM moves each frame's scale too: the clip's is restored and the translation follows it
+        trans = _translations(body, keypoint_set, pose, shape, scale, y, c, alignment)
+        trans = _bridge_linear(trans, ok) if ok.any() else trans
+    return torch.where(ok.view(-1, 1, 1), pose, pose0), trans
 
 
 # ------------------------------------------------------------------------------ bridging
