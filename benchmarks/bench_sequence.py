@@ -17,7 +17,9 @@ a_t = p_{t+1} - 2 p_t + p_{t-1} (mm/frame^2, 30 fps) of the root-relative 14 eva
 ("accel") and of the root-relative vertices ("accel-v"), over frames 1 .. F-2 of each block.
 
 Methods: "per-frame" is `kama fit` (articulation + refinement per frame, each frame its own
-shape); "none", "filter" and "temporal" are fit_sequence's smoothings (one body per clip).
+shape); "none", "filter" and "temporal" are fit_sequence's smoothings (one body per clip) with
+its default solver (per-frame Levenberg-Marquardt with the body held); "temporal-adam" is the
+temporal smoothing's previous design (Adam over the chunk with a fixed acceleration weight).
 """
 
 from __future__ import annotations
@@ -45,7 +47,10 @@ from kama.mocap.convert import CMU_DIR, load_clip  # noqa: E402
 from kama.sequence import SequenceSettings, fit_sequence  # noqa: E402
 from kama.synth import random_camera, random_global, random_shape  # noqa: E402
 
-METHODS = ("per-frame", "none", "filter", "temporal")
+METHODS = ("per-frame", "none", "filter", "temporal", "temporal-adam")
+#: the previous temporal design: Adam over 256-frame chunks with a keypoint acceleration term of a
+#: fixed weight (w_accel 0.03 (m/s^2)^-2, i.e. lam 1.2 frames^4 at 30 fps), parameter smoothing lam 4
+ADAM_TEMPORAL = SequenceSettings(solver="adam", w_accel=0.03, post_smooth=3.3)
 
 
 def eval_blocks(body, step: int = 4):
@@ -118,6 +123,8 @@ def run_method(body, method, x3, x2, c, clip, settings, iterations=None):
         fit = kama.articulate(x3, c, body=body)
         fit = kama.refine(fit, x3, c, keypoints2d=x2, camera=cam)
     else:
+        if method == "temporal-adam":
+            method, settings = "temporal", settings or ADAM_TEMPORAL
         fit = fit_sequence(x3, c, keypoints2d=x2, camera=cam, body=body, smoothing=method, settings=settings,
                            iterations=iterations)
     return fit.pose, fit.shape, fit.scale, fit.translation
@@ -172,27 +179,19 @@ def sweep(body, clips, levels, only=None):
     S = SequenceSettings
     variants = [
         ("temporal, defaults", "temporal", base, None),
-        ("temporal, filtered target", "temporal", S(temporal_target="filtered"), None),
-        ("temporal, lr decay", "temporal", S(lr_decay=True), None),
-        ("temporal, no preconditioner", "temporal", S(precondition=False), None),
-        ("temporal, filtered start", "temporal", S(temporal_start="filtered"), None),
-        ("none, lr decay", "none", S(lr_decay=True), None),
-        ("none, defaults", "none", base, None),
-        ("temporal, w_accel 3", "temporal", S(w_accel=3.0), None),
-        ("temporal, w_accel 1, pose accel 1e-4", "temporal", S(w_accel=1.0, w_pose_accel=1e-4), None),
-        ("temporal, w_accel 1, pose accel 1e-3", "temporal", S(w_accel=1.0, w_pose_accel=1e-3), None),
-        ("temporal, w_accel 0.03", "temporal", SequenceSettings(w_accel=0.03), None),
-        ("temporal, w_accel 0.3", "temporal", SequenceSettings(w_accel=0.3), None),
-        ("temporal, w_accel 1", "temporal", SequenceSettings(w_accel=1.0), None),
-        ("temporal, 30 it", "temporal", base, 30),
-        ("temporal, 100 it", "temporal", base, 100),
-        ("temporal, shape median", "temporal", SequenceSettings(shape_from="median"), None),
-        ("temporal, shape 16 frames", "temporal", SequenceSettings(shape_frames=16), None),
-        ("filter, defaults", "filter", base, None),
-        ("filter, min_cutoff 0.5", "filter", SequenceSettings(filter_min_cutoff=0.5), None),
-        ("filter, min_cutoff 2", "filter", SequenceSettings(filter_min_cutoff=2.0), None),
-        ("filter, beta 0", "filter", SequenceSettings(filter_beta=0.0), None),
-        ("filter, beta 2", "filter", SequenceSettings(filter_beta=2.0), None),
+        ("temporal, lambda x0.5", "temporal", S(lambda_scale=0.5), None),
+        ("temporal, lambda x2", "temporal", S(lambda_scale=2.0), None),
+        ("temporal, lambda x4", "temporal", S(lambda_scale=4.0), None),
+        ("temporal, post_smooth 0", "temporal", S(post_smooth=0.0), None),
+        ("temporal, post_smooth 10", "temporal", S(post_smooth=10.0), None),
+        ("temporal, pull 1 (data and smoothed tracks alike)", "temporal", S(lm_pull=1.0), None),
+        ("temporal, 2 LM iterations", "temporal", base, 2),
+        ("temporal, 8 LM iterations", "temporal", base, 8),
+        ("temporal, fixed lam 1.2 (w_accel 0.03)", "temporal", S(w_accel=0.03), None),
+        ("temporal-adam (previous design)", "temporal", ADAM_TEMPORAL, None),
+        ("temporal-adam, lambda by GCV", "temporal", S(solver="adam"), None),
+        ("filter, Adam", "filter", S(solver="adam"), None),
+        ("none, Adam", "none", S(solver="adam"), None),
     ]
     print("| setting | MPVE | PA-MPJPE | accel | accel-v | ms/frame |")
     print("|---|---|---|---|---|---|")
@@ -224,7 +223,7 @@ def long_clip(body, frames: int, iterations: int | None, chunk_size: int, smooth
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--noise", nargs="+", default=["gt", "medium"])
+    ap.add_argument("--noise", nargs="+", default=["gt", "medium", "high"])
     ap.add_argument("--blocks", type=int, default=None, help="first N eval blocks (default all 15)")
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     ap.add_argument("--sweep", nargs="*", default=None, help="settings one at a time (optionally only those whose name contains one of these words)")

@@ -3,6 +3,7 @@ bad input, and `kama fit --sequence`."""
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -14,7 +15,7 @@ from kama.cli import main
 from kama.errors import InputError
 from kama.io import load_params, save_keypoints
 from kama.io.keypoint_file import KeypointData
-from kama.sequence import MISSING, SequenceSettings, fit_sequence, one_euro, smooth_tracks
+from kama.sequence import GCV_LAMBDAS, MISSING, SequenceSettings, fit_sequence, gcv_lambda, one_euro, smooth_tracks
 from kama.synth import random_pose, random_shape
 
 FAST = SequenceSettings(shape_frames=8, shape_iterations=15)
@@ -54,8 +55,7 @@ def keypoint_error_mm(pred, true):
 
 @pytest.fixture(scope="module")
 def fits(body, clip):
-    return {s: fit_sequence(clip["noisy"], body=body, smoothing=s, iterations=25, settings=FAST)
-            for s in ("none", "filter", "temporal")}
+    return {s: fit_sequence(clip["noisy"], body=body, smoothing=s, settings=FAST) for s in ("none", "filter", "temporal")}
 
 
 def test_one_body_per_clip(fits, body, clip):
@@ -79,21 +79,67 @@ def test_smoothing_reduces_the_acceleration_error(fits, clip):
     assert pos["temporal"] < pos["none"] and pos["filter"] < pos["none"], pos
 
 
-def test_chunk_size_does_not_change_the_result(body, clip):
-    one = fit_sequence(clip["noisy"], body=body, iterations=25, settings=FAST, chunk_size=64)
-    chunked = fit_sequence(clip["noisy"], body=body, iterations=25, settings=FAST, chunk_size=16, overlap=6)
+@pytest.mark.parametrize("solver", ["lm", "adam"])
+def test_chunk_size_does_not_change_the_result(body, clip, solver):
+    settings = replace(FAST, solver=solver)
+    one = fit_sequence(clip["noisy"], body=body, iterations=None if solver == "lm" else 25, settings=settings, chunk_size=64)
+    chunked = fit_sequence(clip["noisy"], body=body, iterations=None if solver == "lm" else 25, settings=settings,
+                           chunk_size=16, overlap=6)
     torch.testing.assert_close(chunked.shape, one.shape)
     gap = (chunked.keypoints - one.keypoints).norm(dim=-1)
     assert float(gap.mean()) < 0.004 and float(gap.max()) < 0.02, (float(gap.mean()), float(gap.max()))
 
 
+def test_exact_keypoints_are_not_smoothed_away(body, clip):
+    """On exact keypoints the smoothing's strength (chosen from the data) falls to next to
+    nothing: the temporal fit follows the motion as closely as independent per-frame fits."""
+    true = clip["true"]
+    fit = fit_sequence(true, body=body, smoothing="temporal", settings=FAST)
+    per_frame = kama.refine(kama.articulate(true, body=body), true)
+    seq_acc, pf_acc = accel_error_mm(fit.keypoints, true), accel_error_mm(per_frame.keypoints, true)
+    seq_pos, pf_pos = keypoint_error_mm(fit.keypoints, true), keypoint_error_mm(per_frame.keypoints, true)
+    # measured: accel 0.19 against 0.18 mm/frame^2, keypoint error 1.80 against 1.75 mm
+    assert seq_acc < pf_acc + 0.2 and seq_pos < pf_pos + 0.5, (seq_acc, pf_acc, seq_pos, pf_pos)
+    # the strength the noisy clip gets, forced on the exact keypoints, pulls the fit off them
+    noisy_lam = gcv_lambda(clip["noisy"].double().numpy(), np.ones((F, 26)))
+    forced = fit_sequence(true, body=body, smoothing="temporal",
+                          settings=replace(FAST, w_accel=float(np.median(noisy_lam)) * 2e4 / 30.0 ** 4))
+    assert keypoint_error_mm(forced.keypoints, true) > seq_pos + 5.0  # measured 12.6 mm
+
+
+def test_gcv_lambda_follows_the_noise():
+    t = np.arange(120) / 30.0
+    # smooth tracks: 12 points on circles and lines, metres
+    phase = np.linspace(0, 2 * np.pi, 12)[None]
+    x = np.stack([0.3 * np.sin(2 * t[:, None] + phase), 0.2 * np.cos(3 * t[:, None] + phase), 3 + 0.1 * t[:, None] + 0 * phase], -1)
+    w = np.ones((120, 12))
+    assert np.all(gcv_lambda(x, w) <= GCV_LAMBDAS[3])  # exact: next to no smoothing
+    rng = np.random.default_rng(0)
+    lam = {s: gcv_lambda(x + s * rng.standard_normal(x.shape), w) for s in (0.01, 0.03)}
+    assert np.all(lam[0.03] > lam[0.01]) and np.all(lam[0.01] > GCV_LAMBDAS[3]), lam
+    # noise along depth only: only the depth axis is smoothed hard
+    z_noise = x + np.array([0.0, 0.0, 0.05]) * rng.standard_normal(x.shape)
+    lz = gcv_lambda(z_noise, w)
+    assert lz[2] > 100 * max(lz[0], lz[1]), lz
+    # the chosen lambda smooths the noisy tracks closer to the truth than the neighbouring choices
+    noisy = x + 0.03 * rng.standard_normal(x.shape)
+    lam3 = gcv_lambda(noisy, w)
+    err = lambda f: np.abs(smooth_tracks(noisy, w, lam3 * f) - x).mean()  # noqa: E731
+    assert err(1.0) < err(0.1) and err(1.0) < err(10.0) and err(1.0) < 0.6 * np.abs(noisy - x).mean()
+
+
 @pytest.mark.parametrize("smoothing", ["filter", "temporal"])
-def test_missing_frames_are_marked_and_bridged(body, clip, smoothing):
+def test_missing_frames_are_marked_and_bridged(body, clip, smoothing, caplog):
     x = clip["noisy"].clone()
     x[10:13] = float("nan")
     c = torch.ones(F, 26)
     c[20] = 0.0  # confidence 0 is missing too
-    fit = fit_sequence(x, c, body=body, smoothing=smoothing, iterations=10, settings=FAST)
+    with caplog.at_level("WARNING"):
+        fit = fit_sequence(x, c, body=body, smoothing=smoothing, iterations=10, settings=FAST)
+    # one warning, saying the frames are bridged (not that they could not be fitted)
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warnings) == 1 and "4 of 36 frame(s)" in warnings[0] and "interpolated" in warnings[0], warnings
+    assert "first: frame 10, no valid keypoints" in warnings[0] or "first: frame 10" in warnings[0], warnings
     missing = {10, 11, 12, 20}
     assert [i for i, s in enumerate(fit.status) if s != "ok"] == sorted(missing)
     assert all(fit.status[i] == MISSING for i in missing) and MISSING.startswith("failed: no keypoints")

@@ -35,6 +35,7 @@ Units: metres, seconds, camera space (x right, y down, z forward), like the rest
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 from dataclasses import dataclass, replace
@@ -101,9 +102,8 @@ class SequenceSettings:
 
     w_accel: float | None = None
     lambda_scale: float = 1.0
-    temporal_solver: str = "lm"
+    solver: str = "lm"
     lm_pull: float = math.inf
-    lm_iterations: int = 4
     w_pose_accel: float = 0.0
     lr_decay: bool = True
     precondition: bool = True
@@ -123,8 +123,12 @@ class SequenceSettings:
 
 #: frames articulated at once (the articulation is cheap; this only bounds its memory)
 ARTICULATION_CHUNK = 2048
-#: Adam steps per chunk when `iterations` is None
-DEFAULT_ITERATIONS = {"temporal": 60, "filter": 60, "none": 60}
+#: the pose solvers: per-frame Levenberg-Marquardt with the body held, or Adam over a chunk
+SOLVERS = ("lm", "adam")
+#: LM iterations per frame when `iterations` is None (the default solver's)
+DEFAULT_ITERATIONS = {"temporal": 4, "filter": 4, "none": 4}
+#: Adam steps per chunk when `iterations` is None and settings.solver is "adam"
+ADAM_ITERATIONS = 60
 
 
 def fit_sequence(
@@ -201,8 +205,10 @@ def fit_sequence(
             raise InputError(f"{name} must be an integer >= {low}, got {value!r}")
     if overlap > chunk_size // 2:
         raise InputError(f"overlap must be at most chunk_size // 2 = {chunk_size // 2}, got {overlap}")
+    if settings.solver not in SOLVERS:
+        raise InputError(f"solver must be one of {SOLVERS}, got {settings.solver!r}")
     if iterations is None:
-        iterations = DEFAULT_ITERATIONS[smoothing]
+        iterations = DEFAULT_ITERATIONS[smoothing] if settings.solver == "lm" else ADAM_ITERATIONS
     if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
         raise InputError(f"iterations must be an int >= 0, got {iterations!r}")
     if smoothing == "temporal" and not refine:
@@ -239,8 +245,11 @@ def fit_sequence(
             xs = smooth_tracks(x.detach().cpu().double().numpy(), c.detach().cpu().double().numpy(), lam)
             x_start = torch.as_tensor(xs).to(device=x.device, dtype=x.dtype)
         # the articulation's intermediates ((B, K, 3, 3) rotations per keypoint) are bounded too
-        art = articulate(torch.where(valid.unsqueeze(-1), x_start, torch.full_like(x_start, float("nan"))), c,
-                         body=body, keypoint_set=keypoint_set, chunk_size=max(chunk_size, ARTICULATION_CHUNK))
+        # the articulation's own warning ("frames could not be fitted") is not the outcome here: the
+        # frames it refuses are bridged, and _make_fit says so
+        with _quiet_refusals():
+            art = articulate(torch.where(valid.unsqueeze(-1), x_start, torch.full_like(x_start, float("nan"))), c,
+                             body=body, keypoint_set=keypoint_set, chunk_size=max(chunk_size, ARTICULATION_CHUNK))
     ok = _ok_frames(art.status, F, body.device)
     if not ok.any():
         first = next(s for s in art.status if s != "ok")
@@ -256,9 +265,9 @@ def fit_sequence(
     data_x = x_filt if smoothing == "filter" or (smoothing == "temporal" and settings.temporal_target == "filtered") else x
     # the acceleration term per axis, (m/frame^2)^2: lam (frames^4) relative to the data term
     w_frames = torch.as_tensor(lam * settings.weights.w3d, dtype=body.dtype, device=body.device)
-    use_lm = smoothing == "temporal" and settings.temporal_solver == "lm"
+    use_lm = settings.solver == "lm"
     u_start = u
-    if use_lm and u is not None:
+    if use_lm and smoothing == "temporal" and u is not None:
         # the 2D keypoints through the same smoother (pixels; lambdas of their own)
         un = u.detach().cpu().double().numpy()
         c2 = (c * torch.isfinite(u).all(-1)).detach().cpu().double().numpy()
@@ -274,9 +283,10 @@ def fit_sequence(
         sl = slice(s, e)
         with torch_threads(threads):
             if use_lm:
-                p, t = _solve_chunk_lm(body, keypoint_set, x[sl], c[sl], x_start[sl], valid[sl], ok[sl], pose[sl],
-                                       None if u is None else u_start[sl], None if cam is None else cam[sl], shape,
-                                       scale, settings)
+                p, t = _solve_chunk_lm(body, keypoint_set, x[sl], c[sl], (x_start if smoothing == "temporal" else data_x)[sl],
+                                       valid[sl], ok[sl], pose[sl], None if u is None else u_start[sl],
+                                       None if cam is None else cam[sl], shape, scale, iterations if refine else 0,
+                                       settings)
             else:
                 p, t = _solve_chunk(body, keypoint_set, data_x[sl], c[sl], valid[sl], ok[sl], pose[sl],
                                     None if u is None else u[sl], None if cam is None else cam[sl], shape, scale,
@@ -321,6 +331,22 @@ def _temporal_lambdas(x: torch.Tensor, c: torch.Tensor, fps: float, settings: Se
         return np.full(3, settings.w_accel * fps ** 4 / settings.weights.w3d)
     lam = gcv_lambda(x.detach().cpu().double().numpy(), c.detach().cpu().double().numpy())
     return lam * settings.lambda_scale
+
+
+class _DropRefusals(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "could not be fitted" not in str(record.msg)
+
+
+@contextlib.contextmanager
+def _quiet_refusals():
+    """Holds back kama.articulate's warning about the frames it refuses (they are bridged)."""
+    logger, drop = logging.getLogger(articulate.__module__), _DropRefusals()
+    logger.addFilter(drop)
+    try:
+        yield
+    finally:
+        logger.removeFilter(drop)
 
 
 def _ok_frames(status, F: int, device) -> torch.Tensor:
@@ -642,7 +668,8 @@ def _solve_chunk(body, keypoint_set, x, c, valid, ok, pose0, u, cam, shape, scal
     return pose0.index_copy(1, bones, free.detach()), trans.detach()
 
 
-def _solve_chunk_lm(body, keypoint_set, x, c, y, valid, ok, pose0, u, cam, shape, scale, settings: SequenceSettings):
+def _solve_chunk_lm(body, keypoint_set, x, c, y, valid, ok, pose0, u, cam, shape, scale, iterations,
+                    settings: SequenceSettings):
     """Pose (B, J, 3) and translation (B, 3) of one chunk: per-frame Levenberg-Marquardt (the
     shape held) against the keypoints pulled toward their smoothed tracks y, then the clip's
     scale restored with the translations re-solved for it."""
@@ -650,7 +677,7 @@ def _solve_chunk_lm(body, keypoint_set, x, c, y, valid, ok, pose0, u, cam, shape
         alignment = body.bone_alignment(body.blend_coefficients(shape))
         trans0 = _translations(body, keypoint_set, pose0, shape, scale, y, c, alignment)
         trans0 = _bridge_linear(trans0, ok) if ok.any() else trans0
-        if settings.lm_iterations == 0 or not valid.any():
+        if iterations == 0 or not valid.any():
             return pose0, trans0
         B = x.shape[0]
         rho = settings.lm_pull
@@ -664,7 +691,7 @@ def _solve_chunk_lm(body, keypoint_set, x, c, y, valid, ok, pose0, u, cam, shape
         problem = set_up(None, xin, conf, u, cam, weights, body, keypoint_set,
                          tuple(t for t in ALL_LOSSES if t != "shape"))
         S, s = shape.expand(B, -1), scale.expand(B)
-        result = solve_lm(problem, State(pose0, S.clone(), s.clone(), trans0), settings.lm_iterations, optimise_shape=False)
+        result = solve_lm(problem, State(pose0, S.clone(), s.clone(), trans0), iterations, optimise_shape=False)
         pose = result.state.pose
         # LM moves each frame's scale too: the clip's is restored and the translation follows it
         trans = _translations(body, keypoint_set, pose, shape, scale, y, c, alignment)
@@ -756,7 +783,10 @@ def _make_fit(body, keypoint_set, x, c, valid, pose, shape, scale, trans, art: F
                 status.append(f"{st} {BRIDGED}")
     bridged = int((~ok).sum())
     if bridged:
-        log.info("%d of %d frame(s) had no usable keypoints; their parameters are interpolated", bridged, F)
+        first = int(torch.nonzero(~ok)[0])
+        log.warning("%d of %d frame(s) had too few usable keypoints to be fitted (first: frame %d, %s); their "
+                    "parameters are interpolated from the neighbouring fitted frames", bridged, F, first,
+                    status[first].removeprefix("failed: ").removesuffix(f" {BRIDGED}"))
     return Fit(
         body=body, keypoint_set=keypoint_set, pose=pose, shape=S, scale=s, translation=trans, keypoints=fitted,
         residuals=residuals, target=torch.where(valid.unsqueeze(-1), x, nan), confidence=c,
