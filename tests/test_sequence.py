@@ -18,7 +18,7 @@ from kama.io.keypoint_file import KeypointData
 from kama.sequence import GCV_LAMBDAS, MISSING, SequenceSettings, fit_sequence, gcv_lambda, one_euro, smooth_tracks
 from kama.synth import random_pose, random_shape
 
-FAST = SequenceSettings(shape_frames=8, shape_iterations=15)
+FAST = SequenceSettings(shape_frames=8)
 F = 36
 
 
@@ -81,7 +81,7 @@ def test_smoothing_reduces_the_acceleration_error(fits, clip):
 
 @pytest.mark.parametrize("solver", ["lm", "adam"])
 def test_chunk_size_does_not_change_the_result(body, clip, solver):
-    settings = replace(FAST, solver=solver)
+    settings = replace(FAST, solver=solver, shape_iterations=None if solver == "lm" else 15)
     one = fit_sequence(clip["noisy"], body=body, iterations=None if solver == "lm" else 25, settings=settings, chunk_size=64)
     chunked = fit_sequence(clip["noisy"], body=body, iterations=None if solver == "lm" else 25, settings=settings,
                            chunk_size=16, overlap=6)

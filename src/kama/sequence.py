@@ -11,23 +11,32 @@ one Fit of F frames, in four stages:
    "median" takes the per-component median of independent per-frame refinements; BENCHMARKS.md,
    "Sequences", compares them).
 3. Pose and translation per frame with that body fixed, by one of three smoothings:
-   - "none": independent per-frame refinements (the usual loss terms, kama.refine.terms);
+   - "none": independent per-frame fits to the keypoints;
    - "filter": the keypoints go through a zero-phase One-Euro filter (`one_euro`) before the
-     articulation and the per-frame refinement;
-   - "temporal": the refinement runs over the clip with an acceleration term on the body's
-     keypoints (which carries the root translation): for each keypoint,
-     `w_accel * |d^2 x_hat / dt^2|^2` in (m/s^2)^2, beside the usual terms against the raw
-     keypoints. It starts from the articulation of the keypoints through the Whittaker
-     smoother (`smooth_tracks`) of the same data + acceleration objective, runs Adam with its
-     gradients preconditioned along time (Sobolev gradients: the coupled frames move together)
-     and a cosine-decaying rate, and ends with a light Whittaker smoothing of the parameters
-     (`smooth_parameters`, `SequenceSettings.post_smooth`), which removes the frame-to-frame
-     jitter a fixed number of first-order steps leaves (BENCHMARKS.md: it halves the
-     acceleration error at no cost in MPVE).
-   Long clips are solved in overlapping chunks (`chunk_size` frames, `overlap` shared with the
-   previous chunk and cross-faded), so the working memory is bounded by the chunk, not the
-   clip; what grows with F is the input keypoints and the returned parameters (F x (K + J) x 3
-   numbers, about 10 kB per anny frame in float32, held whole).
+     articulation and the per-frame fits;
+   - "temporal" (default): the keypoint tracks (3D, and 2D when given) go through a Whittaker
+     smoother (`smooth_tracks`: least squares with a second-difference penalty lam per camera
+     axis) whose lam is chosen from the data by generalised cross-validation (`gcv_lambda`):
+     next to none on exact keypoints, more the noisier they are, more along depth than across
+     the image when the depth is the noisier. The articulation of the smoothed keypoints
+     starts per-frame fits to them, and a Whittaker smoothing of the fitted parameters
+     (`smooth_parameters`, lam = `SequenceSettings.post_smooth` times the median of the
+     keypoints' lams) removes the frame-to-frame jitter the fits add back (each frame's
+     optimum moves a little with the noise left in its targets).
+   The per-frame fits are Levenberg-Marquardt with the shape held (kama.refine.solve_lm; a few
+   iterations converge; it moves the scale too, so the clip's scale is restored after it and
+   the translations re-solved), the refinement's terms at LM's weights. `SequenceSettings.solver`
+   = "adam" runs Adam over each chunk instead, and for "temporal" with an acceleration term on
+   the body's keypoints, `w_frames * |d^2 x_hat / dt^2|^2` per keypoint and axis with w_frames
+   = lam w3d (the Whittaker smoother's objective with the body in the loop), Sobolev-
+   preconditioned gradients (the coupled frames move together), a cosine-decaying rate, then
+   the same parameter smoothing: the previous design, slower and less accurate (BENCHMARKS.md,
+   "Sequences").
+   Long clips are solved in chunks (`chunk_size` frames; Adam's temporal chunks share `overlap`
+   frames with the previous one, cross-faded), so the solver's working memory is bounded by the
+   chunk, not the clip; what grows with F is the input keypoints, their smoothed copy and the
+   returned parameters (F x (K + J) x 3 numbers, about 10 kB per anny frame in float32, held
+   whole), and the parameter smoothing's float64 quaternions (F x J x 4, 3.3 kB per frame).
 4. Frames without keypoints are bridged: see `fit_sequence`.
 
 Units: metres, seconds, camera space (x right, y down, z forward), like the rest of kama.
@@ -79,23 +88,29 @@ class SequenceSettings:
     """The knobs of `fit_sequence` beyond its arguments (defaults measured in BENCHMARKS.md,
     "Sequences").
 
-    w_accel: weight of the keypoint acceleration term, per (m/s^2)^2 per keypoint and frame
-        (the 3D data term has RefineWeights.w3d = 2e4 per m^2: the two together set the
-        smoothing's cut-off, which does not depend on the frame rate). It also sets the
-        Whittaker smoother of the temporal start: lam = w_accel fps^4 / w3d (frames^4).
-    w_pose_accel: weight of an acceleration term on the refined bones' rotation vectors (root
-        excluded), per (rad/s^2)^2; 0 (default) leaves it out.
-    lr_decay: cosine decay of Adam's rate over the chunk's steps (temporal and per-frame).
-    precondition: Sobolev-precondition the temporal refinement's gradients.
-    post_smooth: lam (frames^4) of the Whittaker smoothing of the temporal result's parameters
-        (0: none).
-    temporal_target: "raw" (the data term of the temporal refinement is against the input
-        keypoints) or "filtered" (the One-Euro-filtered ones).
+    w_accel: None (default): the temporal smoothing's lam per axis by generalised cross-validation
+        (`gcv_lambda`) times `lambda_scale`; a number fixes it for every axis as the weight of an
+        acceleration term in (m/s^2)^-2 per keypoint: lam = w_accel fps^4 / w3d (frames^4, w3d
+        the Adam weights' 2e4 per m^2).
+    lambda_scale: factor on the cross-validated lam.
+    solver: "lm" (per-frame Levenberg-Marquardt, the body held) or "adam" (Adam over the chunk).
+    lm_pull: LM's targets: inf (default) the smoothed keypoints; a number rho the weighted mean
+        (x + rho y) / (1 + rho) of the raw x and the smoothed y (a pull of rho toward y).
+    lm_weights: LM's loss weights (None: kama.refine.default_weights("lm")).
+    w_pose_accel: Adam only: weight of an acceleration term on the refined bones' rotation
+        vectors (root excluded), per (rad/s^2)^2; 0 (default) leaves it out.
+    lr_decay: Adam only: cosine decay of the rate over the chunk's steps.
+    precondition: Adam only: Sobolev-precondition the temporal refinement's gradients.
+    post_smooth: the Whittaker smoothing of the temporal result's parameters: lam = post_smooth
+        times the median of the keypoints' lams (0: none).
+    temporal_target: Adam only: "raw" (the data term is against the input keypoints) or
+        "filtered" (the One-Euro-filtered ones).
     temporal_start: "smoothed" (articulation of the Whittaker-smoothed keypoints) or "filtered"
         (of the One-Euro-filtered ones).
     filter_min_cutoff (Hz), filter_beta (s/m), filter_d_cutoff (Hz): the One-Euro filter.
     shape_frames: frames the body (shape, scale) is estimated on; shape_from: "shared" or "median".
-    shape_iterations: Adam steps of that estimate.
+    shape_iterations: the iterations of that estimate (None: the refinement's default for the
+        solver, kama.refine; Adam and shape_from "shared": 100 steps).
     lr: Adam's learning rate for the pose (translation: lr / 2).
     weights: the refinement's loss weights (kama.refine.RefineWeights).
     """
@@ -115,7 +130,7 @@ class SequenceSettings:
     filter_d_cutoff: float = 1.0
     shape_frames: int = 64
     shape_from: str = "median"
-    shape_iterations: int = 100
+    shape_iterations: int | None = None
     lr: float = 0.02
     weights: RefineWeights = RefineWeights()
     lm_weights: RefineWeights | None = None
@@ -159,18 +174,20 @@ def fit_sequence(
         camera: intrinsics (kama.camera.Intrinsics, a dict, or (4,) / (F, 4) fx, fy, cx, cy px).
         body: a loaded body, a body name, or None (anny).
         keypoint_set: the convention of `keypoints` ("kama26" or a body's own joint set).
-        smoothing: "temporal" (default: a refinement over the clip with a keypoint acceleration
-            term), "filter" (One-Euro-filtered keypoints, per-frame fits) or "none" (per-frame
-            fits). All three share one body per clip.
+        smoothing: "temporal" (default: keypoint tracks smoothed as strongly as their noise
+            asks, per-frame fits to them, the parameters smoothed alike), "filter" (One-Euro-
+            filtered keypoints, per-frame fits) or "none" (per-frame fits). All three share one
+            body per clip.
         fps: the frame rate (Hz): the filter's cut-offs and the acceleration term are in seconds.
         refine: False skips the refinement: articulation (of the filtered keypoints unless
             smoothing="none"), the mean shape, and one scale for the clip (the median of the
             per-frame articulation scales), translations re-solved for it. smoothing="temporal"
             needs the refinement.
-        iterations: Adam steps per chunk (None: DEFAULT_ITERATIONS).
+        iterations: LM iterations per frame (None: DEFAULT_ITERATIONS), or with
+            settings.solver "adam" Adam steps per chunk (None: ADAM_ITERATIONS).
         chunk_size: frames solved together (memory grows with it, not with F).
-        overlap: frames a temporal chunk shares with the previous one (cross-faded); at most
-            chunk_size // 2. The per-frame smoothings need none.
+        overlap: frames an Adam temporal chunk shares with the previous one (cross-faded); at
+            most chunk_size // 2. The per-frame fits need none.
         device: torch device of a body loaded here (a given body keeps its own; the inputs move
             to the body's device).
         progress: called as progress(frames_done, F) after each chunk.
@@ -547,12 +564,15 @@ def _estimate_body(body, keypoint_set, x, c, u, cam, art: Fit, ok, settings: Seq
     k2 = None if u is None else u[idx]
     cm = None if cam is None else cam[idx]
     if settings.shape_from == "median":
-        fit = refine_frames(sub, x[idx], c[idx], keypoints2d=k2, camera=cm, iterations=settings.shape_iterations,
-                            weights=settings.weights, lr=settings.lr)
+        lm = settings.solver == "lm"
+        fit = refine_frames(sub, x[idx], c[idx], keypoints2d=k2, camera=cm, solver=settings.solver,
+                            iterations=settings.shape_iterations if settings.shape_iterations is not None or lm else 100,
+                            weights=settings.lm_weights if lm else settings.weights, lr=settings.lr)
         return fit.shape.median(0).values.reshape(1, -1), fit.scale.median().reshape(1)
     problem = set_up(sub, x[idx], c[idx], k2, cm, settings.weights, body, keypoint_set, ALL_LOSSES)
     with torch_threads(threads):
-        return _solve_shared(problem, sub, settings.shape_iterations, settings.lr)
+        return _solve_shared(problem, sub, 100 if settings.shape_iterations is None else settings.shape_iterations,
+                             settings.lr)
 
 
 def _take(fit: Fit, idx: torch.Tensor) -> Fit:
@@ -797,5 +817,5 @@ def _make_fit(body, keypoint_set, x, c, valid, pose, shape, scale, trans, art: F
     )
 
 
-__all__ = ["BRIDGED", "DEFAULT_ITERATIONS", "MISSING", "SHAPE_FROM", "SMOOTHINGS", "SequenceSettings",
-           "fit_sequence", "one_euro"]
+__all__ = ["ADAM_ITERATIONS", "BRIDGED", "DEFAULT_ITERATIONS", "GCV_LAMBDAS", "MISSING", "SHAPE_FROM", "SMOOTHINGS",
+           "SOLVERS", "SequenceSettings", "fit_sequence", "gcv_lambda", "one_euro", "smooth_parameters", "smooth_tracks"]

@@ -91,10 +91,10 @@ def add_parser(sub):
                         "(default 30)")
     p.add_argument("--sequence", action="store_true",
                    help="fit the frames as one clip: one body shape and scale, smoothed motion, missing frames "
-                        f"interpolated (--iterations then counts Adam steps per chunk, default "
+                        f"interpolated (--iterations then counts LM iterations per frame, default "
                         f"{SEQUENCE_ITERATIONS['temporal']})")
     p.add_argument("--smoothing", default="temporal", choices=SMOOTHINGS,
-                   help="with --sequence: temporal (default: refinement with an acceleration term), filter "
+                   help="with --sequence: temporal (default: tracks smoothed as strongly as their noise asks), filter "
                         "(One-Euro-filtered keypoints, per-frame fits) or none (per-frame fits)")
     A.add_html(p)
     p.set_defaults(func=run)
