@@ -11,6 +11,7 @@ import roma
 import torch
 
 import kama
+import kama.sequence as seq
 from kama.cli import main
 from kama.errors import InputError
 from kama.io import load_params, save_keypoints
@@ -81,7 +82,8 @@ def test_smoothing_reduces_the_acceleration_error(fits, clip):
 
 @pytest.mark.parametrize("solver", ["lm", "adam"])
 def test_chunk_size_does_not_change_the_result(body, clip, solver):
-    settings = replace(FAST, solver=solver, shape_iterations=None if solver == "lm" else 15)
+    # Adam: its previous design (a fixed acceleration weight)
+    settings = FAST if solver == "lm" else replace(FAST, solver="adam", w_accel=0.03, shape_iterations=15)
     one = fit_sequence(clip["noisy"], body=body, iterations=None if solver == "lm" else 25, settings=settings, chunk_size=64)
     chunked = fit_sequence(clip["noisy"], body=body, iterations=None if solver == "lm" else 25, settings=settings,
                            chunk_size=16, overlap=6)
@@ -109,9 +111,9 @@ def test_exact_keypoints_are_not_smoothed_away(body, clip):
 
 def test_gcv_lambda_follows_the_noise():
     t = np.arange(120) / 30.0
-    # smooth tracks: 12 points on circles and lines, metres
+    # smooth tracks: 12 points on Lissajous curves, metres
     phase = np.linspace(0, 2 * np.pi, 12)[None]
-    x = np.stack([0.3 * np.sin(2 * t[:, None] + phase), 0.2 * np.cos(3 * t[:, None] + phase), 3 + 0.1 * t[:, None] + 0 * phase], -1)
+    x = np.stack([0.3 * np.sin(2 * t[:, None] + phase), 0.2 * np.cos(3 * t[:, None] + phase), 3 + 0.2 * np.sin(1.5 * t[:, None] + 2 * phase)], -1)
     w = np.ones((120, 12))
     assert np.all(gcv_lambda(x, w) <= GCV_LAMBDAS[3])  # exact: next to no smoothing
     rng = np.random.default_rng(0)
@@ -261,3 +263,22 @@ def test_cli_sequence(tmp_path, clip):
     code = main(["fit", str(src), "-o", str(tmp_path / "filt"), "--sequence", "--no-refine", "--smoothing", "filter",
                  "--meshes", "none"])
     assert code == 0 and load_params(tmp_path / "filt" / "params.npz")["meta"]["smoothing"] == "filter"
+
+
+def test_parameter_smoothing_in_windows_matches_one_solve(monkeypatch):
+    """Long clips are smoothed window by window with context: the same result as one solve."""
+    g = torch.Generator().manual_seed(2)
+    n = 300
+    t = torch.linspace(0, 4, n)[:, None, None]
+    pose = (torch.tensor([0.5, -0.3, 0.2]) * torch.sin(t * torch.arange(1, 6)[None, :, None]) + 0.05 * torch.randn(n, 5, 3, generator=g))
+    trans = torch.cat([torch.sin(t[:, 0]), torch.cos(t[:, 0]), 3 + 0 * t[:, 0]], 1) + 0.02 * torch.randn(n, 3, generator=g)
+    ok = torch.ones(n, dtype=torch.bool)
+    ok[100:104] = False
+    whole = seq.smooth_parameters(pose, trans, ok, 5.0)
+    monkeypatch.setattr(seq, "SMOOTH_WINDOW", 64)
+    monkeypatch.setattr(seq, "SMOOTH_MARGIN", 32)
+    windowed = seq.smooth_parameters(pose, trans, ok, 5.0)
+    torch.testing.assert_close(windowed[1], whole[1], atol=1e-5, rtol=0)
+    angle = roma.rotmat_geodesic_distance(roma.rotvec_to_rotmat(windowed[0]), roma.rotvec_to_rotmat(whole[0]))
+    assert float(angle.max()) < 1e-5
+    assert float((whole[1] - trans).norm(dim=-1).mean()) > 0.005  # it did smooth

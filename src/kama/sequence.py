@@ -524,17 +524,38 @@ def gcv_lambda(x: np.ndarray, weight: np.ndarray, lambdas=GCV_LAMBDAS) -> np.nda
     return lambdas[np.argmin(np.stack(scores), 0)]
 
 
+#: frames `smooth_parameters` smooths at once, and the margin each window reads beyond its part
+#: (the smoother's influence decays within ~ 2 lam^(1/4) frames: 20 at lam 1e4), so its float64
+#: quaternions are bounded by the window, not the clip
+SMOOTH_WINDOW, SMOOTH_MARGIN = 2048, 64
+
+
 def smooth_parameters(pose: torch.Tensor, translation: torch.Tensor, ok: torch.Tensor, lam: float):
     """The Whittaker smoother (`smooth_tracks`) over the fitted frames' parameters: each bone's
     rotation as a unit quaternion (signs aligned frame to frame, renormalised after) and the
-    translation. It removes what a first-order solver leaves of frame-to-frame jitter after a
-    fixed number of steps. Frames not ok get no weight (they follow their neighbours)."""
-    F, J = pose.shape[:2]
+    translation. It removes the frame-to-frame jitter the per-frame solutions leave (each
+    follows the noise left in its own targets). Frames not ok get no weight (they follow their
+    neighbours). Long clips go in windows of SMOOTH_WINDOW frames, each solved with
+    SMOOTH_MARGIN frames of context on either side."""
+    F = pose.shape[0]
+    if F <= SMOOTH_WINDOW + 2 * SMOOTH_MARGIN:
+        return _smooth_parameters(pose, translation, ok, lam)
+    out_pose, out_trans = torch.empty_like(pose), torch.empty_like(translation)
+    for a in range(0, F, SMOOTH_WINDOW):
+        b = min(F, a + SMOOTH_WINDOW)
+        lo, hi = max(0, a - SMOOTH_MARGIN), min(F, b + SMOOTH_MARGIN)
+        p, t = _smooth_parameters(pose[lo:hi], translation[lo:hi], ok[lo:hi], lam)
+        out_pose[a:b], out_trans[a:b] = p[a - lo:b - lo], t[a - lo:b - lo]
+    return out_pose, out_trans
+
+
+def _smooth_parameters(pose, translation, ok, lam):
+    J = pose.shape[1]
     q = roma.rotvec_to_unitquat(pose.detach().to("cpu", torch.float64))  # (F, J, 4)
-    # align each quaternion's sign with the previous frame's (q and -q are one rotation)
-    for f in range(1, F):
-        flip = (q[f] * q[f - 1]).sum(-1) < 0
-        q[f] = torch.where(flip[:, None], -q[f], q[f])
+    # align each quaternion's sign with the previous frame's (q and -q are one rotation): the
+    # sign of frame f is the parity of the sign changes up to it
+    flips = ((q[1:] * q[:-1]).sum(-1) < 0).to(torch.int64).cumsum(0) % 2
+    q[1:] = torch.where(flips.bool().unsqueeze(-1), -q[1:], q[1:])
     w = ok.detach().cpu().double().numpy()[:, None].repeat(J, 1)
     qs = np.concatenate([smooth_tracks(q[..., :3].numpy(), w, lam), smooth_tracks(q[..., 3:].numpy().repeat(3, -1), w, lam)[..., :1]], -1)
     qs = torch.as_tensor(qs)
