@@ -122,7 +122,7 @@ class SequenceSettings:
     w_pose_accel: float = 0.0
     lr_decay: bool = True
     precondition: bool = True
-    post_smooth: float = 3.3
+    post_smooth: float = 0.5
     temporal_target: str = "raw"
     temporal_start: str = "smoothed"
     filter_min_cutoff: float = 1.0
