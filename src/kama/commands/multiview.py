@@ -45,7 +45,7 @@ def add_parser(sub):
     p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
                    help="refine against the triangulated 3D and the reference view's 2D keypoints (default: on)")
     p.add_argument("--iterations", type=A.non_negative_int, default=None,
-                   help="refinement steps per chunk (default: kama.sequence's)")
+                   help="LM iterations per frame of the clip's fit (default: kama.sequence's)")
     p.add_argument("--no-overlays", dest="overlays", action="store_false", help="skip the overlay videos")
     p.add_argument("--body", default="anny", help="body model (see `kama bodies`)")
     p.add_argument("--model-path", default=None, help="model file for SMPL-family bodies")

@@ -68,7 +68,7 @@ def add_parser(sub):
     p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
                    help="refine the articulation against the 3D and 2D keypoints (default: on)")
     p.add_argument("--iterations", type=A.non_negative_int, default=None,
-                   help="refinement steps per chunk (default: kama.sequence's, 60)")
+                   help="LM iterations per frame of the clip's fit (default: kama.sequence's, 4)")
     p.add_argument("--body", default="anny", help="body model (see `kama bodies`)")
     p.add_argument("--model-path", default=None, help="model file for SMPL-family bodies")
     A.add_device(p)
