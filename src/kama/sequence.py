@@ -11,23 +11,32 @@ one Fit of F frames, in four stages:
    "median" takes the per-component median of independent per-frame refinements; BENCHMARKS.md,
    "Sequences", compares them).
 3. Pose and translation per frame with that body fixed, by one of three smoothings:
-   - "none": independent per-frame refinements (the usual loss terms, kama.refine.terms);
+   - "none": independent per-frame fits to the keypoints;
    - "filter": the keypoints go through a zero-phase One-Euro filter (`one_euro`) before the
-     articulation and the per-frame refinement;
-   - "temporal": the refinement runs over the clip with an acceleration term on the body's
-     keypoints (which carries the root translation): for each keypoint,
-     `w_accel * |d^2 x_hat / dt^2|^2` in (m/s^2)^2, beside the usual terms against the raw
-     keypoints. It starts from the articulation of the keypoints through the Whittaker
-     smoother (`smooth_tracks`) of the same data + acceleration objective, runs Adam with its
-     gradients preconditioned along time (Sobolev gradients: the coupled frames move together)
-     and a cosine-decaying rate, and ends with a light Whittaker smoothing of the parameters
-     (`smooth_parameters`, `SequenceSettings.post_smooth`), which removes the frame-to-frame
-     jitter a fixed number of first-order steps leaves (BENCHMARKS.md: it halves the
-     acceleration error at no cost in MPVE).
-   Long clips are solved in overlapping chunks (`chunk_size` frames, `overlap` shared with the
-   previous chunk and cross-faded), so the working memory is bounded by the chunk, not the
-   clip; what grows with F is the input keypoints and the returned parameters (F x (K + J) x 3
-   numbers, about 10 kB per anny frame in float32, held whole).
+     articulation and the per-frame fits;
+   - "temporal" (default): the keypoint tracks (3D, and 2D when given) go through a Whittaker
+     smoother (`smooth_tracks`: least squares with a second-difference penalty lam per camera
+     axis) whose lam is chosen from the data by generalised cross-validation (`gcv_lambda`):
+     next to none on exact keypoints, more the noisier they are, more along depth than across
+     the image when the depth is the noisier. The articulation of the smoothed keypoints
+     starts per-frame fits to them, and a Whittaker smoothing of the fitted parameters
+     (`smooth_parameters`, lam = `SequenceSettings.post_smooth` times the median of the
+     keypoints' lams) removes the frame-to-frame jitter the fits add back (each frame's
+     optimum moves a little with the noise left in its targets).
+   The per-frame fits are Levenberg-Marquardt with the shape held (kama.refine.solve_lm; a few
+   iterations converge; it moves the scale too, so the clip's scale is restored after it and
+   the translations re-solved), the refinement's terms at LM's weights. `SequenceSettings.solver`
+   = "adam" runs Adam over each chunk instead, and for "temporal" with an acceleration term on
+   the body's keypoints, `w_frames * |d^2 x_hat / dt^2|^2` per keypoint and axis with w_frames
+   = lam w3d (the Whittaker smoother's objective with the body in the loop), Sobolev-
+   preconditioned gradients (the coupled frames move together), a cosine-decaying rate, then
+   the same parameter smoothing: the previous design, slower and less accurate (BENCHMARKS.md,
+   "Sequences").
+   Long clips are solved in chunks (`chunk_size` frames; Adam's temporal chunks share `overlap`
+   frames with the previous one, cross-faded), so the solver's working memory is bounded by the
+   chunk, not the clip; what grows with F is the input keypoints, their smoothed copy and the
+   returned parameters (F x (K + J) x 3 numbers, about 10 kB per anny frame in float32, held
+   whole), and the parameter smoothing's float64 quaternions (F x J x 4, 3.3 kB per frame).
 4. Frames without keypoints are bridged: see `fit_sequence`.
 
 Units: metres, seconds, camera space (x right, y down, z forward), like the rest of kama.
@@ -35,6 +44,7 @@ Units: metres, seconds, camera space (x right, y down, z forward), like the rest
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 from dataclasses import dataclass, replace
@@ -52,10 +62,13 @@ from kama.keypoints import get_keypoint_set
 from kama.refine import (
     ALL_LOSSES,
     RefineWeights,
+    State,
     camera_tensor,
+    default_weights,
     loss_terms,
     refine as refine_frames,
     set_up,
+    solve_lm,
     solver_threads,
 )
 from kama.runtime import torch_threads
@@ -75,32 +88,41 @@ class SequenceSettings:
     """The knobs of `fit_sequence` beyond its arguments (defaults measured in BENCHMARKS.md,
     "Sequences").
 
-    w_accel: weight of the keypoint acceleration term, per (m/s^2)^2 per keypoint and frame
-        (the 3D data term has RefineWeights.w3d = 2e4 per m^2: the two together set the
-        smoothing's cut-off, which does not depend on the frame rate). It also sets the
-        Whittaker smoother of the temporal start: lam = w_accel fps^4 / w3d (frames^4).
-    w_pose_accel: weight of an acceleration term on the refined bones' rotation vectors (root
-        excluded), per (rad/s^2)^2; 0 (default) leaves it out.
-    lr_decay: cosine decay of Adam's rate over the chunk's steps (temporal and per-frame).
-    precondition: Sobolev-precondition the temporal refinement's gradients.
-    post_smooth: lam (frames^4) of the Whittaker smoothing of the temporal result's parameters
-        (0: none).
-    temporal_target: "raw" (the data term of the temporal refinement is against the input
-        keypoints) or "filtered" (the One-Euro-filtered ones).
+    w_accel: None (default): the temporal smoothing's lam per axis by generalised cross-validation
+        (`gcv_lambda`) times `lambda_scale`; a number fixes it for every axis as the weight of an
+        acceleration term in (m/s^2)^-2 per keypoint: lam = w_accel fps^4 / w3d (frames^4, w3d
+        the Adam weights' 2e4 per m^2).
+    lambda_scale: factor on the cross-validated lam.
+    solver: "lm" (per-frame Levenberg-Marquardt, the body held) or "adam" (Adam over the chunk).
+    lm_pull: LM's targets: inf (default) the smoothed keypoints; a number rho the weighted mean
+        (x + rho y) / (1 + rho) of the raw x and the smoothed y (a pull of rho toward y).
+    lm_weights: LM's loss weights (None: kama.refine.default_weights("lm")).
+    w_pose_accel: Adam only: weight of an acceleration term on the refined bones' rotation
+        vectors (root excluded), per (rad/s^2)^2; 0 (default) leaves it out.
+    lr_decay: Adam only: cosine decay of the rate over the chunk's steps.
+    precondition: Adam only: Sobolev-precondition the temporal refinement's gradients.
+    post_smooth: the Whittaker smoothing of the temporal result's parameters: lam = post_smooth
+        times the median of the keypoints' lams (0: none).
+    temporal_target: Adam only: "raw" (the data term is against the input keypoints) or
+        "filtered" (the One-Euro-filtered ones).
     temporal_start: "smoothed" (articulation of the Whittaker-smoothed keypoints) or "filtered"
         (of the One-Euro-filtered ones).
     filter_min_cutoff (Hz), filter_beta (s/m), filter_d_cutoff (Hz): the One-Euro filter.
     shape_frames: frames the body (shape, scale) is estimated on; shape_from: "shared" or "median".
-    shape_iterations: Adam steps of that estimate.
+    shape_iterations: the iterations of that estimate (None: the refinement's default for the
+        solver, kama.refine; Adam and shape_from "shared": 100 steps).
     lr: Adam's learning rate for the pose (translation: lr / 2).
     weights: the refinement's loss weights (kama.refine.RefineWeights).
     """
 
-    w_accel: float = 0.03
+    w_accel: float | None = None
+    lambda_scale: float = 1.0
+    solver: str = "lm"
+    lm_pull: float = math.inf
     w_pose_accel: float = 0.0
     lr_decay: bool = True
     precondition: bool = True
-    post_smooth: float = 4.0
+    post_smooth: float = 0.5
     temporal_target: str = "raw"
     temporal_start: str = "smoothed"
     filter_min_cutoff: float = 1.0
@@ -108,15 +130,20 @@ class SequenceSettings:
     filter_d_cutoff: float = 1.0
     shape_frames: int = 64
     shape_from: str = "median"
-    shape_iterations: int = 100
+    shape_iterations: int | None = None
     lr: float = 0.02
     weights: RefineWeights = RefineWeights()
+    lm_weights: RefineWeights | None = None
 
 
 #: frames articulated at once (the articulation is cheap; this only bounds its memory)
 ARTICULATION_CHUNK = 2048
-#: Adam steps per chunk when `iterations` is None
-DEFAULT_ITERATIONS = {"temporal": 60, "filter": 60, "none": 60}
+#: the pose solvers: per-frame Levenberg-Marquardt with the body held, or Adam over a chunk
+SOLVERS = ("lm", "adam")
+#: LM iterations per frame when `iterations` is None (the default solver's)
+DEFAULT_ITERATIONS = {"temporal": 4, "filter": 4, "none": 4}
+#: Adam steps per chunk when `iterations` is None and settings.solver is "adam"
+ADAM_ITERATIONS = 60
 
 
 def fit_sequence(
@@ -147,18 +174,20 @@ def fit_sequence(
         camera: intrinsics (kama.camera.Intrinsics, a dict, or (4,) / (F, 4) fx, fy, cx, cy px).
         body: a loaded body, a body name, or None (anny).
         keypoint_set: the convention of `keypoints` ("kama26" or a body's own joint set).
-        smoothing: "temporal" (default: a refinement over the clip with a keypoint acceleration
-            term), "filter" (One-Euro-filtered keypoints, per-frame fits) or "none" (per-frame
-            fits). All three share one body per clip.
+        smoothing: "temporal" (default: keypoint tracks smoothed as strongly as their noise
+            asks, per-frame fits to them, the parameters smoothed alike), "filter" (One-Euro-
+            filtered keypoints, per-frame fits) or "none" (per-frame fits). All three share one
+            body per clip.
         fps: the frame rate (Hz): the filter's cut-offs and the acceleration term are in seconds.
         refine: False skips the refinement: articulation (of the filtered keypoints unless
             smoothing="none"), the mean shape, and one scale for the clip (the median of the
             per-frame articulation scales), translations re-solved for it. smoothing="temporal"
             needs the refinement.
-        iterations: Adam steps per chunk (None: DEFAULT_ITERATIONS).
+        iterations: LM iterations per frame (None: DEFAULT_ITERATIONS), or with
+            settings.solver "adam" Adam steps per chunk (None: ADAM_ITERATIONS).
         chunk_size: frames solved together (memory grows with it, not with F).
-        overlap: frames a temporal chunk shares with the previous one (cross-faded); at most
-            chunk_size // 2. The per-frame smoothings need none.
+        overlap: frames an Adam temporal chunk shares with the previous one (cross-faded); at
+            most chunk_size // 2. The per-frame fits need none.
         device: torch device of a body loaded here (a given body keeps its own; the inputs move
             to the body's device).
         progress: called as progress(frames_done, F) after each chunk.
@@ -193,8 +222,10 @@ def fit_sequence(
             raise InputError(f"{name} must be an integer >= {low}, got {value!r}")
     if overlap > chunk_size // 2:
         raise InputError(f"overlap must be at most chunk_size // 2 = {chunk_size // 2}, got {overlap}")
+    if settings.solver not in SOLVERS:
+        raise InputError(f"solver must be one of {SOLVERS}, got {settings.solver!r}")
     if iterations is None:
-        iterations = DEFAULT_ITERATIONS[smoothing]
+        iterations = DEFAULT_ITERATIONS[smoothing] if settings.solver == "lm" else ADAM_ITERATIONS
     if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
         raise InputError(f"iterations must be an int >= 0, got {iterations!r}")
     if smoothing == "temporal" and not refine:
@@ -226,13 +257,16 @@ def fit_sequence(
             settings.temporal_start, settings.temporal_target))
         x_filt = _filtered(x, valid, fps, settings) if need_filter else x
         x_start = x_filt
+        lam = _temporal_lambdas(x, c, fps, settings) if smoothing == "temporal" else np.zeros(3)
         if smoothing == "temporal" and settings.temporal_start == "smoothed":
-            lam = settings.w_accel * fps ** 4 / settings.weights.w3d
             xs = smooth_tracks(x.detach().cpu().double().numpy(), c.detach().cpu().double().numpy(), lam)
             x_start = torch.as_tensor(xs).to(device=x.device, dtype=x.dtype)
         # the articulation's intermediates ((B, K, 3, 3) rotations per keypoint) are bounded too
-        art = articulate(torch.where(valid.unsqueeze(-1), x_start, torch.full_like(x_start, float("nan"))), c,
-                         body=body, keypoint_set=keypoint_set, chunk_size=max(chunk_size, ARTICULATION_CHUNK))
+        # the articulation's own warning ("frames could not be fitted") is not the outcome here: the
+        # frames it refuses are bridged, and _make_fit says so
+        with _quiet_refusals():
+            art = articulate(torch.where(valid.unsqueeze(-1), x_start, torch.full_like(x_start, float("nan"))), c,
+                             body=body, keypoint_set=keypoint_set, chunk_size=max(chunk_size, ARTICULATION_CHUNK))
     ok = _ok_frames(art.status, F, body.device)
     if not ok.any():
         first = next(s for s in art.status if s != "ok")
@@ -246,8 +280,17 @@ def fit_sequence(
         scale = art.scale[ok].median().reshape(1)
 
     data_x = x_filt if smoothing == "filter" or (smoothing == "temporal" and settings.temporal_target == "filtered") else x
-    w_accel = settings.w_accel if smoothing == "temporal" else 0.0
-    overlap = overlap if smoothing == "temporal" else 0
+    # the acceleration term per axis, (m/frame^2)^2: lam (frames^4) relative to the data term
+    w_frames = torch.as_tensor(lam * settings.weights.w3d, dtype=body.dtype, device=body.device)
+    use_lm = settings.solver == "lm"
+    u_start = u
+    if use_lm and smoothing == "temporal" and u is not None:
+        # the 2D keypoints through the same smoother (pixels; lambdas of their own)
+        un = u.detach().cpu().double().numpy()
+        c2 = (c * torch.isfinite(u).all(-1)).detach().cpu().double().numpy()
+        lam2 = gcv_lambda(un, c2) * settings.lambda_scale if settings.w_accel is None else lam[:2]
+        u_start = torch.as_tensor(np.where(c2[..., None] > 0, smooth_tracks(un, c2, lam2), un)).to(u)
+    overlap = overlap if smoothing == "temporal" and not use_lm else 0
     trans = torch.zeros(F, 3, dtype=body.dtype, device=body.device)
     out_pose = pose.clone()
     step = chunk_size - overlap
@@ -256,9 +299,15 @@ def fit_sequence(
         e = min(F, s + chunk_size)
         sl = slice(s, e)
         with torch_threads(threads):
-            p, t = _solve_chunk(body, keypoint_set, data_x[sl], c[sl], valid[sl], ok[sl], pose[sl],
-                                None if u is None else u[sl], None if cam is None else cam[sl], shape, scale,
-                                iterations if refine else 0, w_accel, fps, settings)
+            if use_lm:
+                p, t = _solve_chunk_lm(body, keypoint_set, x[sl], c[sl], (x_start if smoothing == "temporal" else data_x)[sl],
+                                       valid[sl], ok[sl], pose[sl], None if u is None else u_start[sl],
+                                       None if cam is None else cam[sl], shape, scale, iterations if refine else 0,
+                                       settings)
+            else:
+                p, t = _solve_chunk(body, keypoint_set, data_x[sl], c[sl], valid[sl], ok[sl], pose[sl],
+                                    None if u is None else u[sl], None if cam is None else cam[sl], shape, scale,
+                                    iterations if refine else 0, w_frames, fps, settings)
         if n == 0 or overlap == 0:
             out_pose[sl], trans[sl] = p, t
         else:
@@ -274,8 +323,9 @@ def fit_sequence(
 
     out_pose = _bridge_pose(out_pose, ok)
     trans = _bridge_linear(trans, ok)
-    if smoothing == "temporal" and settings.post_smooth > 0 and refine:
-        out_pose, trans = smooth_parameters(out_pose, trans, ok, settings.post_smooth)
+    post = settings.post_smooth * float(np.median(lam))
+    if smoothing == "temporal" and post > 0 and refine:
+        out_pose, trans = smooth_parameters(out_pose, trans, ok, post)
         # the bridged frames keep the documented interpolation of their smoothed neighbours
         out_pose, trans = _bridge_pose(out_pose, ok), _bridge_linear(trans, ok)
     return _make_fit(body, keypoint_set, x, c, valid, out_pose, shape, scale, trans, art, ok, smoothing, fps,
@@ -289,6 +339,31 @@ def _load(body, device) -> SkinnedBody:
     if not isinstance(body, SkinnedBody):
         raise InputError(f"body must be a loaded body, a body name or None, got {type(body).__name__}")
     return body
+
+
+def _temporal_lambdas(x: torch.Tensor, c: torch.Tensor, fps: float, settings: SequenceSettings) -> np.ndarray:
+    """(3,) the temporal smoothing's lambda per camera axis, frames^4: `gcv_lambda` of the
+    keypoints times `SequenceSettings.lambda_scale`, or the fixed `w_accel`'s."""
+    if settings.w_accel is not None:
+        return np.full(3, settings.w_accel * fps ** 4 / settings.weights.w3d)
+    lam = gcv_lambda(x.detach().cpu().double().numpy(), c.detach().cpu().double().numpy())
+    return lam * settings.lambda_scale
+
+
+class _DropRefusals(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "could not be fitted" not in str(record.msg)
+
+
+@contextlib.contextmanager
+def _quiet_refusals():
+    """Holds back kama.articulate's warning about the frames it refuses (they are bridged)."""
+    logger, drop = logging.getLogger(articulate.__module__), _DropRefusals()
+    logger.addFilter(drop)
+    try:
+        yield
+    finally:
+        logger.removeFilter(drop)
 
 
 def _ok_frames(status, F: int, device) -> torch.Tensor:
@@ -362,17 +437,25 @@ def second_difference_matrix(n: int, dtype=torch.float64, device=None) -> torch.
     return D
 
 
-def smooth_tracks(x: np.ndarray, weight: np.ndarray, lam: float) -> np.ndarray:
+def smooth_tracks(x: np.ndarray, weight: np.ndarray, lam) -> np.ndarray:
     """Whittaker smoother of keypoint tracks: per keypoint and axis, the y minimising
     sum_t w_t (y_t - x_t)^2 + lam * sum_t (y_{t+1} - 2 y_t + y_{t-1})^2, i.e.
     (W + lam D^T D) y = W x, a banded solve (O(F) per track; points with weight 0 are
     interpolated by the smoothness term alone).
 
     Args:
-        x: (F, K, 3) metres (any value where weight is 0); weight: (F, K) >= 0; lam: frames^4.
+        x: (F, K, 3) metres (any value where weight is 0); weight: (F, K) >= 0; lam: frames^4,
+            one for all axes or (3,) one per axis.
     Returns:
         (F, K, 3) float64; a track with no weight at all is returned as it came.
     """
+    lam = np.asarray(lam, dtype=np.float64)
+    if lam.ndim == 1:
+        return np.concatenate([_smooth_tracks(x[..., a:a + 1], weight, float(lam[a])) for a in range(x.shape[-1])], -1)
+    return _smooth_tracks(x, weight, float(lam))
+
+
+def _smooth_tracks(x: np.ndarray, weight: np.ndarray, lam: float) -> np.ndarray:
     from scipy.linalg import solveh_banded
 
     F, K = weight.shape
@@ -401,17 +484,78 @@ def smooth_tracks(x: np.ndarray, weight: np.ndarray, lam: float) -> np.ndarray:
     return out
 
 
+#: the Whittaker lambdas (frames^4) generalised cross-validation chooses among: 1e-2 (exact
+#: keypoints: next to no smoothing) to 1e4 (a cut-off near 0.5 Hz at 30 fps), a quarter decade apart
+GCV_LAMBDAS = tuple(10.0 ** (e / 4) for e in range(-8, 17))
+
+
+def gcv_lambda(x: np.ndarray, weight: np.ndarray, lambdas=GCV_LAMBDAS) -> np.ndarray:
+    """The Whittaker smoother's lambda per axis chosen by generalised cross-validation
+    (Craven and Wahba 1979): the lam minimising V(lam) = mean_w(r^2) / (1 - tr(H_lam) / F)^2
+    over all the tracks of an axis, r the residuals of `smooth_tracks` and H_lam its hat matrix.
+    V estimates the prediction error of a left-out point, so the choice follows the evidence:
+    exact keypoints get the smallest lam (next to no smoothing), noisy ones a lam that grows
+    with the noise (per axis: a detector's depth is noisier than its image axes).
+
+    tr(H) is that of the smoother on an unbounded, uniformly weighted grid, sum over the F
+    cosine frequencies w_k = pi k / F of 1 / (1 + lam / w_mean (2 - 2 cos w_k)^2) (w_mean the
+    mean weight of the points seen); the boundaries change it by a few units, against F.
+
+    Args:
+        x: (F, K, 3) metres; weight: (F, K) >= 0 (0: missing); lambdas: the candidates, frames^4.
+    Returns:
+        (3,) float64 lambdas (frames^4); the smallest candidate when F < 8 or nothing is seen.
+    """
+    lambdas = np.asarray(lambdas, dtype=np.float64)
+    F = weight.shape[0]
+    seen = weight > 0
+    if F < 8 or seen.sum() < 8:
+        return np.full(x.shape[-1], lambdas.min())
+    x = np.where(seen[..., None], x, 0.0).astype(np.float64)
+    w = weight.astype(np.float64)
+    w_mean = w[seen].mean()
+    freq = (2 - 2 * np.cos(np.pi * np.arange(F) / F)) ** 2
+    scores = []
+    for lam in lambdas:
+        y = _smooth_tracks(x, w, float(lam))
+        rss = (w[..., None] * (y - x) ** 2).sum((0, 1)) / seen.sum()
+        trace = (1 / (1 + lam / w_mean * freq)).sum()
+        scores.append(rss / max(1 - trace / F, 1e-9) ** 2)
+    return lambdas[np.argmin(np.stack(scores), 0)]
+
+
+#: frames `smooth_parameters` smooths at once, and the margin each window reads beyond its part
+#: (the smoother's influence decays within ~ 2 lam^(1/4) frames: 20 at lam 1e4), so its float64
+#: quaternions are bounded by the window, not the clip
+SMOOTH_WINDOW, SMOOTH_MARGIN = 2048, 64
+
+
 def smooth_parameters(pose: torch.Tensor, translation: torch.Tensor, ok: torch.Tensor, lam: float):
     """The Whittaker smoother (`smooth_tracks`) over the fitted frames' parameters: each bone's
     rotation as a unit quaternion (signs aligned frame to frame, renormalised after) and the
-    translation. It removes what a first-order solver leaves of frame-to-frame jitter after a
-    fixed number of steps. Frames not ok get no weight (they follow their neighbours)."""
-    F, J = pose.shape[:2]
+    translation. It removes the frame-to-frame jitter the per-frame solutions leave (each
+    follows the noise left in its own targets). Frames not ok get no weight (they follow their
+    neighbours). Long clips go in windows of SMOOTH_WINDOW frames, each solved with
+    SMOOTH_MARGIN frames of context on either side."""
+    F = pose.shape[0]
+    if F <= SMOOTH_WINDOW + 2 * SMOOTH_MARGIN:
+        return _smooth_parameters(pose, translation, ok, lam)
+    out_pose, out_trans = torch.empty_like(pose), torch.empty_like(translation)
+    for a in range(0, F, SMOOTH_WINDOW):
+        b = min(F, a + SMOOTH_WINDOW)
+        lo, hi = max(0, a - SMOOTH_MARGIN), min(F, b + SMOOTH_MARGIN)
+        p, t = _smooth_parameters(pose[lo:hi], translation[lo:hi], ok[lo:hi], lam)
+        out_pose[a:b], out_trans[a:b] = p[a - lo:b - lo], t[a - lo:b - lo]
+    return out_pose, out_trans
+
+
+def _smooth_parameters(pose, translation, ok, lam):
+    J = pose.shape[1]
     q = roma.rotvec_to_unitquat(pose.detach().to("cpu", torch.float64))  # (F, J, 4)
-    # align each quaternion's sign with the previous frame's (q and -q are one rotation)
-    for f in range(1, F):
-        flip = (q[f] * q[f - 1]).sum(-1) < 0
-        q[f] = torch.where(flip[:, None], -q[f], q[f])
+    # align each quaternion's sign with the previous frame's (q and -q are one rotation): the
+    # sign of frame f is the parity of the sign changes up to it
+    flips = ((q[1:] * q[:-1]).sum(-1) < 0).to(torch.int64).cumsum(0) % 2
+    q[1:] = torch.where(flips.bool().unsqueeze(-1), -q[1:], q[1:])
     w = ok.detach().cpu().double().numpy()[:, None].repeat(J, 1)
     qs = np.concatenate([smooth_tracks(q[..., :3].numpy(), w, lam), smooth_tracks(q[..., 3:].numpy().repeat(3, -1), w, lam)[..., :1]], -1)
     qs = torch.as_tensor(qs)
@@ -441,12 +585,15 @@ def _estimate_body(body, keypoint_set, x, c, u, cam, art: Fit, ok, settings: Seq
     k2 = None if u is None else u[idx]
     cm = None if cam is None else cam[idx]
     if settings.shape_from == "median":
-        fit = refine_frames(sub, x[idx], c[idx], keypoints2d=k2, camera=cm, iterations=settings.shape_iterations,
-                            weights=settings.weights, lr=settings.lr)
+        lm = settings.solver == "lm"
+        fit = refine_frames(sub, x[idx], c[idx], keypoints2d=k2, camera=cm, solver=settings.solver,
+                            iterations=settings.shape_iterations if settings.shape_iterations is not None or lm else 100,
+                            weights=settings.lm_weights if lm else settings.weights, lr=settings.lr)
         return fit.shape.median(0).values.reshape(1, -1), fit.scale.median().reshape(1)
     problem = set_up(sub, x[idx], c[idx], k2, cm, settings.weights, body, keypoint_set, ALL_LOSSES)
     with torch_threads(threads):
-        return _solve_shared(problem, sub, settings.shape_iterations, settings.lr)
+        return _solve_shared(problem, sub, 100 if settings.shape_iterations is None else settings.shape_iterations,
+                             settings.lr)
 
 
 def _take(fit: Fit, idx: torch.Tensor) -> Fit:
@@ -502,7 +649,7 @@ def _translations(body, keypoint_set, pose, shape, scale, x, c, alignment) -> to
     return ((x - kp) * w.unsqueeze(-1)).sum(1)
 
 
-def _solve_chunk(body, keypoint_set, x, c, valid, ok, pose0, u, cam, shape, scale, iterations, w_accel, fps,
+def _solve_chunk(body, keypoint_set, x, c, valid, ok, pose0, u, cam, shape, scale, iterations, w_frames, fps,
                  settings: SequenceSettings):
     """Pose (B, J, 3) and translation (B, 3) of one chunk with the body (shape, scale) fixed."""
     B = x.shape[0]
@@ -521,19 +668,19 @@ def _solve_chunk(body, keypoint_set, x, c, valid, ok, pose0, u, cam, shape, scal
     opt = torch.optim.Adam([{"params": [free], "lr": settings.lr}, {"params": [trans], "lr": settings.lr * 0.5}])
     R0 = roma.rotvec_to_rotmat(pose0)
     S, s = shape.expand(B, -1), scale.expand(B)
-    w_frames = w_accel * fps ** 4  # (m/s^2)^2 -> (m/frame^2)^2
     # Adam's steps are about lr in size whatever the gradient, so at a constant rate its last
     # iterates jitter by ~lr about the optimum in every frame independently: exactly the
     # frame-to-frame noise the smoothing removes. The rate decays (cosine) to settle them.
     base = [g["lr"] for g in opt.param_groups]
     precondition = None
-    if w_frames > 0 and B >= 3 and settings.precondition:
+    coupled = bool((w_frames > 0).any()) and B >= 3
+    if coupled and settings.precondition:
         # Sobolev gradients: the acceleration term couples neighbouring frames, which a
         # first-order solver only propagates a frame per step; applying (I + mu D^T D)^-1 along
         # time to the gradients moves whole stretches of the clip at once and keeps the steps
         # smooth in time (mu: the coupling's own ratio to the data term)
         D = second_difference_matrix(B, dtype=x.dtype, device=x.device)
-        mu = w_frames / settings.weights.w3d
+        mu = float(w_frames.median()) / settings.weights.w3d
         precondition = torch.linalg.inv(torch.eye(B, dtype=x.dtype, device=x.device) + mu * D.T @ D)
     for it in range(iterations):
         if settings.lr_decay:
@@ -547,10 +694,10 @@ def _solve_chunk(body, keypoint_set, x, c, valid, ok, pose0, u, cam, shape, scal
                   keypoint_set=keypoint_set, alignment=alignment).keypoints
         terms = loss_terms(problem, pose, xh, S)
         total = sum(t.sum() for t in terms.values())
-        if w_frames > 0 and B >= 3:
+        if coupled:
             acc = xh[2:] - 2 * xh[1:-1] + xh[:-2]
-            total = total + w_frames * acc.square().sum()
-        if settings.w_pose_accel > 0 and B >= 3 and w_frames > 0:
+            total = total + (acc.square() * w_frames).sum()
+        if settings.w_pose_accel > 0 and coupled:
             body_bones = free[:, 1:] if int(bones[0]) == 0 else free
             pacc = body_bones[2:] - 2 * body_bones[1:-1] + body_bones[:-2]
             total = total + settings.w_pose_accel * fps ** 4 * pacc.square().sum()
@@ -560,6 +707,37 @@ def _solve_chunk(body, keypoint_set, x, c, valid, ok, pose0, u, cam, shape, scal
                 v.grad = (precondition @ v.grad.reshape(B, -1)).reshape(v.shape)
         opt.step()
     return pose0.index_copy(1, bones, free.detach()), trans.detach()
+
+
+def _solve_chunk_lm(body, keypoint_set, x, c, y, valid, ok, pose0, u, cam, shape, scale, iterations,
+                    settings: SequenceSettings):
+    """Pose (B, J, 3) and translation (B, 3) of one chunk: per-frame Levenberg-Marquardt (the
+    shape held) against the keypoints pulled toward their smoothed tracks y, then the clip's
+    scale restored with the translations re-solved for it."""
+    with torch.no_grad():
+        alignment = body.bone_alignment(body.blend_coefficients(shape))
+        trans0 = _translations(body, keypoint_set, pose0, shape, scale, y, c, alignment)
+        trans0 = _bridge_linear(trans0, ok) if ok.any() else trans0
+        if iterations == 0 or not valid.any():
+            return pose0, trans0
+        B = x.shape[0]
+        rho = settings.lm_pull
+        if math.isinf(rho):
+            target, conf = y, c
+        else:
+            # c |xh - x|^2 + rho c |xh - y|^2 = (1 + rho) c |xh - (x + rho y) / (1 + rho)|^2 + const
+            target, conf = (x + rho * y) / (1 + rho), c
+        xin = torch.where(valid.unsqueeze(-1), target, torch.full_like(target, float("nan")))
+        weights = settings.lm_weights or default_weights("lm")
+        problem = set_up(None, xin, conf, u, cam, weights, body, keypoint_set,
+                         tuple(t for t in ALL_LOSSES if t != "shape"))
+        S, s = shape.expand(B, -1), scale.expand(B)
+        result = solve_lm(problem, State(pose0, S.clone(), s.clone(), trans0), iterations, optimise_shape=False)
+        pose = result.state.pose
+        # LM moves each frame's scale too: the clip's is restored and the translation follows it
+        trans = _translations(body, keypoint_set, pose, shape, scale, y, c, alignment)
+        trans = _bridge_linear(trans, ok) if ok.any() else trans
+    return torch.where(ok.view(-1, 1, 1), pose, pose0), trans
 
 
 # ------------------------------------------------------------------------------ bridging
@@ -646,7 +824,10 @@ def _make_fit(body, keypoint_set, x, c, valid, pose, shape, scale, trans, art: F
                 status.append(f"{st} {BRIDGED}")
     bridged = int((~ok).sum())
     if bridged:
-        log.info("%d of %d frame(s) had no usable keypoints; their parameters are interpolated", bridged, F)
+        first = int(torch.nonzero(~ok)[0])
+        log.warning("%d of %d frame(s) had too few usable keypoints to be fitted (first: frame %d, %s); their "
+                    "parameters are interpolated from the neighbouring fitted frames", bridged, F, first,
+                    status[first].removeprefix("failed: ").removesuffix(f" {BRIDGED}"))
     return Fit(
         body=body, keypoint_set=keypoint_set, pose=pose, shape=S, scale=s, translation=trans, keypoints=fitted,
         residuals=residuals, target=torch.where(valid.unsqueeze(-1), x, nan), confidence=c,
@@ -657,5 +838,5 @@ def _make_fit(body, keypoint_set, x, c, valid, pose, shape, scale, trans, art: F
     )
 
 
-__all__ = ["BRIDGED", "DEFAULT_ITERATIONS", "MISSING", "SHAPE_FROM", "SMOOTHINGS", "SequenceSettings",
-           "fit_sequence", "one_euro"]
+__all__ = ["ADAM_ITERATIONS", "BRIDGED", "DEFAULT_ITERATIONS", "GCV_LAMBDAS", "MISSING", "SHAPE_FROM", "SMOOTHINGS",
+           "SOLVERS", "SequenceSettings", "fit_sequence", "gcv_lambda", "one_euro", "smooth_parameters", "smooth_tracks"]
