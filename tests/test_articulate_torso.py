@@ -55,13 +55,14 @@ def test_rigid_is_the_even_split_and_other_sets_do_not_bend(anny64):
     rigid = kama.articulate(gt.keypoints, body=body, torso="rigid")
     spine = [body.joint_names.index(f"spine0{i}") for i in range(1, 6)]
     assert torch.allclose(rigid.pose[:, spine], rigid.pose[:, spine[:1]].expand(-1, 5, -1), atol=1e-12)
-    bend = kama.articulate(gt.keypoints, body=body)
+    bend = kama.articulate(gt.keypoints, body=body, torso="bend")
     ratio = bend.pose[:, spine[0]].norm(dim=-1) / bend.pose[:, spine[-1]].norm(dim=-1)  # spine01 / spine05
     assert torch.allclose(ratio, torch.full_like(ratio, 9.0), rtol=1e-6)
     # the body's own joints (the mocap converter's set) have no torso model: bend == rigid
     joints = body(pose=pose, vertices=False, keypoint_set="anny_joints").keypoints
     a = kama.articulate(joints, body=body, keypoint_set="anny_joints", torso="bend")
     b = kama.articulate(joints, body=body, keypoint_set="anny_joints", torso="rigid")
-    assert torch.equal(a.pose, b.pose)
+    m = kama.articulate(joints, body=body, keypoint_set="anny_joints", torso="mocap")
+    assert torch.equal(a.pose, b.pose) and torch.equal(a.pose, m.pose)
     with pytest.raises(ValueError, match="torso must be"):
         kama.articulate(gt.keypoints, body=body, torso="soft")

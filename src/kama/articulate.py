@@ -24,8 +24,10 @@ Twist about one-child bones is undetermined by the keypoints. Four variants:
 - twist="keep" (remove_twist=False): local = theta_parent^-1 theta_k, no removal.
 BENCHMARKS.md compares them. Scale and translation come last, in closed form (eq. 5).
 
-The torso (torso="bend", default; "rigid" the earlier model): besides the thorax rotation that
-the spine bones share, the collar bones turn toward the observed shoulders (see `articulate`).
+The torso (torso="mocap", default; "bend" and "rigid" the earlier models): besides the thorax
+rotation that the spine bones share, the collar bones turn toward the observed shoulders; with
+"mocap" the torso bones are then split as the shipped torso maps predict (kama.torso), keeping
+per frame the split whose keypoints fit best (see `articulate`).
 
 Speed: "hinge" and "top-down" run a fused walk (`_walk_fast`): every Kabsch fit in one batched
 call (an SVD-free quaternion solver from 64 neighbourhoods up), the limbs one batched step per
@@ -54,13 +56,16 @@ from kama.keypoints import get_keypoint_set
 from kama.rigmaps import HINGES, rig_map
 from kama.runtime import torch_threads
 from kama.shape_estimation import estimate_shape
+from kama.torso import apply_torso_map, shipped_torso_maps, torso_bones_moved
 
 log = logging.getLogger(__name__)
 
 TwistMode = Literal["hinge", "top-down", "local", "keep"]
 #: the string forms of articulate's `shape` (see there)
 SHAPE_MODES = ("mean", "estimate", "estimate-one")
-TorsoMode = Literal["bend", "rigid"]
+TorsoMode = Literal["bend", "rigid", "mocap"]
+#: the string forms of articulate's `torso`
+TORSO_MODES = ("bend", "rigid", "mocap")
 
 # The collar bones, for torso="bend": keypoint (a shoulder, whose parent keypoint is the neck)
 # -> the body bone that carries the shoulder relative to the thorax.
@@ -319,7 +324,7 @@ def articulate(
     twist: TwistMode = "hinge",
     chunk_size: int = 16384,
     shape=None,
-    torso: TorsoMode = "bend",
+    torso: TorsoMode = "mocap",
 ) -> Fit:
     """Closed-form fit of a body to 3D keypoints (KAMA section 2).
 
@@ -344,7 +349,7 @@ def articulate(
             parameters, (S,) for every frame or (B, S) per frame: the articulation then uses
             that body's rest keypoints, bone alignments and keypoint moments. Frames sharing a
             shape share that work (the mean shape's is computed once per body).
-        torso: "bend" (default) or "rigid". The thorax's rotation relative to the pelvis (the
+        torso: "mocap" (default), "bend" or "rigid". The thorax's rotation relative to the pelvis (the
             neck keypoint's Kabsch fit) always goes to the spine bones and the head's to the
             neck bones; "rigid" splits it evenly and leaves the collar bones at rest, "bend"
             splits it toward the upper spine (1:3:5:7:9), fits the thorax and head rotations
@@ -352,8 +357,15 @@ def articulate(
             collar bone by CLAVICLE_SHARE of the rotation taking the rest neck-to-shoulder
             direction onto the observed one (the upper arm then hangs from the turned collar). Only bodies and
             keypoint sets in CLAVICLES (anny with kama26) bend; others, and the twist variants
-            "local" and "keep" (the paper's orders), keep the rigid torso. BENCHMARKS.md
-            ("Articulation: the torso") has the measurement behind the default.
+            "local" and "keep" (the paper's orders), keep the rigid torso. "mocap" starts from
+            "bend" and tries each shipped torso map (kama.torso: the pelvis, spine, collar,
+            shoulder01, neck and head bones predicted from the spine, neck and collar composites,
+            fitted on the CMU train split and on random plausible poses); the spine's and neck's
+            composites and the upper arms' and thighs' global rotations are kept, so only where
+            the head and shoulders sit changes, and each frame keeps the split (bend's or a
+            map's) with the least confidence-weighted squared keypoint residual. Bodies and sets
+            without a map (all but anny with kama26) get "bend". BENCHMARKS.md ("Torso from the
+            mocap", "Articulation: the torso") has the measurements behind the default.
     Returns:
         Fit with pose (B, J, 3), shape (B, S) (the given shape, else the mean), scale (B,), translation (B, 3),
         keypoints (B, K, 3) of the fitted body, residuals (B, K) (metres; NaN where missing),
@@ -377,8 +389,8 @@ def articulate(
     mode: TwistMode = twist if remove_twist else "keep"
     if mode not in ("hinge", "top-down", "local", "keep"):
         raise InputError(f"twist must be 'hinge', 'top-down' or 'local', got {twist!r}")
-    if torso not in ("bend", "rigid"):
-        raise InputError(f"torso must be 'bend' or 'rigid', got {torso!r}")
+    if torso not in TORSO_MODES:
+        raise InputError(f"torso must be one of {', '.join(map(repr, TORSO_MODES))}, got {torso!r}")
     if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
         raise InputError(f"chunk_size must be a positive integer, got {chunk_size!r}")
     kp = get_keypoint_set(keypoint_set)
@@ -397,12 +409,17 @@ def _articulate(body, plan, keypoint_set, x, c, valid, mode, chunk_size, shape, 
         # the proportions from the pose-invariant segment lengths, before any bone is turned
         shape = None if shape == "mean" else estimate_shape(x, c, body, keypoint_set, pooled=shape == "estimate-one")
     shape_t = None if shape is None else prepare_shape(shape, B, body)
-    bend = torso == "bend" and bool(plan.clavicles) and mode in ("hinge", "top-down")
+    bend = torso in ("bend", "mocap") and bool(plan.clavicles) and mode in ("hinge", "top-down")
+    table = shipped_torso_maps(body.name, keypoint_set) if bend and torso == "mocap" else None
+    used = "mocap" if table is not None else "bend" if bend else "rigid"
     parts, problems = [], []
     for start in range(0, B, chunk_size):
         sl = slice(start, start + chunk_size)
-        rest, terms = _rest_for(body, plan, keypoint_set, None if shape_t is None else shape_t[sl], bend)
+        chunk_shape = None if shape_t is None else shape_t[sl]
+        rest, terms = _rest_for(body, plan, keypoint_set, chunk_shape, bend)
         *part, why = _articulate_chunk(body, plan, keypoint_set, x[sl], c[sl], valid[sl], mode, rest, terms, bend)
+        if table is not None:
+            part = _torso_from_map(body, plan, keypoint_set, table, x[sl], c[sl], chunk_shape, part, [i for i, _ in why])
         parts.append(part)
         problems.extend((start + i, reason) for i, reason in why)
     if len(parts) == 1:
@@ -429,7 +446,7 @@ def _articulate(body, plan, keypoint_set, x, c, valid, mode, chunk_size, shape, 
         residuals=residuals,
         target=torch.where(valid.unsqueeze(-1), x, torch.full_like(x, float("nan"))),
         confidence=c,
-        method=f"articulation (twist: {mode})",
+        method=f"articulation (torso: {used}, twist: {mode})",
         twist=mode,
         status=status,
     )
@@ -447,6 +464,36 @@ def prepare_shape(shape, batch_size: int, body: SkinnedBody) -> torch.Tensor:
         f = int(torch.nonzero(~torch.isfinite(s).all(1))[0])
         raise InputError(f"shape has a non-finite value in row {f}")
     return s.to(device=body.device, dtype=body.dtype)
+
+
+@torch.no_grad()
+def _torso_from_map(body, plan: _Plan, keypoint_set, maps, x, c, shape, part, failed):
+    """torso="mocap": one chunk's articulation (pose, scale, translation, fitted keypoints) with,
+    per frame, the torso split that fits its keypoints best (the least confidence-weighted sum of
+    squared residuals): the articulation's own ("bend") or one of the torso maps' (kama.torso),
+    with the scale and translation re-solved for it. Refused frames keep their harmless
+    parameters."""
+    pose, scale, trans, fitted = part
+    B = pose.shape[0]
+    active = [0] + sorted((set(plan.active_bend) | set(torso_bones_moved(body.joint_names))) - {0})
+    terms = None
+    if shape is not None:
+        uniq, inverse = torch.unique(shape, dim=0, return_inverse=True)
+        terms = tuple(t[inverse] for t in body.reduced_shape_terms(active, uniq, keypoint_set))
+    cands = [(pose, scale, trans, fitted)]
+    for table in maps.values():
+        p = pose.clone()
+        p[:, active] = apply_torso_map(pose, body.joint_names, table)[:, active]
+        model_kp = body.reduced_keypoints(active, _rotvec_to_rotmat(p[:, active]), keypoint_set, terms=terms)
+        s, t = similarity_fit(model_kp, x, c)
+        cands.append((p, s, t, s.view(B, 1, 1) * model_kp + t.unsqueeze(1)))
+    cost = torch.stack([(c * (f - x).square().sum(-1)).sum(-1) for *_, f in cands])  # (n, B)
+    cost = torch.nan_to_num(cost, nan=math.inf)
+    if failed:
+        cost[1:, failed] = math.inf
+    best = cost.argmin(0)
+    frames = torch.arange(B, device=pose.device)
+    return [torch.stack(list(v))[best, frames] for v in zip(*cands)]
 
 
 def _rest_for(body: SkinnedBody, plan: _Plan, keypoint_set: str, shape: torch.Tensor | None, bend: bool = False):

@@ -314,7 +314,9 @@ def _fit_body(body, model_path, device, p3, p2, conf, K, refine, iterations, tim
     dtype = b.dtype
     X = torch.as_tensor(np.nan_to_num(p3), dtype=dtype, device=b.device)
     c = torch.as_tensor(np.where(np.isfinite(p3).all(-1), conf, 0.0), dtype=dtype, device=b.device)
-    fit = articulate(X, c, body=b)
+    # the body's proportions from the keypoints' segment lengths (as kama fit): measured better
+    # than the mean shape on the eval sets at every noise level (BENCHMARKS.md "Torso from the mocap")
+    fit = articulate(X, c, body=b, shape="estimate")
     timings["articulate"] = (time.perf_counter() - t0) * 1000
 
     final = fit

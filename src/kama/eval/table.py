@@ -50,7 +50,10 @@ class Method:
 
     key: short id; label: the row's text; paper: (MPVE, PA-MPJPE) mm of the paper's 3DPW row;
     twist: articulation variant ("hinge" = the default, "top-down", "local" or "keep" = no removal);
+    torso: the articulation's torso mode (kama.articulate's `torso`; None: its default);
     refine: None (articulation only) or the refine() keyword arguments (losses, init).
+    Every articulation estimates the shape from the keypoints (articulate(shape="estimate"), as
+    kama fit does; BENCHMARKS.md "Shape estimation").
     """
 
     key: str
@@ -58,6 +61,7 @@ class Method:
     paper: tuple[float, float] | None
     twist: str = "hinge"
     refine: dict | None = None
+    torso: str | None = None
 
 
 FULL = ("2d", "3d", "pose", "shape")
@@ -66,6 +70,8 @@ METHODS: tuple[Method, ...] = (
     Method("art_topdown", "articulation with twist removal (top-down)", (107.7, 54.5), twist="top-down"),
     Method("art_hinge", "articulation, twist removal + hinge twist (kama default)", None),
     Method("art_local", "articulation with twist removal (paper's literal local-frame order)", None, twist="local"),
+    Method("art_bend", "articulation, hinge twist, torso 'bend' (no torso map)", None, torso="bend"),
+    Method("art_rigid", "articulation, hinge twist, torso 'rigid' (even spine split, collars at rest)", None, torso="rigid"),
     Method("ref_2d", "refine: L2D only", (152.5, 87.8), refine={"losses": ("2d",), "init": "fit"}),
     Method("ref_2d3d", "refine: L2D + L3D", (115.8, 63.5), refine={"losses": ("2d", "3d"), "init": "fit"}),
     Method("ref_pose", "refine: + L_pose", (100.4, 53.0), refine={"losses": ("2d", "3d", "pose"), "init": "fit"}),
@@ -202,22 +208,23 @@ def run_methods(
     for start in range(0, B, batch_size):
         sl = slice(start, start + batch_size)
         x3, x2, c = inp.keypoints3d[sl], inp.keypoints2d[sl], inp.confidence[sl]
-        arts: dict[str, tuple] = {}  # twist mode -> (fit, seconds)
+        arts: dict[tuple, tuple] = {}  # (twist mode, torso) -> (fit, seconds)
 
-        def art(mode):
-            if mode not in arts:
+        def art(mode, torso):
+            if (mode, torso) not in arts:
                 t0 = time.perf_counter()
                 fit = articulate(x3, c, body=body, remove_twist=mode != "keep",
-                                 twist="top-down" if mode == "keep" else mode)
-                arts[mode] = (fit, time.perf_counter() - t0)
-            return arts[mode]
+                                 twist="top-down" if mode == "keep" else mode, shape="estimate",
+                                 **({} if torso is None else {"torso": torso}))
+                arts[(mode, torso)] = (fit, time.perf_counter() - t0)
+            return arts[(mode, torso)]
 
         for m in methods:
             if m.refine is None:
-                fit, dt = art(m.twist)
+                fit, dt = art(m.twist, m.torso)
             else:
                 init = m.refine["init"]
-                base, dt = art(m.twist) if init.startswith("fit") else (None, 0.0)
+                base, dt = art(m.twist, m.torso) if init.startswith("fit") else (None, 0.0)
                 t0 = time.perf_counter()
                 fit = refine(base, x3, c, keypoints2d=x2, camera=cam[sl], iterations=iterations,
                              body=body, losses=m.refine["losses"], init=init, pose_prior=pose_prior,
