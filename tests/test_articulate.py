@@ -64,9 +64,9 @@ def test_twist_variants_order_on_joint_input(anny64, gt):
     err = {}
     for kw in ({"twist": "top-down"}, {"twist": "local"}, {"remove_twist": False}):  # twist-free poses
         fit = kama.articulate(joints, body=anny64, keypoint_set="anny_joints", **kw)
-        err[fit.method] = (fit.vertices() - ref.vertices).norm(dim=-1).mean().item()
+        err[fit.twist] = (fit.vertices() - ref.vertices).norm(dim=-1).mean().item()
     # top-down keeps the observed bones and drops twist: best; the literal local order is worst
-    assert err["articulation (twist: top-down)"] < err["articulation (twist: keep)"] < err["articulation (twist: local)"]
+    assert err["top-down"] < err["keep"] < err["local"]
 
 
 def test_similarity_invariance(anny64, gt):

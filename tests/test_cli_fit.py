@@ -52,7 +52,7 @@ def test_outputs_and_round_trip(articulated):
     # what the keypoint file knew is kept: camera, frame ids; and how the fit was made
     data = load_keypoints(SAMPLE)
     assert back.camera == data.camera and back.frame_ids == data.frame_ids == [0, 1, 2, 3, 4, 5]
-    assert back.twist == "hinge" and back.method == "articulation (twist: hinge)"
+    assert back.twist == "hinge" and back.method == "articulation (torso: mocap, twist: hinge)"
     assert back.extras["refine"] is False and back.extras["input"] == str(SAMPLE)
     # the summary's mean is the mean of the stored residuals
     summary = json.loads((out / "summary.json").read_text())

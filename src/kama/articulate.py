@@ -56,7 +56,7 @@ from kama.keypoints import get_keypoint_set
 from kama.rigmaps import HINGES, rig_map
 from kama.runtime import torch_threads
 from kama.shape_estimation import estimate_shape
-from kama.torso import apply_torso_map, shipped_torso_maps, torso_bones_moved
+from kama.torso import TORSO_BONES, apply_torso_map, shipped_torso_maps, torso_bones_moved
 
 log = logging.getLogger(__name__)
 
@@ -475,15 +475,26 @@ def _torso_from_map(body, plan: _Plan, keypoint_set, maps, x, c, shape, part, fa
     parameters."""
     pose, scale, trans, fitted = part
     B = pose.shape[0]
-    active = [0] + sorted((set(plan.active_bend) | set(torso_bones_moved(body.joint_names))) - {0})
+    moved = torso_bones_moved(body.joint_names)
+    limbs = set(moved[len(TORSO_BONES):])
+    active = [0] + sorted((set(plan.active_bend) | set(moved)) - {0})
     terms = None
     if shape is not None:
         uniq, inverse = torch.unique(shape, dim=0, return_inverse=True)
         terms = tuple(t[inverse] for t in body.reduced_shape_terms(active, uniq, keypoint_set))
+    # a limb bone hanging from a re-split bone (upper arm, thigh) keeps its global rotation, except
+    # where its keypoints were missing: then it stays at rest, as the articulation leaves it
+    rest_limbs = []
+    for k, entries in plan.drives.items():
+        for b, _ in entries:
+            if b in limbs and len(plan.children[k]) == 1:
+                rest_limbs.append((b, ~((c[:, k] > 0) & (c[:, plan.children[k][0]] > 0))))
     cands = [(pose, scale, trans, fitted)]
     for table in maps.values():
         p = pose.clone()
         p[:, active] = apply_torso_map(pose, body.joint_names, table)[:, active]
+        for b, undetermined in rest_limbs:
+            p[:, b] = torch.where(undetermined.unsqueeze(-1), torch.zeros_like(p[:, b]), p[:, b])
         model_kp = body.reduced_keypoints(active, _rotvec_to_rotmat(p[:, active]), keypoint_set, terms=terms)
         s, t = similarity_fit(model_kp, x, c)
         cands.append((p, s, t, s.view(B, 1, 1) * model_kp + t.unsqueeze(1)))
