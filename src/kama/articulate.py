@@ -56,7 +56,7 @@ from kama.keypoints import get_keypoint_set
 from kama.rigmaps import HINGES, rig_map
 from kama.runtime import torch_threads
 from kama.shape_estimation import estimate_shape
-from kama.torso import TORSO_BONES, apply_torso_map, shipped_torso_maps, torso_bones_moved
+from kama.torso import TORSO_BONES, shipped_torso_maps, torso_bones_moved, torso_candidates
 
 log = logging.getLogger(__name__)
 
@@ -489,22 +489,32 @@ def _torso_from_map(body, plan: _Plan, keypoint_set, maps, x, c, shape, part, fa
         for b, _ in entries:
             if b in limbs and len(plan.children[k]) == 1:
                 rest_limbs.append((b, ~((c[:, k] > 0) & (c[:, plan.children[k][0]] > 0))))
-    cands = [(pose, scale, trans, fitted)]
-    for table in maps.values():
-        p = pose.clone()
-        p[:, active] = apply_torso_map(pose, body.joint_names, table)[:, active]
+    pos = [active.index(b) for b in moved]  # the moved bones' rows among the active ones
+    R_base = _rotvec_to_rotmat(pose[:, active])
+    moved_t = torch.tensor(moved, dtype=torch.long, device=pose.device)
+    cands = [(None, scale, trans, fitted)]
+    for R_m in torso_candidates(pose, body.joint_names, list(maps.values())):
         for b, undetermined in rest_limbs:
-            p[:, b] = torch.where(undetermined.unsqueeze(-1), torch.zeros_like(p[:, b]), p[:, b])
-        model_kp = body.reduced_keypoints(active, _rotvec_to_rotmat(p[:, active]), keypoint_set, terms=terms)
+            i = moved.index(b)
+            R_m[:, i] = torch.where(undetermined[:, None, None], torch.eye(3, dtype=R_m.dtype, device=R_m.device), R_m[:, i])
+        R = R_base.clone()
+        R[:, pos] = R_m
+        model_kp = body.reduced_keypoints(active, R, keypoint_set, terms=terms)
         s, t = similarity_fit(model_kp, x, c)
-        cands.append((p, s, t, s.view(B, 1, 1) * model_kp + t.unsqueeze(1)))
+        cands.append((R_m, s, t, s.view(B, 1, 1) * model_kp + t.unsqueeze(1)))
     cost = torch.stack([(c * (f - x).square().sum(-1)).sum(-1) for *_, f in cands])  # (n, B)
     cost = torch.nan_to_num(cost, nan=math.inf)
     if failed:
         cost[1:, failed] = math.inf
     best = cost.argmin(0)
     frames = torch.arange(B, device=pose.device)
-    return [torch.stack(list(v))[best, frames] for v in zip(*cands)]
+    scale, trans, fitted = (torch.stack(list(v))[best, frames] for v in list(zip(*cands))[1:])
+    new_pose = pose.clone()
+    for i in range(1, len(cands)):
+        rows = torch.nonzero(best == i).squeeze(1)
+        if len(rows):
+            new_pose[rows[:, None], moved_t] = _rotmat_to_rotvec(cands[i][0][rows])
+    return [new_pose, scale, trans, fitted]
 
 
 def _rest_for(body: SkinnedBody, plan: _Plan, keypoint_set: str, shape: torch.Tensor | None, bend: bool = False):

@@ -152,48 +152,61 @@ def _spread(R: torch.Tensor, idx: list[int], target: torch.Tensor) -> torch.Tens
     takes 1 / (n - i) of what the chain from it on still misses, so that the correction is spread
     evenly along the chain, the last bone closing it exactly."""
     R = R.clone()
-    prefix = torch.eye(3, dtype=R.dtype, device=R.device).expand_as(target)
     n = len(idx)
+    suffix = [R[:, idx[-1]]]  # suffix[j] = R[idx[n-1-j]] @ ... @ R[idx[-1]]; left corrections leave them be
+    for b in reversed(idx[:-1]):
+        suffix.append(R[:, b] @ suffix[-1])
+    suffix.reverse()
+    need = target  # what bones i.. must compose to
     for i, b in enumerate(idx):
-        rest = _chain(R, idx[i:])
-        need = prefix.transpose(-1, -2) @ target  # what bones i.. must compose to
-        miss = need @ rest.transpose(-1, -2)  # rotation applied before bone i
+        miss = need @ suffix[i].transpose(-1, -2)  # rotation applied before bone i
         if i < n - 1:
             miss = roma.rotvec_to_rotmat(roma.rotmat_to_rotvec(miss) / (n - i))
         R[:, b] = miss @ R[:, b]
-        prefix = prefix @ R[:, b]
+        need = R[:, b].transpose(-1, -2) @ need
     return R
+
+
+def _moved_names() -> list[str]:
+    return list(TORSO_BONES) + [a[1] for a in ARMS.values()] + [h[1] for h in HIPS.values()]
+
+
+def torso_candidates(pose: torch.Tensor, names, tables, only=None) -> list[torch.Tensor]:
+    """For each map in `tables`, the rotations (B, M, 3, 3) of the bones it moves
+    (`torso_bones_moved` order) in poses (B, J, 3) re-split by that map; see `apply_torso_map`."""
+    B = pose.shape[0]
+    moved = torso_bones_moved(names)
+    sub = _moved_names()
+    R = roma.rotvec_to_rotmat(pose[:, moved])  # (B, 19, 3, 3): only the bones this touches
+    f = torch.cat([torso_features(R, sub), torch.ones(B, 1, dtype=pose.dtype, device=pose.device)], -1)
+    spine, neck = _chain(R, _index(sub, SPINE)), _chain(R, _index(sub, NECK))
+    kept = {s: _chain(R, _index(sub, (*ARMS[s][0], ARMS[s][1]))) for s in ARMS}
+    hips = {s: _chain(R, _index(sub, HIPS[s])) for s in HIPS}
+    keep = [] if only is None else [i for i, b in enumerate(TORSO_BONES) if b not in set(only)]
+    out_all = []
+    for table in tables:
+        W = torch.as_tensor(table.weights, dtype=pose.dtype, device=pose.device)
+        y = (f @ W).reshape(B, len(TORSO_BONES), 3)
+        out = torch.cat([roma.rotvec_to_rotmat(y), R[:, len(TORSO_BONES):]], 1)
+        if keep:
+            out[:, keep] = R[:, keep]
+        out = _spread(out, _index(sub, SPINE), spine)
+        out = _spread(out, _index(sub, NECK), neck)
+        for s, (collar, child) in ARMS.items():
+            out[:, sub.index(child)] = _chain(out, _index(sub, collar)).transpose(-1, -2) @ kept[s]
+        for s, (pelvis, child) in HIPS.items():
+            p, c = _index(sub, (pelvis, child))
+            out[:, c] = out[:, p].transpose(-1, -2) @ hips[s]
+        out_all.append(out)
+    return out_all
 
 
 def apply_torso_map(pose: torch.Tensor, names, table: TorsoMap, only=None) -> torch.Tensor:
     """Poses (B, J, 3) with their torso bones from `table` (see the module docstring): the spine and
     neck composites and the upper arms' and thighs' global rotations are kept. `only`: the torso
     bones to take from the map (default all); the others keep their rotations."""
-    B = pose.shape[0]
-    moved = torso_bones_moved(names)
-    sub = list(TORSO_BONES) + [a[1] for a in ARMS.values()] + [h[1] for h in HIPS.values()]
-    R = roma.rotvec_to_rotmat(pose[:, moved])  # (B, 19, 3, 3): only the bones this touches
-    f = torso_features(R, sub)
-    W = torch.as_tensor(table.weights, dtype=pose.dtype, device=pose.device)
-    y = torch.cat([f, torch.ones(B, 1, dtype=pose.dtype, device=pose.device)], -1) @ W
-    y = y.reshape(B, len(TORSO_BONES), 3)
-    if only is not None:
-        keep = [i for i, b in enumerate(TORSO_BONES) if b not in set(only)]
-        y[:, keep] = pose[:, _index(names, [TORSO_BONES[i] for i in keep])]
-    spine, neck = _chain(R, _index(sub, SPINE)), _chain(R, _index(sub, NECK))
-    kept = {s: _chain(R, _index(sub, (*ARMS[s][0], ARMS[s][1]))) for s in ARMS}
-    hips = {s: _chain(R, _index(sub, HIPS[s])) for s in HIPS}
-    out = torch.cat([roma.rotvec_to_rotmat(y), R[:, len(TORSO_BONES):]], 1)
-    out = _spread(out, _index(sub, SPINE), spine)
-    out = _spread(out, _index(sub, NECK), neck)
-    for s, (collar, child) in ARMS.items():
-        c = sub.index(child)
-        out[:, c] = _chain(out, _index(sub, collar)).transpose(-1, -2) @ kept[s]
-    for s, (pelvis, child) in HIPS.items():
-        p, c = _index(sub, (pelvis, child))
-        out[:, c] = out[:, p].transpose(-1, -2) @ hips[s]
     result = pose.clone()
-    result[:, moved] = roma.rotmat_to_rotvec(out)
+    result[:, torso_bones_moved(names)] = roma.rotmat_to_rotvec(torso_candidates(pose, names, [table], only)[0])
     return result
 
 
@@ -229,4 +242,5 @@ def fit_torso_map(features: np.ndarray, bones: np.ndarray, ridge: float = 1e-3, 
 
 
 __all__ = ["FEATURES", "MAP_NAMES", "TORSO_BONES", "TorsoMap", "TorsoMapError", "apply_torso_map", "fit_torso_map",
-           "load_torso_maps", "shipped_torso_maps", "torso_bones_moved", "torso_features", "torso_maps_json"]
+           "load_torso_maps", "shipped_torso_maps", "torso_bones_moved", "torso_candidates", "torso_features",
+           "torso_maps_json"]
