@@ -167,3 +167,15 @@ def test_torso_map_file_is_validated(tmp_path):
     (tmp_path / "bad.json").write_text("{")
     with pytest.raises(ValueError, match="not readable"):
         T.load_torso_maps(tmp_path / "bad.json")
+
+
+def test_mocap_torso_chunked_with_one_given_shape(anny64):
+    """One shape for all frames ((S,)) over several chunks, and per-frame estimates: chunks give
+    the frames' results as one call does."""
+    body = anny64
+    pose = random_pose(body, 5, 1, bones="all")
+    shape = random_shape(body, 1, 2).double()
+    x = body(pose=pose, shape=shape.expand(5, -1), vertices=False, keypoint_set="kama26").keypoints
+    for s in (shape[0], "estimate"):
+        whole, parts = kama.articulate(x, body=body, shape=s), kama.articulate(x, body=body, shape=s, chunk_size=2)
+        assert torch.allclose(whole.pose, parts.pose, atol=1e-9) and torch.allclose(whole.keypoints, parts.keypoints, atol=1e-9)

@@ -415,7 +415,8 @@ def _articulate(body, plan, keypoint_set, x, c, valid, mode, chunk_size, shape, 
     parts, problems = [], []
     for start in range(0, B, chunk_size):
         sl = slice(start, start + chunk_size)
-        chunk_shape = None if shape_t is None else shape_t[sl]
+        # one shape for every frame ((1, S)) serves every chunk
+        chunk_shape = None if shape_t is None else shape_t if shape_t.shape[0] == 1 else shape_t[sl]
         rest, terms = _rest_for(body, plan, keypoint_set, chunk_shape, bend)
         *part, why = _articulate_chunk(body, plan, keypoint_set, x[sl], c[sl], valid[sl], mode, rest, terms, bend)
         if table is not None:
