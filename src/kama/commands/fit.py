@@ -65,10 +65,11 @@ def add_parser(sub):
                         "checked but cannot be fitted: the fit needs 3D keypoints (see docs/keypoint-format.md)")
     p.add_argument("--keypoint-set", default=None, help="the keypoint set the file must hold (checked)")
     p.add_argument("--twist", default="hinge", choices=A.TWISTS, help=A.TWIST_HELP)
-    p.add_argument("--init", default="fit", choices=("fit", "fit+mean"),
-                   help="the refinement's start: fit (default: the articulation, the paper's method) or fit+mean "
-                        "(also from the pose prior's mean, keeping per frame the lower objective; about 3x the "
-                        "refinement time, more accurate on everyday motion: BENCHMARKS.md)")
+    p.add_argument("--init", default="fit+mean", choices=("fit", "fit+mean"),
+                   help="the refinement's start: fit+mean (default: from the articulation and from the pose "
+                        "prior's mean, keeping per frame the lower objective; never less accurate on the eval sets, "
+                        "up to 3 mm better on mocap, about 3x the refinement time: BENCHMARKS.md \"Torso from the "
+                        "mocap\") or fit (the articulation alone, the paper's method, the faster)")
     p.add_argument("--shape", default=None, choices=("estimate", "estimate-one", "mean"),
                    help="the body's proportions for the articulation: estimate (default: each frame's from its "
                         "segment lengths), estimate-one (one shape for all frames: one person; the default with "
@@ -260,7 +261,7 @@ def fit_chunk(args, data, body, kset, camera, start=0):
 
         k2 = None if data.keypoints2d is None else torch.as_tensor(data.keypoints2d)
         fit = refine(fit, kp, conf, keypoints2d=k2, camera=camera, iterations=_iterations(args),
-                     init=getattr(args, "init", "fit"))
+                     init=getattr(args, "init", "fit+mean"))
         if fit.status is None:
             fit.status = status
     fit.twist, fit.camera, fit.frame_ids = args.twist, camera, None
