@@ -10,6 +10,7 @@ solver: `lm` (Levenberg-Marquardt on the residuals, Jacobians from the kinematic
 from __future__ import annotations
 
 import dataclasses
+import math
 
 from typing import Sequence
 
@@ -160,6 +161,11 @@ def _pick_frames(a: Fit, b: Fit, pick: torch.Tensor, method: str) -> Fit:
 
     fields = {k: choose(getattr(a, k), getattr(b, k)) for k in
               ("pose", "shape", "scale", "translation", "keypoints", "residuals", "target", "confidence")}
+    # the far start can walk a rotation vector past pi (the same rotation as w - 2 pi w / |w|);
+    # the canonical form (angles in [0, pi]) makes equal fits compare equal
+    w = fields["pose"]
+    n = w.norm(dim=-1, keepdim=True)
+    fields["pose"] = torch.where(n > math.pi, w * (1.0 - 2.0 * math.pi / n.clamp_min(1e-12)), w)
     extras = {k: choose(v, b.extras.get(k)) for k, v in a.extras.items()}
     extras["start"] = ["mean" if p else "fit" for p in pick.tolist()]
     return dataclasses.replace(a, method=method, extras=extras, **fields)
