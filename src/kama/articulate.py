@@ -50,8 +50,8 @@ from kama.bodies import SkinnedBody, load_body
 from kama.errors import InputError
 from kama.fit import Fit
 from kama.geometry import minimal_rotation, similarity_fit, swing_twist, weighted_kabsch
-from kama.keypoints import get_keypoint_set
-from kama.rigmaps import HINGES, rig_map
+from kama.keypoints import get_keypoint_set, set_lineage
+from kama.rigmaps import HAND_NEIGHBOUR_WEIGHTS, HINGES, rig_map
 from kama.runtime import torch_threads
 from kama.shape_estimation import estimate_shape
 
@@ -88,6 +88,17 @@ PELVIS_TILT_SHARE = 1.0
 #: the nose, so the thorax (neck keypoint) leans on its shoulders and the pelvis, and the head
 #: (nose keypoint) on its own points. Measured against 1.0 (and nose 0.3, 0; pelvis 0.5, 0.2)
 NEIGHBOUR_WEIGHTS: dict[str, dict[str, dict[str, float]]] = {"kama26": {"neck": {"nose": 0.1}, "nose": {"neck": 0.5}}}
+NEIGHBOUR_WEIGHTS["kama26+hands"] = {**NEIGHBOUR_WEIGHTS["kama26"], **HAND_NEIGHBOUR_WEIGHTS}
+
+
+def _for_set(table: dict, keypoint_set: str, body_name: str | None = None, default=None):
+    """The entry of a per-set table (keyed by set, or by (body, set) with `body_name`) for a
+    keypoint set, else its base set's (an extended set names the same keypoints)."""
+    for name in set_lineage(keypoint_set):
+        key = name if body_name is None else (body_name, name)
+        if key in table:
+            return table[key]
+    return default
 
 # A body whose valid keypoints span more than this (metres) is not a human in metres.
 MAX_SPAN_M = 4.0
@@ -179,16 +190,17 @@ def _plan(body: SkinnedBody, keypoint_set: str) -> _Plan:
         order.extend(children[order[i]])
         i += 1
     active = [0] + sorted({b for entries in drives.values() for b, _ in entries} - {0})
-    hinges = {kp.index(a): (kp.index(b), bend) for a, (b, bend) in HINGES.get(keypoint_set, {}).items()}
+    hinges = {kp.index(a): (kp.index(b), bend) for a, (b, bend) in _for_set(HINGES, keypoint_set, default={}).items()}
     clavicles = {}
-    for kp_name, bone in CLAVICLES.get((body.name, keypoint_set), {}).items():
+    for kp_name, bone in _for_set(CLAVICLES, keypoint_set, body.name, {}).items():
         k = kp.index(kp_name)
         if bone in body.joint_names and kp.parents[k] >= 0 and len(children[k]) == 1:
             clavicles[k] = body.joint_names.index(bone)
     active_bend = [0] + sorted((set(active) | set(clavicles.values())) - {0})
-    pelvis = tuple(kp.index(n) for n in PELVIS[keypoint_set]) if clavicles and keypoint_set in PELVIS else None
+    pelvis_names = _for_set(PELVIS, keypoint_set)
+    pelvis = tuple(kp.index(n) for n in pelvis_names) if clavicles and pelvis_names else None
     drives_bend = {k: list(v) for k, v in drives.items()}
-    for kp_name, bones in SPINE_BEND.get((body.name, keypoint_set), {}).items():
+    for kp_name, bones in _for_set(SPINE_BEND, keypoint_set, body.name, {}).items():
         k = kp.index(kp_name)
         names = {body.joint_names[b] for b, _ in drives[k]}
         if names != set(bones):
@@ -617,7 +629,7 @@ def _walk(plan: _Plan, x, c, valid, mode, rest, bend=False):
 
 def _neighbour_scale(plan: _Plan, nbr, k, K, device, dtype):
     """(n, N) weight multipliers of the neighbourhoods `nbr` of keypoints `k` (NEIGHBOUR_WEIGHTS)."""
-    table = NEIGHBOUR_WEIGHTS.get(plan.keypoint_set, {})
+    table = _for_set(NEIGHBOUR_WEIGHTS, plan.keypoint_set, default={})
     names = get_keypoint_set(plan.keypoint_set).names
     scale = torch.ones(nbr.shape, dtype=dtype)
     for i, kk in enumerate(k.tolist()):

@@ -6,7 +6,10 @@ parent keypoint's; that local rotation is given to the listed bones, split by th
 (fractions of the rotation vector; since poses are world-aligned parent-relative rotations,
 bones chained along one path compose back to the whole rotation: exp(f1 w) exp(f2 w) = exp(w)).
 Every other bone stays at zero rotation and is left to the refinement. Keypoints without
-children (wrists, toes, heels, eyes, ears, head top) drive nothing.
+children (toes, heels, eyes, ears, head top, and kama26's wrists) drive nothing.
+
+kama26+hands gives each wrist three children (pinky, index, thumb): the wrist's Kabsch rotation
+drives the hand bone (anny's wrist.L/R, SMPL's left/right_wrist). Its other rows are kama26's.
 """
 
 from __future__ import annotations
@@ -39,6 +42,19 @@ RIG_MAPS: dict[tuple[str, str], dict[str, dict[str, float]]] = {
         "head": dict(_NECK_HEAD),
         **_limbs_anny(None, None, None, None, None),
     },
+}
+
+RIG_MAPS[("anny", "kama26+hands")] = {
+    **RIG_MAPS[("anny", "kama26")],
+    "left_wrist": {"wrist.L": 1.0},
+    "right_wrist": {"wrist.R": 1.0},
+}
+
+#: Kabsch weights of the members of the wrist's neighbourhood (kama26+hands; used with the
+#: articulation's torso="bend" neighbour weights): the elbow is on the forearm, which does not
+#: turn with the hand, so the hand's rotation rests on the wrist and the three hand points.
+HAND_NEIGHBOUR_WEIGHTS: dict[str, dict[str, float]] = {
+    f"{side}_wrist": {f"{side}_elbow": 0.0} for side in ("left", "right")
 }
 
 # SMPL, SMPL-H and SMPL-X share the first 22 body joints and their names.

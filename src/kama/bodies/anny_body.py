@@ -26,7 +26,7 @@ from kama.bodies.anny_limits import ANNY_LIMITS
 from kama.bodies.base import BodyParts, SkinnedBody
 from kama.cache import cache_dir
 from kama.export import ANNY_TO_KAMA as _ANNY_TO_KAMA
-from kama.keypoints import KAMA26_NAMES, get_keypoint_set
+from kama.keypoints import HAND_NAMES, KAMA26_NAMES, get_keypoint_set
 
 log = logging.getLogger(__name__)
 
@@ -120,7 +120,10 @@ class AnnyBody(SkinnedBody):
         coco = {n: kp.regression_weights[i] for i, n in enumerate(kp.labels)}
         reference = m()  # the mesh at identity deltas: anny's reference pose
         ref_vertices = rot(reference["vertices"][0])
-        regressors = {"kama26": _kama26_regressor(coco, ref_vertices, m)}
+        kama26 = _kama26_regressor(coco, ref_vertices, m)
+        ref_heads = rot(reference["bone_poses"][0, :, :3, 3])
+        hands = _hand_regressor(ref_vertices, ref_heads, list(m.bone_labels))
+        regressors = {"kama26": kama26, "kama26+hands": torch.cat([kama26, hands])}
 
         super().__init__(
             name="anny",
@@ -285,5 +288,31 @@ def _kama26_regressor(coco: dict[str, torch.Tensor], ref_vertices: torch.Tensor,
             row[ids] = 1.0 / len(ids)
         else:  # pragma: no cover - the table and this function are kept in step
             raise KeyError(name)
+        rows.append(row / row.sum())
+    return torch.stack(rows)
+
+
+#: kama26+hands' hand points on anny: the bone whose head (its joint) each one marks. BlazePose's
+#: pinky and index points sit at the knuckles (the MCP joints: the heads of the first phalanges,
+#: finger5-1 and finger2-1) and its thumb point toward the thumb's end (its IP joint, the head of
+#: finger1-3, the last thumb bone).
+HAND_JOINTS = {"pinky": "finger5-1", "index": "finger2-1", "thumb": "finger1-3"}
+#: a hand point is the mean of the reference-mesh vertices within this distance of its joint
+#: (the skin ring around a finger joint; its centroid is within 3 mm of the joint)
+HAND_POINT_RADIUS_M = 0.01
+
+
+def _hand_regressor(ref_vertices: torch.Tensor, ref_heads: torch.Tensor, bone_names: list[str]) -> torch.Tensor:
+    """(6, V) rows of kama26+hands' hand points (HAND_NAMES order), each the mean of the
+    reference-mesh vertices around its joint (HAND_JOINTS), so it is skinned like the finger."""
+    rows = []
+    for name in HAND_NAMES:
+        side, point = name.split("_")
+        joint = ref_heads[bone_names.index(f"{HAND_JOINTS[point]}.{side[0].upper()}")]
+        d = (ref_vertices - joint).norm(dim=-1)
+        radius = HAND_POINT_RADIUS_M
+        while int((d < radius).sum()) < 8:  # a shape with thinner fingers: widen the ring
+            radius *= 1.25
+        row = (d < radius).to(torch.float64)
         rows.append(row / row.sum())
     return torch.stack(rows)

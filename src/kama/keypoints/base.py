@@ -13,6 +13,9 @@ class KeypointSet:
     parents: K parent indices (-1 for roots) forming the tree the articulation walks, or None
         for a set that is only a data convention (it is then converted to a set with a tree).
     description: one line for `kama keypoints`.
+    base: the registered set this one extends (its first names are the base's, in the base's
+        order, with the same tree), or None. Tables keyed by a set (the articulation's torso and
+        hinge tables) fall back to the base's entries, which name the same keypoints.
     """
 
     name: str
@@ -20,6 +23,7 @@ class KeypointSet:
     parents: tuple[int, ...] | None = None
     description: str = ""
     aliases: dict[str, str] = field(default_factory=dict)
+    base: str | None = None
 
     def __post_init__(self) -> None:
         if len(set(self.names)) != len(self.names):
@@ -63,6 +67,13 @@ _REGISTRY: dict[str, KeypointSet] = {}
 def register_keypoint_set(kp_set: KeypointSet, overwrite: bool = False) -> KeypointSet:
     if kp_set.name in _REGISTRY and not overwrite:
         raise ValueError(f"keypoint set {kp_set.name!r} is already registered")
+    if kp_set.base is not None:
+        base = get_keypoint_set(kp_set.base)
+        n = base.num_keypoints
+        if kp_set.names[:n] != base.names or (kp_set.parents or ())[:n] != (base.parents or ()):
+            raise ValueError(
+                f"keypoint set {kp_set.name!r} extends {base.name!r} but does not start with its names and tree"
+            )
     _REGISTRY[kp_set.name] = kp_set
     return kp_set
 
@@ -76,6 +87,17 @@ def get_keypoint_set(name: str | KeypointSet) -> KeypointSet:
         raise KeyError(
             f"unknown keypoint set {name!r}; known sets: {', '.join(sorted(_REGISTRY))}"
         ) from None
+
+
+def set_lineage(name: str | KeypointSet) -> tuple[str, ...]:
+    """The set's name, then its base's, its base's base's, ...: the keys to look a per-set
+    table up by, most specific first."""
+    out = []
+    kp: KeypointSet | None = get_keypoint_set(name)
+    while kp is not None:
+        out.append(kp.name)
+        kp = get_keypoint_set(kp.base) if kp.base is not None else None
+    return tuple(out)
 
 
 def keypoint_sets() -> list[str]:

@@ -10,10 +10,13 @@ Registered sets (names and order as their sources publish them):
 - ``coco18``: OpenPose's COCO model (COCO's 17 points in OpenPose's order, plus its neck).
 - ``blazepose33``: MediaPipe BlazePose 33 landmarks.
 
-Each convention has a table ``kama26 name -> how`` (``_TO_KAMA26``): a source name (copied as
+Each convention has a table ``hub name -> how`` (``_TO_KAMA26``): a source name (copied as
 is), a tuple of source names (their mean, e.g. mid_hip = mean(left_hip, right_hip)), or no entry
-(missing). The reverse direction (kama26 -> convention) is the inverse of the direct entries, so
-``kama26 -> X -> kama26`` reproduces exactly every kama26 point X carries.
+(missing). The hub names are kama26+hands' (kama26 and the six hand points), so conversions
+between any two sets go through them. The reverse direction (kama26 -> convention) is the
+inverse of the direct entries, so ``kama26 -> X -> kama26`` reproduces exactly every kama26 point
+X carries; ``kama26+hands -> kama26`` drops the hand points, ``kama26 -> kama26+hands`` leaves
+them missing.
 
 Decisions worth knowing:
 
@@ -26,8 +29,9 @@ Decisions worth knowing:
   toes and heels are missing from H36M.
 - BlazePose: ``foot_index`` (the tip of the foot) stands for the big toe; neck and mid hip are
   derived; small toes and head top are missing. The eye landmarks used are the eye centres.
+  Its pinky, index and thumb landmarks are kama26+hands' hand points.
 
-Sets without a table whose names are all kama26 names (e.g. ``eval14``) map by name.
+Sets without a table whose names are all hub names (e.g. ``eval14``, kama26+hands) map by name.
 """
 
 from __future__ import annotations
@@ -41,6 +45,8 @@ from kama.keypoints import kama26 as _kama26  # noqa: F401  (registers kama26 be
 from kama.keypoints.base import KeypointSet, get_keypoint_set, register_keypoint_set
 
 _LR = ("left", "right")
+#: the names every conversion goes through (kama26's, then the hand points)
+_HUB_NAMES = frozenset(_kama26.KAMA26_HANDS_NAMES)
 
 COCO17_NAMES = (
     "nose",
@@ -213,6 +219,7 @@ _TO_KAMA26: dict[str, dict[str, str | tuple[str, ...]]] = {
             + [f"{s}_{j}" for s in _LR for j in ("eye", "ear", "shoulder", "elbow", "wrist", "hip", "knee",
                                                    "ankle", "heel")]
         ),
+        **_same(_kama26.HAND_NAMES),
         "left_big_toe": "left_foot_index",
         "right_big_toe": "right_foot_index",
         "neck": _mean("left_shoulder", "right_shoulder"),
@@ -224,8 +231,8 @@ _TO_KAMA26: dict[str, dict[str, str | tuple[str, ...]]] = {
 def register_mapping(set_name: str, to_kama26: dict[str, str | tuple[str, ...]]) -> None:
     """Add (or replace) the kama26 table of a registered keypoint set.
 
-    to_kama26: kama26 name -> a source name (copied) or a tuple of source names (their mean);
-    kama26 names left out are missing. Direct entries must use each source name once, so that the
+    to_kama26: kama26 (or kama26+hands) name -> a source name (copied) or a tuple of source names
+    (their mean); names left out are missing. Direct entries must use each source name once, so that the
     reverse direction is well defined.
     """
     _check_table(set_name, to_kama26)
@@ -235,11 +242,10 @@ def register_mapping(set_name: str, to_kama26: dict[str, str | tuple[str, ...]])
 
 def _check_table(set_name: str, table: dict) -> None:
     src = get_keypoint_set(set_name)
-    kama = get_keypoint_set("kama26")
     direct_sources: dict[str, str] = {}
     for target, how in table.items():
-        if target not in kama.names:
-            raise KeyError(f"mapping for {set_name!r}: {target!r} is not a kama26 keypoint")
+        if target not in _HUB_NAMES:
+            raise KeyError(f"mapping for {set_name!r}: {target!r} is not a kama26 (or kama26+hands) keypoint")
         sources = (how,) if isinstance(how, str) else tuple(how)
         if not sources:
             raise ValueError(f"mapping for {set_name!r}: empty source list for {target!r}")
@@ -258,8 +264,7 @@ def _table(set_name: str) -> dict[str, str | tuple[str, ...]]:
     if set_name in _TO_KAMA26:
         return _TO_KAMA26[set_name]
     kp = get_keypoint_set(set_name)
-    kama = get_keypoint_set("kama26")
-    unknown = [n for n in kp.names if n not in kama.names]
+    unknown = [n for n in kp.names if n not in _HUB_NAMES]
     if unknown:
         raise KeyError(
             f"no mapping between keypoint set {set_name!r} and kama26 (its names {unknown[:5]} are not kama26 "
@@ -307,12 +312,15 @@ class _Plan:
     present: np.ndarray
 
 
-def _entries_to_kama26(source: str) -> list[tuple[tuple[int, float], ...]]:
+def _entries(source: str, target: str) -> list[tuple[tuple[int, float], ...]]:
+    """Each target point as (source index, weight) pairs: the target name's hub name (the inverse
+    of the target's direct entries), then how the source gives that hub name."""
     src = get_keypoint_set(source)
     table = _table(source)
+    hub_of = {how: name for name, how in _table(target).items() if isinstance(how, str)}
     out = []
-    for name in get_keypoint_set("kama26").names:
-        how = table.get(name)
+    for name in get_keypoint_set(target).names:
+        how = table.get(hub_of.get(name))
         if how is None:
             out.append(())
         elif isinstance(how, str):
@@ -322,31 +330,14 @@ def _entries_to_kama26(source: str) -> list[tuple[tuple[int, float], ...]]:
     return out
 
 
-def _entries_from_kama26(target: str) -> list[tuple[tuple[int, float], ...]]:
-    kama = get_keypoint_set("kama26")
-    inverse = {how: k for k, how in _table(target).items() if isinstance(how, str)}
-    return [((kama.names.index(inverse[n]), 1.0),) if n in inverse else () for n in get_keypoint_set(target).names]
-
-
 @functools.lru_cache(maxsize=None)
 def _plan(source: str, target: str) -> _Plan:
     src = get_keypoint_set(source)
     tgt = get_keypoint_set(target)
     if source == target:
         entries = [((k, 1.0),) for k in range(src.num_keypoints)]
-    elif target == "kama26":
-        entries = _entries_to_kama26(source)
-    elif source == "kama26":
-        entries = _entries_from_kama26(target)
     else:
-        # Through kama26: a target point exists when its kama26 point is obtainable from the source.
-        first = _entries_to_kama26(source)
-        entries = []
-        for e in _entries_from_kama26(target):
-            if not e or not first[e[0][0]]:
-                entries.append(())
-            else:
-                entries.append(tuple((i, w * e[0][1]) for i, w in first[e[0][0]]))
+        entries = _entries(source, target)
     width = max([1] + [len(e) for e in entries])
     index = np.zeros((tgt.num_keypoints, width), dtype=np.int64)
     weight = np.zeros((tgt.num_keypoints, width), dtype=np.float64)
@@ -365,7 +356,8 @@ def _plan(source: str, target: str) -> _Plan:
 
 
 def convert(points, confidence=None, source: str = "coco17", target: str = "kama26"):
-    """Convert keypoints between conventions (through kama26 when neither side is kama26).
+    """Convert keypoints between conventions (through kama26+hands' names when neither side is
+    kama26 or kama26+hands).
 
     points: (..., K_src, D) numpy array or torch tensor, D = 2 or 3 (any units).
     confidence: (..., K_src) in [0, 1], or None for all ones.

@@ -7,6 +7,12 @@ Tree for the articulation (method.md section 2): mid_hip is the root; its childr
 and the neck (a multi-child keypoint: Kabsch over hips + neck gives the pelvis rotation); the neck's
 children are the shoulders and the nose (thorax rotation); the nose's children are the eyes, ears
 and head top (head rotation); each ankle's children are the heel and the toes (foot rotation).
+
+kama26+hands: kama26 and, per hand, the three hand points BlazePose reports (pinky, index,
+thumb; BlazePose-33 landmarks 17-22) as children of the wrist, so the wrist becomes a
+multi-child keypoint and Kabsch over wrist + elbow + the hand points gives the hand's rotation.
+On a body, pinky and index sit at the knuckles (the little and index fingers' MCP joints) and
+the thumb at its IP joint, where BlazePose puts them.
 """
 
 from kama.keypoints.base import KeypointSet, register_keypoint_set
@@ -77,6 +83,19 @@ KAMA26 = register_keypoint_set(
             -1 if _PARENT_NAMES[n] is None else KAMA26_NAMES.index(_PARENT_NAMES[n]) for n in KAMA26_NAMES
         ),
         description="kama's 26 keypoints: OpenPose BODY_25 order + head_top (the default)",
+    )
+)
+
+HAND_NAMES = tuple(f"{side}_{p}" for side in ("right", "left") for p in ("pinky", "index", "thumb"))
+KAMA26_HANDS_NAMES = KAMA26_NAMES + HAND_NAMES
+
+KAMA26_HANDS = register_keypoint_set(
+    KeypointSet(
+        name="kama26+hands",
+        names=KAMA26_HANDS_NAMES,
+        parents=KAMA26.parents + tuple(KAMA26_NAMES.index(n.split("_")[0] + "_wrist") for n in HAND_NAMES),
+        description="kama26 + pinky, index and thumb per hand (BlazePose's hand points; turns the wrists)",
+        base="kama26",
     )
 )
 
