@@ -1,0 +1,125 @@
+"""kama26+hands: the wrists' hand points turn the hand bones; conversions; missing hands."""
+
+import math
+
+import numpy as np
+import pytest
+import roma
+import torch
+
+from kama.articulate import articulate
+from kama.keypoints import HAND_NAMES, KAMA26_HANDS_NAMES, KAMA26_NAMES, convert, get_keypoint_set
+from kama.keypoints.conventions import BLAZEPOSE33_NAMES
+
+
+def _hand_pose(body, turns_deg):
+    """Zero pose with the given (J, 3) degrees on named bones."""
+    pose = torch.zeros(1, body.num_joints, 3, dtype=body.dtype)
+    for bone, rv in turns_deg.items():
+        pose[0, body.joint_names.index(bone)] = torch.tensor(rv, dtype=body.dtype) * math.pi / 180
+    return pose
+
+
+def _angle_deg(R):
+    return float(roma.rotmat_to_rotvec(R).norm(dim=-1).max()) * 180 / math.pi
+
+
+def test_set_extends_kama26_with_wrist_children():
+    kp = get_keypoint_set("kama26+hands")
+    assert kp.names[:26] == KAMA26_NAMES and kp.num_keypoints == 32 and kp.base == "kama26"
+    children = kp.children()
+    for side in ("left", "right"):
+        wrist = kp.index(f"{side}_wrist")
+        assert sorted(kp.names[c] for c in children[wrist]) == [f"{side}_{p}" for p in ("index", "pinky", "thumb")]
+    assert get_keypoint_set("kama26").children()[KAMA26_NAMES.index("left_wrist")] == []
+
+
+def test_known_wrist_rotation_is_recovered(anny64):
+    # 35 deg flexion and 15 deg deviation of the left hand, 25 deg of the right about another axis
+    turns = {"wrist.L": (35.0, 0.0, 15.0), "wrist.R": (0.0, 20.0, -15.0)}
+    pose = _hand_pose(anny64, turns)
+    x = anny64(pose=pose, vertices=False, keypoint_set="kama26+hands").keypoints
+    fit = articulate(x, body=anny64, keypoint_set="kama26+hands")
+    rest = articulate(x[:, :26], body=anny64, keypoint_set="kama26")
+    for bone in turns:
+        j = anny64.joint_names.index(bone)
+        R_true = roma.rotvec_to_rotmat(pose[0, j])
+        err = _angle_deg(roma.rotvec_to_rotmat(fit.pose[0, j]).T @ R_true)
+        # kama26's wrist point is skin between forearm and hand (it moves a little with the
+        # hand, and the forearm's direction with it): 6.4 deg left, 2.8 deg right here
+        print(bone, f"{err:.2f} deg")
+        assert err < 7.5, (bone, err)
+        # kama26 leaves the hand at rest: its error is the whole turn
+        assert _angle_deg(roma.rotvec_to_rotmat(rest.pose[0, j]).T @ R_true) > 20.0
+    # every other bone is where kama26 puts it (the hand points change nothing else)
+    others = [j for j, n in enumerate(anny64.joint_names) if not n.startswith("wrist.")]
+    torch.testing.assert_close(fit.pose[0, others], rest.pose[0, others], atol=1e-6, rtol=0)
+
+
+def test_missing_hand_points_fall_back_to_kama26(anny64):
+    g = torch.Generator().manual_seed(3)
+    pose = 0.3 * torch.randn(4, anny64.num_joints, 3, generator=g, dtype=anny64.dtype)
+    x = anny64(pose=pose, vertices=False, keypoint_set="kama26+hands").keypoints
+    c = torch.ones(4, 32, dtype=x.dtype)
+    c[:, 26:] = 0.0  # no hand seen
+    c[1, 26:29] = 1.0  # frame 1: the right hand only
+    fit = articulate(x, c, body=anny64, keypoint_set="kama26+hands")
+    base = articulate(x[:, :26], body=anny64, keypoint_set="kama26")
+    keep = [0, 2, 3]
+    torch.testing.assert_close(fit.pose[keep], base.pose[keep], atol=1e-9, rtol=0)
+    torch.testing.assert_close(fit.translation[keep], base.translation[keep], atol=1e-9, rtol=0)
+    left, right = anny64.joint_names.index("wrist.L"), anny64.joint_names.index("wrist.R")
+    assert float(fit.pose[1, left].norm()) == 0.0 and float(fit.pose[1, right].norm()) > 0.05
+
+
+def test_converts_to_kama26_exactly_and_from_blazepose():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(3, 32, 3))
+    c = rng.uniform(0.1, 1.0, size=(3, 32))
+    out, conf = convert(x, c, source="kama26+hands", target="kama26")
+    np.testing.assert_array_equal(out, x[:, :26])
+    np.testing.assert_array_equal(conf, c[:, :26])
+    back, bconf = convert(out, conf, source="kama26", target="kama26+hands")
+    np.testing.assert_array_equal(back[:, :26], x[:, :26])
+    assert np.isnan(back[:, 26:]).all() and (bconf[:, 26:] == 0).all()
+    # BlazePose: landmarks 17-22 are the hand points; everything kama26 gets is unchanged
+    b = rng.normal(size=(2, 33, 3))
+    v = rng.uniform(0.1, 1.0, size=(2, 33))
+    hands, hconf = convert(b, v, source="blazepose33", target="kama26+hands")
+    plain, pconf = convert(b, v, source="blazepose33", target="kama26")
+    np.testing.assert_array_equal(hands[:, :26], plain)
+    np.testing.assert_array_equal(hconf[:, :26], pconf)
+    for name in HAND_NAMES:
+        i = BLAZEPOSE33_NAMES.index(name)
+        assert 17 <= i <= 22
+        np.testing.assert_array_equal(hands[:, KAMA26_HANDS_NAMES.index(name)], b[:, i])
+        np.testing.assert_array_equal(hconf[:, KAMA26_HANDS_NAMES.index(name)], v[:, i])
+    # and through the hub to another convention: coco17 from kama26+hands
+    coco, _ = convert(x, c, source="kama26+hands", target="coco17")
+    coco_direct, _ = convert(x[:, :26], c[:, :26], source="kama26", target="coco17")
+    np.testing.assert_array_equal(coco, coco_direct)
+
+
+def test_unknown_names_error_clearly(anny32):
+    with pytest.raises(KeyError, match="unknown keypoint set 'kama26\\+hand'"):
+        get_keypoint_set("kama26+hand")
+    with pytest.raises(KeyError, match="unknown keypoint 'left_middle' in set 'kama26\\+hands'"):
+        get_keypoint_set("kama26+hands").index("left_middle")
+    with pytest.raises(KeyError, match="unknown keypoint set"):
+        convert(np.zeros((32, 3)), source="kama26+hands", target="kama26+feet")
+    with pytest.raises(ValueError, match=r"\(\.\.\., 32, 2 or 3\)"):
+        convert(np.zeros((26, 3)), source="kama26+hands", target="kama26")
+
+
+def test_hand_points_sit_at_the_knuckles_and_thumb(anny32):
+    kp = anny32(vertices=False, keypoint_set="kama26+hands").keypoints[0].double()
+    joints = anny32(vertices=False, keypoint_set=None).joints[0].double()
+    n = anny32.joint_names
+    for side, s in (("left", "L"), ("right", "R")):
+        for point, bone in (("pinky", "finger5-1"), ("index", "finger2-1"), ("thumb", "finger1-3")):
+            d = float((kp[KAMA26_HANDS_NAMES.index(f"{side}_{point}")] - joints[n.index(f"{bone}.{s}")]).norm())
+            assert d < 0.006, (side, point, d)
+        # the hand points are several centimetres from the wrist, the thumb's on its own side
+        wrist = kp[KAMA26_NAMES.index(f"{side}_wrist")]
+        for point in ("pinky", "index", "thumb"):
+            assert 0.06 < float((kp[KAMA26_HANDS_NAMES.index(f"{side}_{point}")] - wrist).norm()) < 0.13
