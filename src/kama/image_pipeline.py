@@ -43,7 +43,7 @@ from kama.bodies import load_body
 from kama.detect import BLAZEPOSE33_NAMES, detect, exif_focal_px, load_image
 from kama.detect import correction as C
 from kama.detect.people import detect_people, separate
-from kama.keypoints import get_keypoint_set
+from kama.keypoints import HAND_NAMES, get_keypoint_set
 from kama.keypoints.conventions import convert
 from kama.refine import refine as refine_fit
 from kama.render import draw_keypoints, edges_from_parents, render_mask, render_mesh, render_side_view
@@ -153,8 +153,9 @@ def resolve_intrinsics(width: int, height: int, path=None, focal=None, camera=No
     return K, source
 
 
-def place_keypoints(landmarks3d, landmarks2d, visibility, intrinsics: Intrinsics, correction="default"):
-    """BlazePose landmarks -> camera-space kama26 keypoints.
+def place_keypoints(landmarks3d, landmarks2d, visibility, intrinsics: Intrinsics, correction="default",
+                    hands: bool = False):
+    """BlazePose landmarks -> camera-space kama26 (or kama26+hands) keypoints.
 
     The translation comes from the detector's own landmarks (3D root-relative + 2D, consistent
     pairs); the correction then moves points in 3D and the 2D targets move by the projection of
@@ -166,9 +167,11 @@ def place_keypoints(landmarks3d, landmarks2d, visibility, intrinsics: Intrinsics
         intrinsics: the camera.
         correction: "default" (the shipped one), a kama.detect.correction.Correction, or None
             for the plain mapping (head top and small toes missing).
+        hands: also the six hand points of kama26+hands (kama.detect.correction.hand_points:
+            BlazePose's pinky, index, thumb hung from the placed wrists; confidence = visibility).
     Returns:
-        points3d (26, 3) metres camera space (NaN = missing), points2d (26, 2) pixels,
-        confidence (26,), translation (3,) metres.
+        points3d (K, 3) metres camera space (NaN = missing), points2d (K, 2) pixels,
+        confidence (K,), translation (3,) metres; K = 26, or 32 with `hands`.
     """
     P3 = np.asarray(landmarks3d, dtype=np.float64)
     P2 = np.asarray(landmarks2d, dtype=np.float64)
@@ -184,7 +187,7 @@ def place_keypoints(landmarks3d, landmarks2d, visibility, intrinsics: Intrinsics
         conf = C.plain_confidence(vis[None])[0]
 
         p2, _ = convert(P2, vis, source="blazepose33", target="kama26")
-        return p3 + t, p2, conf, t
+        return _with_hands(P3 + t, P2, vis, p3 + t, p2, conf, hands) + (t,)
     corr = C.default_correction() if isinstance(correction, str) and correction == "default" else correction
     ident = C.identity_correction()
     stand3 = ident.apply(P3)  # the plain mapping with stand-ins for head top / small toes
@@ -196,7 +199,19 @@ def place_keypoints(landmarks3d, landmarks2d, visibility, intrinsics: Intrinsics
     moved = project(torch.as_tensor(p3), K).numpy() - project(torch.as_tensor(stand3 + t), K).numpy()
     p2 = stand2 + moved
     conf = corr.confidence(vis)
-    return p3, p2, conf, t
+    return _with_hands(P3 + t, P2, vis, p3, p2, conf, hands) + (t,)
+
+
+_WRISTS = [get_keypoint_set("kama26").index(n) for n in ("right_wrist", "left_wrist")]
+
+
+def _with_hands(P3, P2, vis, p3, p2, conf, hands: bool):
+    """The kama26 points, followed with `hands` by the hand points (same frames)."""
+    if not hands:
+        return p3, p2, conf
+    h3, hc = C.hand_points(P3, vis, p3[_WRISTS])
+    h2, _ = C.hand_points(P2, vis, p2[_WRISTS])
+    return np.concatenate([p3, h3]), np.concatenate([p2, h2]), np.concatenate([conf, hc])
 
 
 def _another_person(image: np.ndarray, points2d: np.ndarray, conf: np.ndarray) -> bool:
@@ -239,6 +254,7 @@ def fit_image(
     correction="default",
     check_people: bool = True,
     threads: int | None = 1,
+    hands: bool = True,
 ) -> ImageResult:
     """Fit a body mesh to the most prominent person in a photo (MediaPipe's single-person
     graph; `fit_people` fits everyone).
@@ -253,6 +269,8 @@ def fit_image(
         device: torch device.
         correction: "default", a Correction, or None (plain BlazePose -> kama26 mapping).
         check_people: look for a second person (one more detection) and add a note if found.
+        hands: fit kama26+hands (BlazePose's pinky, index and thumb turn the hands; BENCHMARKS.md
+            "Hands") on bodies that have it; False: kama26, the hands stay at rest.
         threads: torch CPU threads for the articulation and refinement (restored afterwards).
             One body means tiny tensors, where thread hand-offs cost more than they save:
             measured 24 ms per refinement step on 1 thread vs 190 ms on 2 on this busy 2-core
@@ -283,7 +301,7 @@ def fit_image(
         raise ValueError(f"no person found in {path}")
 
     t0 = time.perf_counter()
-    p3, p2, conf, _ = place_keypoints(det.landmarks3d, det.landmarks2d, det.visibility, K, correction)
+    p3, p2, conf, _ = place_keypoints(det.landmarks3d, det.landmarks2d, det.visibility, K, correction, hands=hands)
     timings["keypoints"] = (time.perf_counter() - t0) * 1000
     low = [n for n, c in zip(_names(), conf) if c < CONFIDENT]
     if low:
@@ -300,6 +318,8 @@ def fit_image(
 
     with torch_threads(threads if str(device) == "cpu" else None):
         fit, final = _fit_body(body, model_path, device, p3, p2, conf, K, refine, iterations, timings)
+    n = fit.keypoints.shape[-2]  # 26 where the body has no kama26+hands
+    p3, p2, conf = p3[:n], p2[:n], conf[:n]
     return ImageResult(
         fit=final, articulated=fit, intrinsics=K, intrinsics_source=source, detection=det,
         keypoints3d=p3, keypoints2d=p2, confidence=conf, image=image, path=str(path),
@@ -312,9 +332,12 @@ def _fit_body(body, model_path, device, p3, p2, conf, K, refine, iterations, tim
     t0 = time.perf_counter()
     b = body if not isinstance(body, str) else load_body(body, path=model_path, device=device)
     dtype = b.dtype
+    keypoint_set = "kama26+hands" if p3.shape[-2] == 32 and b.can_articulate("kama26+hands") else "kama26"
+    n = get_keypoint_set(keypoint_set).num_keypoints
+    p3, p2, conf = p3[..., :n, :], p2[..., :n, :], conf[..., :n]
     X = torch.as_tensor(np.nan_to_num(p3), dtype=dtype, device=b.device)
     c = torch.as_tensor(np.where(np.isfinite(p3).all(-1), conf, 0.0), dtype=dtype, device=b.device)
-    fit = articulate(X, c, body=b)
+    fit = articulate(X, c, body=b, keypoint_set=keypoint_set)
     timings["articulate"] = (time.perf_counter() - t0) * 1000
 
     final = fit
@@ -349,7 +372,7 @@ def render_views(result: ImageResult, side_size: int = 512,
     if "side" in parts:
         views["side"] = render_side_view(verts, faces, size=side_size or 512)
     if "keypoints" in parts:
-        edges = edges_from_parents(get_keypoint_set("kama26").parents)
+        edges = edges_from_parents(get_keypoint_set(result.fit.keypoint_set).parents)
         uv = project(result.fit.keypoints[0].detach().cpu().double(), K).numpy()
         # detections in red with the skeleton; the fitted mesh's keypoints as smaller blue dots
         img = draw_keypoints(result.image, result.keypoints2d, result.confidence, edges=edges, threshold=0.0)
@@ -447,11 +470,15 @@ def unseen_keypoints(points2d: np.ndarray, confidence: np.ndarray, width: int, h
     return out
 
 
-def _foreign_kama26(foreign33: np.ndarray) -> np.ndarray:
-    """kama26 keypoints built from a foreign BlazePose landmark (any input of its map)."""
+def _foreign_kama26(foreign33: np.ndarray, hands: bool = False) -> np.ndarray:
+    """kama26 keypoints built from a foreign BlazePose landmark (any input of its map), and with
+    `hands` the hand points (their own landmark)."""
     ident = C.identity_correction()
     idx = np.where(ident.mask, ident.inputs, -1)
-    return np.array([bool(foreign33[row[row >= 0]].any()) for row in idx])
+    out = np.array([bool(foreign33[row[row >= 0]].any()) for row in idx])
+    if hands:
+        out = np.concatenate([out, [bool(foreign33[BLAZEPOSE33_NAMES.index(n)]) for n in HAND_NAMES]])
+    return out
 
 
 def fit_people(
@@ -467,6 +494,7 @@ def fit_people(
     max_people: int | None = None,
     person: int | None = None,
     threads: int | None = 1,
+    hands: bool = True,
 ) -> SceneResult:
     """Fit a body mesh to every person in a photo, all in the photo's camera space.
 
@@ -523,10 +551,10 @@ def fit_people(
 
     t0 = time.perf_counter()
     P3, P2, CONF, extras = [], [], [], []
-    names = _names()
+    names = get_keypoint_set("kama26+hands" if hands else "kama26").names
     for det in order:
-        p3, p2, conf, _ = place_keypoints(det.landmarks3d, det.landmarks2d, det.visibility, K, correction)
-        foreign = _foreign_kama26(det.foreign) if det.foreign is not None and det.foreign.any() else None
+        p3, p2, conf, _ = place_keypoints(det.landmarks3d, det.landmarks2d, det.visibility, K, correction, hands=hands)
+        foreign = _foreign_kama26(det.foreign, hands) if det.foreign is not None and det.foreign.any() else None
         unseen = unseen_keypoints(p2, conf, W, H, foreign)
         conf = conf.copy()
         for k in unseen:
@@ -539,9 +567,11 @@ def fit_people(
     P3, P2, CONF = np.stack(P3), np.stack(P2), np.stack(CONF)
     with torch_threads(threads if str(device) == "cpu" else None):
         fit, final = _fit_body(body, model_path, device, P3, P2, CONF, K, refine, iterations, timings)
+    n = fit.keypoints.shape[-2]  # 26 where the body has no kama26+hands
+    P3, P2, CONF = P3[:, :n], P2[:, :n], CONF[:, :n]
     results = []
     for i, det in enumerate(order):
-        unseen = extras[i]
+        unseen = {k: why for k, why in extras[i].items() if k < n}
         pnotes = []
         groups: dict[str, list[str]] = {}
         for k, why in unseen.items():
@@ -575,7 +605,7 @@ def _part_faces(result: ImageResult, verts: np.ndarray | None = None) -> tuple[n
     nearest (in 3D) to a fitted keypoint that was not seen in the photo. verts: the fit's (V, 3)
     vertices when already computed."""
     faces = np.asarray(result.fit.body.faces.cpu() if hasattr(result.fit.body.faces, "cpu") else result.fit.body.faces)
-    bad = np.array([n in result.unseen for n in _names()])
+    bad = np.array([n in result.unseen for n in get_keypoint_set(result.fit.keypoint_set).names])
     if not bad.any():
         return faces, faces[:0]
     if verts is None:
@@ -617,10 +647,11 @@ def render_scene(scene: SceneResult, alpha: float = 0.6) -> dict[str, np.ndarray
         canvas = np.where(mask[..., None], (1.0 - alpha) * canvas + alpha * shade, canvas)
         masks[i] = mask
     overlay = np.clip(np.rint(canvas), 0, 255).astype(np.uint8)
-    edges = edges_from_parents(get_keypoint_set("kama26").parents)
     kimg = scene.image
     for i, r in enumerate(scene.people):
-        shown = np.where([n in r.unseen for n in _names()], 0.0, r.confidence)
+        kp_set = get_keypoint_set(r.fit.keypoint_set)
+        edges = edges_from_parents(kp_set.parents)
+        shown = np.where([n in r.unseen for n in kp_set.names], 0.0, r.confidence)
         kimg = draw_keypoints(kimg, r.keypoints2d, shown, edges=edges, threshold=0.0,
                               color=tuple(int(255 * c) for c in PERSON_COLOURS[i % len(PERSON_COLOURS)]))
     scene.timings_ms["render"] = (time.perf_counter() - t0) * 1000

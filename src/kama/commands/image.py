@@ -58,6 +58,8 @@ def add_parser(sub):
     p.add_argument("--person", type=A.non_negative_int, default=None,
                    help="fit only this person: index in the largest-first order (0 = the most prominent)")
     A.add_refine(p)
+    p.add_argument("--no-hands", action="store_true",
+                   help="fit kama26 only (the hands stay at rest) instead of kama26+hands")
     p.add_argument("--no-correction", action="store_true",
                    help="copy BlazePose landmarks onto kama26 without the learned correction")
     p.add_argument("--body", default="anny", help="body model (see `kama bodies`)")
@@ -103,7 +105,7 @@ def write_outputs(result, views: dict, folder: pathlib.Path, metrics: dict | Non
     data = KeypointData(
         keypoints=np.asarray(result.keypoints3d)[None],
         confidence=np.where(np.isfinite(result.keypoints3d).all(-1), result.confidence, 0.0)[None],
-        keypoint_set="kama26",
+        keypoint_set=result.articulated.keypoint_set,
         keypoints2d=np.asarray(result.keypoints2d)[None],
         camera=CameraIntrinsics(K.fx, K.fy, K.cx, K.cy, K.width, K.height),
         frame_ids=[pathlib.Path(result.path).name],
@@ -141,6 +143,7 @@ def run(args) -> int:
         args.image, focal=args.focal, camera=camera or None, refine=args.refine,
         iterations=args.iterations, body=args.body, device=args.device, model_path=args.model_path,
         correction=None if args.no_correction else "default", max_people=args.max_people, person=args.person,
+        hands=not args.no_hands,
     )
     pictures = render_scene(scene)
     metrics = [alignment_metrics(r, mask=pictures["masks"][i]) for i, r in enumerate(scene.people)]

@@ -20,6 +20,10 @@ The coefficients shipped in kama/data/blazepose_kama26_correction.npz were fitte
 renders of random anny bodies detected by BlazePose itself (`synthetic_detections`); the script
 scripts/make_blazepose_correction.py regenerates them and prints the held-out errors quoted in
 BENCHMARKS.md ("Image front end"). All arrays are numpy, batched over a leading axis B.
+
+The hand points of kama26+hands (`hand_points`) are not learned: each is BlazePose's own pinky,
+index or thumb landmark moved by the offset from BlazePose's wrist to the corrected wrist, so the
+hand keeps the shape and turn BlazePose sees and hangs from the wrist the articulation fits.
 """
 
 from __future__ import annotations
@@ -32,7 +36,7 @@ import numpy as np
 
 from kama.detect.blazepose import BLAZEPOSE33_NAMES
 from kama.io import atomic_path
-from kama.keypoints import get_keypoint_set
+from kama.keypoints import HAND_NAMES, get_keypoint_set
 from kama.keypoints.conventions import convert
 
 log = logging.getLogger(__name__)
@@ -400,3 +404,28 @@ def align_targets(keypoints: np.ndarray, plain: np.ndarray) -> np.ndarray:
     c_true = (np.nan_to_num(keypoints) * w).sum(1) / w.sum(1)
     c_plain = (np.nan_to_num(plain) * w).sum(1) / w.sum(1)
     return keypoints - c_true[:, None] + c_plain[:, None]
+
+
+def hand_points(landmarks: np.ndarray, visibility: np.ndarray, wrists: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """kama26+hands' six hand points (HAND_NAMES order) from BlazePose's hand landmarks.
+
+    Args:
+        landmarks: (..., 33, D) BlazePose landmarks (D = 3: metres, D = 2: pixels).
+        visibility: (..., 33) in [0, 1].
+        wrists: (..., 2, D) the (corrected) kama26 right and left wrists in the same frame.
+    Returns:
+        points (..., 6, D): each hand landmark plus (kama26 wrist - BlazePose wrist) of its side;
+        confidence (..., 6): the landmark's visibility (NaN points get 0).
+    """
+    P = np.asarray(landmarks, dtype=np.float64)
+    vis = np.asarray(visibility, dtype=np.float64)
+    W = np.asarray(wrists, dtype=np.float64)
+    if P.shape[-2] != 33 or vis.shape != P.shape[:-1] or W.shape != P.shape[:-2] + (2, P.shape[-1]):
+        raise ValueError(f"need landmarks (..., 33, D), visibility (..., 33), wrists (..., 2, D); got "
+                         f"{P.shape}, {vis.shape}, {W.shape}")
+    side = [0 if n.startswith("right") else 1 for n in HAND_NAMES]
+    own = P[..., [_L[f"{('right', 'left')[s]}_wrist"] for s in side], :]
+    hand = P[..., [_L[n] for n in HAND_NAMES], :] + (W[..., side, :] - own)
+    conf = vis[..., [_L[n] for n in HAND_NAMES]]
+    conf = np.where(np.isfinite(hand).all(-1), conf, 0.0)
+    return hand, conf
