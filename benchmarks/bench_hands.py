@@ -29,8 +29,8 @@ from kama.articulate import articulate
 from kama.bodies import load_body
 from kama.eval.data import make_test_set
 from kama.eval.metrics import mpve, pa_mpjpe
-from kama.eval.noise import apply_noise, project_points
-from kama.keypoints import EVAL14_INDICES, KAMA26_HANDS_NAMES
+from kama.eval.noise import apply_noise
+from kama.keypoints import EVAL14_INDICES
 from kama.refine import refine
 
 from common import machine
@@ -45,15 +45,12 @@ def hand_vertices(body) -> torch.Tensor:
     return torch.nonzero(hand[dominant.cpu()]).squeeze(1)
 
 
-def noisy(ts, kp3, level: str, seed: int = 0):
-    """The keypoints through noise `level` (offsets, 3D, 2D and confidences as in `kama eval`)."""
-    cam = ts.camera.to(torch.float64)
-    K = torch.zeros(cam.shape[0], 3, 3, dtype=torch.float64)
-    K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2], K[:, 2, 2] = cam[:, 0], cam[:, 1], cam[:, 2], cam[:, 3], 1.0
-    kp2 = project_points(kp3.to(torch.float64), K).to(kp3.dtype)
+def noisy(ts, level: str, seed: int = 0):
+    """A kama26+hands test set's keypoints through noise `level` (offsets, 3D, 2D and
+    confidences as in `kama eval`; the hand points get the default offset magnitudes)."""
     g = torch.Generator().manual_seed(zlib.crc32(f"hands:{ts.name}:{ts.seed}:{level}:{seed}".encode()))
-    return apply_noise(kp3, kp2, intrinsics=ts.cameras, level=level, generator=g,
-                       keypoint_names=KAMA26_HANDS_NAMES, root_rotation=ts.root_rotation)
+    return apply_noise(ts.keypoints3d, ts.keypoints2d, intrinsics=ts.cameras, level=level, generator=g,
+                       root_rotation=ts.root_rotation)
 
 
 def scores(body, fit_params, ts, hands_idx, wrists) -> dict:
@@ -65,7 +62,7 @@ def scores(body, fit_params, ts, hands_idx, wrists) -> dict:
     G = body.global_rotations(roma.rotvec_to_rotmat(pose.double()))[:, wrists]
     Gt = body.global_rotations(roma.rotvec_to_rotmat(ts.pose.to(pose.device).double()))[:, wrists]
     ang = roma.rotmat_to_rotvec(G.transpose(-1, -2) @ Gt).norm(dim=-1) * 180 / math.pi
-    ev = list(EVAL14_INDICES)
+    ev = list(EVAL14_INDICES)  # kama26's first columns are the same in kama26+hands
     return {
         "hand_deg": float(ang.mean()),
         "hand_mpve": float(mpve(v[:, hands_idx], gv[:, hands_idx], root, groot).mean()),
@@ -91,12 +88,9 @@ def main() -> None:
     print("| set | noise | method | keypoints | hand_deg | hand_mpve | mpve | pa_mpjpe | s |")
     print("|---|---|---|---|---|---|---|---|---|")
     for name in args.sets:
-        ts = make_test_set(name, args.size, seed=0, body=body)
-        with torch.no_grad():
-            kp = body(pose=ts.pose, shape=ts.shape, translation=ts.translation, vertices=False,
-                      keypoint_set="kama26+hands").keypoints
+        ts = make_test_set(name, args.size, seed=0, body=body, keypoint_set="kama26+hands")
         for level in args.levels:
-            x3, x2, c = noisy(ts, kp, level)
+            x3, x2, c = noisy(ts, level)
             for ks, K in (("kama26", 26), ("kama26+hands", 32)):
                 t0 = time.perf_counter()
                 fit = articulate(x3[:, :K], c[:, :K], body=body, keypoint_set=ks)

@@ -123,3 +123,27 @@ def test_hand_points_sit_at_the_knuckles_and_thumb(anny32):
         wrist = kp[KAMA26_NAMES.index(f"{side}_wrist")]
         for point in ("pinky", "index", "thumb"):
             assert 0.06 < float((kp[KAMA26_HANDS_NAMES.index(f"{side}_{point}")] - wrist).norm()) < 0.13
+
+
+def test_smplh_has_the_set_and_turns_its_hands(tmp_path):
+    import pathlib
+    import sys
+
+    sys.path.insert(0, str(pathlib.Path(__file__).parent))
+    import smpl_synthetic as synth
+    from kama.bodies.smpl import SMPLBody
+
+    synth.write_npz(tmp_path / "h.npz", synth.make_humanoid_arrays("smplh", seed=2))
+    body = SMPLBody(tmp_path / "h.npz", kind="smplh", dtype=torch.float64)
+    assert "kama26+hands" in body.keypoint_sets and body.can_articulate("kama26+hands")
+    pose = _hand_pose(body, {"left_wrist": (0.0, 0.0, 30.0), "right_wrist": (25.0, 0.0, 0.0)})
+    out = body(pose=pose, vertices=False, keypoint_set="kama26+hands")
+    # the hand points are the finger joints' J_regressor rows on the posed mesh
+    joints = body(pose=pose, vertices=False, keypoint_set=None).joints[0]
+    np.testing.assert_allclose(out.keypoints[0, KAMA26_HANDS_NAMES.index("left_index")],
+                               joints[body.joint_names.index("left_index1")], atol=0.01)
+    fit = articulate(out.keypoints, body=body, keypoint_set="kama26+hands")
+    for bone in ("left_wrist", "right_wrist"):
+        j = body.joint_names.index(bone)
+        err = _angle_deg(roma.rotvec_to_rotmat(fit.pose[0, j]).T @ roma.rotvec_to_rotmat(pose[0, j]))
+        assert err < 5.0, (bone, err)

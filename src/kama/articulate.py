@@ -89,6 +89,8 @@ PELVIS_TILT_SHARE = 1.0
 #: (nose keypoint) on its own points. Measured against 1.0 (and nose 0.3, 0; pelvis 0.5, 0.2)
 NEIGHBOUR_WEIGHTS: dict[str, dict[str, dict[str, float]]] = {"kama26": {"neck": {"nose": 0.1}, "nose": {"neck": 0.5}}}
 NEIGHBOUR_WEIGHTS["kama26+hands"] = {**NEIGHBOUR_WEIGHTS["kama26"], **HAND_NEIGHBOUR_WEIGHTS}
+#: the neighbour weights of the rigid torso (and of bodies without the bending one): the hands'
+RIGID_NEIGHBOUR_WEIGHTS: dict[str, dict[str, dict[str, float]]] = {"kama26+hands": dict(HAND_NEIGHBOUR_WEIGHTS)}
 
 
 def _for_set(table: dict, keypoint_set: str, body_name: str | None = None, default=None):
@@ -605,7 +607,7 @@ def _walk(plan: _Plan, x, c, valid, mode, rest, bend=False):
             k, nbr, p = lev.multi_k.to(device), lev.multi_nbr.to(device), lev.multi_parent.to(device)
             kids = lev.multi_kids.to(device)
             Gp, Gp_raw = G_final[:, p], G_raw[:, p]
-            w_nbr = cp[:, nbr] * _neighbour_scale(plan, nbr, k, K, device, dtype) if bend else cp[:, nbr]
+            w_nbr = cp[:, nbr] * _neighbour_scale(plan, nbr, k, K, device, dtype, bend)
             theta, rank_ok = weighted_kabsch(rest[:, nbr].expand(B, -1, -1, 3), xp[:, nbr], w_nbr)
             if bend and plan.pelvis is not None and PELVIS_TILT_SHARE != 1.0 and plan.pelvis[0] in lev.multi_k.tolist():
                 i = lev.multi_k.tolist().index(plan.pelvis[0])
@@ -627,9 +629,10 @@ def _walk(plan: _Plan, x, c, valid, mode, rest, bend=False):
     return L, L_clav
 
 
-def _neighbour_scale(plan: _Plan, nbr, k, K, device, dtype):
-    """(n, N) weight multipliers of the neighbourhoods `nbr` of keypoints `k` (NEIGHBOUR_WEIGHTS)."""
-    table = _for_set(NEIGHBOUR_WEIGHTS, plan.keypoint_set, default={})
+def _neighbour_scale(plan: _Plan, nbr, k, K, device, dtype, bend: bool = True):
+    """(n, N) weight multipliers of the neighbourhoods `nbr` of keypoints `k` (NEIGHBOUR_WEIGHTS
+    with `bend`, else RIGID_NEIGHBOUR_WEIGHTS)."""
+    table = _for_set(NEIGHBOUR_WEIGHTS if bend else RIGID_NEIGHBOUR_WEIGHTS, plan.keypoint_set, default={})
     names = get_keypoint_set(plan.keypoint_set).names
     scale = torch.ones(nbr.shape, dtype=dtype)
     for i, kk in enumerate(k.tolist()):
@@ -695,8 +698,7 @@ def _walk_fast(plan: _Plan, x, c, valid, mode, rest, bend=False):
     source = _take(rest, nbr)
     source = source - source.mean(-2, keepdim=True)  # near its centroid: float32 sums keep their digits
     w_nbr = _take(cp, nbr)
-    if bend:
-        w_nbr = w_nbr * _neighbour_scale(plan, nbr, fp["multi_k"], K, device, dtype)
+    w_nbr = w_nbr * _neighbour_scale(plan, nbr, fp["multi_k"], K, device, dtype, bend)
     theta, rank_ok = kabsch(source, _take(xp, nbr), w_nbr)  # source broadcasts over frames
     G = torch.eye(3, dtype=dtype, device=device).repeat(B, K + 1, 1, 1)
     if bend and plan.pelvis is not None and PELVIS_TILT_SHARE != 1.0:

@@ -50,9 +50,11 @@ RIG_MAPS[("anny", "kama26+hands")] = {
     "right_wrist": {"wrist.R": 1.0},
 }
 
-#: Kabsch weights of the members of the wrist's neighbourhood (kama26+hands; used with the
-#: articulation's torso="bend" neighbour weights): the elbow is on the forearm, which does not
-#: turn with the hand, so the hand's rotation rests on the wrist and the three hand points.
+#: Kabsch weights of the members of the wrist's neighbourhood (kama26+hands; the articulation
+#: adds them to its neighbour weights, for either torso): the elbow is on the forearm, which does
+#: not turn with the hand, so the hand's rotation rests on the wrist and the three hand points.
+#: Measured (BENCHMARKS.md "Hands"): elbow 0 recovers exact hands' rotation to 2 deg, elbow 0.25
+#: or more costs 6-8 deg there for 1-3 mm less hand error under medium noise after refinement.
 HAND_NEIGHBOUR_WEIGHTS: dict[str, dict[str, float]] = {
     f"{side}_wrist": {f"{side}_elbow": 0.0} for side in ("left", "right")
 }
@@ -82,6 +84,11 @@ for _side in ("left", "right"):
 for _family in ("smpl", "smplh", "smplx"):
     RIG_MAPS[(_family, "kama26")] = _SMPL_KAMA26
     RIG_MAPS[(_family, "smpl24")] = _SMPL24
+# SMPL-H and SMPL-X have the finger joints behind kama26+hands' hand points (SMPL has none)
+for _family in ("smplh", "smplx"):
+    RIG_MAPS[(_family, "kama26+hands")] = {
+        **_SMPL_KAMA26, "left_wrist": {"left_wrist": 1.0}, "right_wrist": {"right_wrist": 1.0},
+    }
 
 
 # Hinge joints, for twist="hinge": keypoint k (shoulder, hip) -> (its child, the hinge: elbow,

@@ -237,7 +237,8 @@ class SMPLBody(SkinnedBody):
 
     Pose: (B, J, 3) parent-relative axis-angle in the kama frame (J = 24 / 52 / 55; convert SMPL
     poses with `smpl_to_kama`). Shape: (B, num_betas) betas, mean 0, unbounded.
-    Keypoint sets: "kama26" and "smpl24" (see `kama.keypoints.smpl_joints`).
+    Keypoint sets: "kama26" and "smpl24", and "kama26+hands" on SMPL-H / SMPL-X (see
+    `kama.keypoints.smpl_joints`).
     """
 
     def __init__(
@@ -280,7 +281,7 @@ class SMPLBody(SkinnedBody):
             shape_mean=torch.zeros(S, dtype=torch.float64),
             shape_bounds=None,
             # smpl24 is the posed joints themselves (exact), not J_regressor on posed vertices
-            regressors={"kama26": t(smpl_family_regressors(kind, d.J_regressor)["kama26"])},
+            regressors={name: t(W) for name, W in smpl_family_regressors(kind, d.J_regressor).items() if name != "smpl24"},
             joint_sets={"smpl24": [JOINT_NAMES[kind][r] for r in SMPL24_ROWS[kind]]},
             pose_dirs=pose_dirs,
             parts=smpl_parts(kind, pose_prior),

@@ -80,20 +80,21 @@ def _generator(name: str, seed: int) -> torch.Generator:
     return torch.Generator().manual_seed((int(seed) * 1_000_003 + zlib.crc32(name.encode())) % (2**63))
 
 
-def ground_truth(body: SkinnedBody, pose, shape, translation, chunk_size: int = 64):
+def ground_truth(body: SkinnedBody, pose, shape, translation, chunk_size: int = 64, keypoint_set: str = "kama26"):
     """Skin ground-truth bodies chunk by chunk.
 
     Args:
         pose (B, J, 3) radians, shape (B, S), translation (B, 3) metres.
+        keypoint_set: the keypoints' set ("kama26", or "kama26+hands": kama26 + the hand points).
     Returns:
-        vertices (B, V, 3) float32, keypoints (B, 26, 3), root (B, 3) (joint 0), root_rotation
+        vertices (B, V, 3) float32, keypoints (B, K, 3), root (B, 3) (joint 0), root_rotation
         (B, 3, 3); all metres, keypoints/root in the body's dtype.
     """
     verts, kps, roots, rots = [], [], [], []
     with torch.no_grad():
         for start in range(0, pose.shape[0], chunk_size):
             sl = slice(start, start + chunk_size)
-            out = body(pose=pose[sl], shape=shape[sl], translation=translation[sl], vertices=True, keypoint_set="kama26")
+            out = body(pose=pose[sl], shape=shape[sl], translation=translation[sl], vertices=True, keypoint_set=keypoint_set)
             verts.append(out.vertices.to(torch.float32))
             kps.append(out.keypoints)
             roots.append(out.joints[:, 0])
@@ -175,6 +176,7 @@ def make_test_set(
     body: SkinnedBody | str | None = None,
     chunk_size: int = 64,
     cmu_step: int = 4,
+    keypoint_set: str = "kama26",
 ) -> TestSet:
     """Build a synthetic test set, deterministic in (name, size, seed).
 
@@ -185,6 +187,8 @@ def make_test_set(
         body: a loaded body, a body name, or None for anny (the pose generators need anny's rig).
         chunk_size: frames skinned at once (memory bound).
         cmu_step: frame step of the mocap clips for "cmu".
+        keypoint_set: the ground-truth keypoints' set: "kama26" (`kama eval`), or "kama26+hands"
+            (its first 26 columns are kama26's, the same bodies and cameras).
     Returns:
         TestSet with B frames.
     """
@@ -202,7 +206,7 @@ def make_test_set(
         pose, shape, trans, cams = scene.pose, scene.shape, scene.translation, scene.cameras
     else:
         pose, shape, trans, cams, frame_index = _cmu_scene(body, size, gen, cmu_step)
-    verts, kp3, root, root_rot = ground_truth(body, pose, shape, trans, chunk_size)
+    verts, kp3, root, root_rot = ground_truth(body, pose, shape, trans, chunk_size, keypoint_set)
     K = intrinsics_matrices(list(cams), size).to(device=kp3.device)
     kp2 = project_points(kp3.to(torch.float64), K).to(kp3.dtype)
     camera = torch.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]], dim=1).to(kp3.dtype)

@@ -47,7 +47,7 @@ from typing import Sequence
 import torch
 
 from kama.camera import intrinsics_matrices, project_per_frame
-from kama.keypoints import KAMA26_NAMES
+from kama.keypoints import KAMA26_HANDS_NAMES, KAMA26_NAMES
 from kama.synth import as_generator
 
 # (low, high) offset magnitudes in metres, matched on the part of the name after "left_"/"right_"
@@ -219,7 +219,7 @@ def apply_noise(
             to keypoints2d directly (no offset: it cannot be projected).
         level: a NOISE_LEVELS name or a NoiseModel.
         generator: torch.Generator, int seed (deterministic), or None (torch's global RNG).
-        keypoint_names: K names for the offsets; default kama26 when K == 26.
+        keypoint_names: K names for the offsets; default kama26 when K == 26, kama26+hands when 32.
         root_rotation: (B, 3, 3) body-to-camera rotation (the root's global rotation); the
             offsets turn with it. None applies them in camera axes.
     Returns:
@@ -242,12 +242,12 @@ def apply_noise(
     x_true = x3
     if model.offset_scale > 0:
         if keypoint_names is None:
-            if K != len(KAMA26_NAMES):
+            if K not in (len(KAMA26_NAMES), len(KAMA26_HANDS_NAMES)):
                 raise ValueError(
                     f"keypoint_names is needed for the systematic offsets of {K} keypoints "
-                    f"(the default names are kama26's {len(KAMA26_NAMES)})"
+                    f"(the default names are kama26's {len(KAMA26_NAMES)} or kama26+hands' {len(KAMA26_HANDS_NAMES)})"
                 )
-            keypoint_names = KAMA26_NAMES
+            keypoint_names = KAMA26_NAMES if K == len(KAMA26_NAMES) else KAMA26_HANDS_NAMES
         if len(keypoint_names) != K:
             raise ValueError(f"got {len(keypoint_names)} keypoint names for {K} keypoints")
         off = keypoint_offsets(keypoint_names, model).expand(B, K, 3)

@@ -12,12 +12,17 @@ these topologies (the OpenPose vertex ids of SMPLify-X / the smplx package's ver
 shoulders, elbows, wrists, hips, knees and ankles are J_regressor rows; neck = mean of the two
 shoulder rows, mid_hip = mean of the two hip rows. Head top: SMPL vertex 411 (commonly used) and
 SMPL-X vertex 8976 (the head-top landmark used by SMPL-Anthropometry).
+
+kama26+hands on SMPL-H and SMPL-X: kama26's rows, then the J_regressor rows of the hand joints
+where BlazePose puts its hand points (pinky1 and index1: the MCP knuckles; thumb3: the thumb's IP
+joint). SMPL has no finger joints, so it has kama26 only.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from kama.keypoints import kama26 as _kama26  # noqa: F401  (registers kama26 and kama26+hands)
 from kama.keypoints.base import KeypointSet, get_keypoint_set, keypoint_sets, register_keypoint_set
 
 SMPL_JOINT_NAMES = (
@@ -124,6 +129,9 @@ _KAMA26_JOINTS = {
     "mid_hip": (1, 2),
 }
 
+# kama26+hands' hand points -> the SMPL-H / SMPL-X hand joint each one is
+_HAND_JOINTS = {"pinky": "pinky1", "index": "index1", "thumb": "thumb3"}
+
 # SMPL joint index -> joint row on each model (the hand joints have no exact counterpart)
 SMPL24_ROWS = {
     "smpl": tuple(range(24)),
@@ -161,7 +169,8 @@ def smpl_family_regressors(kind: str, J_regressor: np.ndarray) -> dict[str, np.n
         kind: "smpl", "smplh" or "smplx".
         J_regressor: (J, V) dense joint regressor from the model file.
     Returns:
-        {"kama26": (26, V), "smpl24": (24, V)} float64 vertex regressors, rows summing to 1.
+        {"kama26": (26, V), "smpl24": (24, V)} float64 vertex regressors, rows summing to 1, and
+        for SMPL-H / SMPL-X "kama26+hands" (32, V).
     """
     if kind not in KAMA26_VERTEX_IDS:
         raise ValueError(f"unknown SMPL-family kind {kind!r}; expected one of {sorted(KAMA26_VERTEX_IDS)}")
@@ -181,7 +190,15 @@ def smpl_family_regressors(kind: str, J_regressor: np.ndarray) -> dict[str, np.n
         else:  # pragma: no cover - guards against kama26 growing a name we do not map
             raise ValueError(f"no SMPL-family definition for kama26 keypoint {name!r}")
     smpl24 = np.stack([_normalised_rows(J_regressor, (r,)) for r in SMPL24_ROWS[kind]])
-    return {"kama26": W, "smpl24": smpl24}
+    out = {"kama26": W, "smpl24": smpl24}
+    if kind != "smpl":
+        joints = JOINT_NAMES[kind]
+        hands = []
+        for name in get_keypoint_set("kama26+hands").names[len(kama26.names):]:
+            side, point = name.split("_")
+            hands.append(_normalised_rows(J_regressor, (joints.index(f"{side}_{_HAND_JOINTS[point]}"),)))
+        out["kama26+hands"] = np.concatenate([W, np.stack(hands)])
+    return out
 
 
 __all__ = [
