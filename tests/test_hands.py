@@ -8,6 +8,7 @@ import roma
 import torch
 
 from kama.articulate import articulate
+from kama.bodies.anny_body import HAND_POINTS
 from kama.keypoints import HAND_NAMES, KAMA26_HANDS_NAMES, KAMA26_NAMES, convert, get_keypoint_set
 from kama.keypoints.conventions import BLAZEPOSE33_NAMES
 
@@ -46,9 +47,10 @@ def test_known_wrist_rotation_is_recovered(anny64):
         R_true = roma.rotvec_to_rotmat(pose[0, j])
         err = _angle_deg(roma.rotvec_to_rotmat(fit.pose[0, j]).T @ R_true)
         # kama26's wrist point is skin between forearm and hand (it moves a little with the
-        # hand, and the forearm's direction with it): 6.4 deg left, 2.8 deg right here
+        # hand, and the forearm's direction with it), and the hand points span 2-7 cm: 7.0 deg
+        # left, 4.3 deg right here
         print(bone, f"{err:.2f} deg")
-        assert err < 7.5, (bone, err)
+        assert err < 8.5, (bone, err)
         # kama26 leaves the hand at rest: its error is the whole turn
         assert _angle_deg(roma.rotvec_to_rotmat(rest.pose[0, j]).T @ R_true) > 20.0
     # every other bone is where kama26 puts it (the hand points change nothing else)
@@ -111,18 +113,21 @@ def test_unknown_names_error_clearly(anny32):
         convert(np.zeros((26, 3)), source="kama26+hands", target="kama26")
 
 
-def test_hand_points_sit_at_the_knuckles_and_thumb(anny32):
+def test_hand_points_sit_where_blazepose_puts_them(anny32):
     kp = anny32(vertices=False, keypoint_set="kama26+hands").keypoints[0].double()
     joints = anny32(vertices=False, keypoint_set=None).joints[0].double()
     n = anny32.joint_names
+    # distance from the wrist point: BlazePose's world landmarks on the test photos
+    expected = {"pinky": (0.04, 0.07), "index": (0.05, 0.075), "thumb": (0.012, 0.027)}
     for side, s in (("left", "L"), ("right", "R")):
-        for point, bone in (("pinky", "finger5-1"), ("index", "finger2-1"), ("thumb", "finger1-3")):
-            d = float((kp[KAMA26_HANDS_NAMES.index(f"{side}_{point}")] - joints[n.index(f"{bone}.{s}")]).norm())
-            assert d < 0.006, (side, point, d)
-        # the hand points are several centimetres from the wrist, the thumb's on its own side
         wrist = kp[KAMA26_NAMES.index(f"{side}_wrist")]
-        for point in ("pinky", "index", "thumb"):
-            assert 0.06 < float((kp[KAMA26_HANDS_NAMES.index(f"{side}_{point}")] - wrist).norm()) < 0.13
+        for point, (bone, fraction) in HAND_POINTS.items():
+            p = kp[KAMA26_HANDS_NAMES.index(f"{side}_{point}")]
+            w = joints[n.index(f"wrist.{s}")]
+            place = w + fraction * (joints[n.index(f"{bone}.{s}")] - w)
+            assert float((p - place).norm()) < 0.006, (side, point)
+            lo, hi = expected[point]
+            assert lo < float((p - wrist).norm()) < hi, (side, point, float((p - wrist).norm()))
 
 
 def test_smplh_has_the_set_and_turns_its_hands(tmp_path):
@@ -138,12 +143,34 @@ def test_smplh_has_the_set_and_turns_its_hands(tmp_path):
     assert "kama26+hands" in body.keypoint_sets and body.can_articulate("kama26+hands")
     pose = _hand_pose(body, {"left_wrist": (0.0, 0.0, 30.0), "right_wrist": (25.0, 0.0, 0.0)})
     out = body(pose=pose, vertices=False, keypoint_set="kama26+hands")
-    # the hand points are the finger joints' J_regressor rows on the posed mesh
+    # the hand points mix the wrist's and a finger joint's J_regressor rows (on the posed mesh)
     joints = body(pose=pose, vertices=False, keypoint_set=None).joints[0]
-    np.testing.assert_allclose(out.keypoints[0, KAMA26_HANDS_NAMES.index("left_index")],
-                               joints[body.joint_names.index("left_index1")], atol=0.01)
+    w, ix = joints[body.joint_names.index("left_wrist")], joints[body.joint_names.index("left_index1")]
+    np.testing.assert_allclose(out.keypoints[0, KAMA26_HANDS_NAMES.index("left_index")], w + 0.62 * (ix - w), atol=0.01)
     fit = articulate(out.keypoints, body=body, keypoint_set="kama26+hands")
     for bone in ("left_wrist", "right_wrist"):
         j = body.joint_names.index(bone)
         err = _angle_deg(roma.rotvec_to_rotmat(fit.pose[0, j]).T @ roma.rotvec_to_rotmat(pose[0, j]))
         assert err < 5.0, (bone, err)
+
+
+def test_blazepose_hand_points_hang_from_the_corrected_wrists():
+    from kama.detect.correction import hand_points
+
+    rng = np.random.default_rng(1)
+    P = rng.normal(size=(4, 33, 3))
+    vis = rng.uniform(0.0, 1.0, size=(4, 33))
+    wrists = rng.normal(size=(4, 2, 3))  # right, left
+    P[2, BLAZEPOSE33_NAMES.index("left_thumb")] = np.nan
+    h, c = hand_points(P, vis, wrists)
+    assert h.shape == (4, 6, 3) and c.shape == (4, 6)
+    for k, name in enumerate(HAND_NAMES):
+        side = name.split("_")[0]
+        i, w = BLAZEPOSE33_NAMES.index(name), BLAZEPOSE33_NAMES.index(f"{side}_wrist")
+        ok = np.isfinite(P[:, i]).all(-1)
+        # the landmark's offset from BlazePose's own wrist is kept, from the given wrist
+        np.testing.assert_allclose(h[ok, k] - wrists[ok, 0 if side == "right" else 1], P[ok, i] - P[ok, w])
+        np.testing.assert_array_equal(c[ok, k], vis[ok, i])
+        assert (c[~ok, k] == 0).all()
+    with pytest.raises(ValueError, match="need landmarks"):
+        hand_points(P[:, :32], vis, wrists)

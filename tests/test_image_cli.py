@@ -57,8 +57,8 @@ def test_outputs_exist_and_parse(run_messi):
     assert inside.mean() > 0.9
     assert np.allclose(np.asarray(params["translation"])[0], cv.mean(0), atol=0.5)
     kp = load_keypoints(out / "person0_keypoints.json")
-    assert kp.keypoint_set == "kama26" and kp.keypoints.shape == (1, 26, 3)
-    assert kp.keypoints2d.shape == (1, 26, 2) and kp.camera.fx == pytest.approx(K.fx)
+    assert kp.keypoint_set == "kama26+hands" and kp.keypoints.shape == (1, 32, 3)
+    assert kp.keypoints2d.shape == (1, 32, 2) and kp.camera.fx == pytest.approx(K.fx)
     for name, size in (("overlay.png", (W, H)), ("keypoints.png", (W, H)), ("person0_side.png", (512, 512))):
         with Image.open(out / name) as im:
             assert im.size == size and im.mode == "RGB"

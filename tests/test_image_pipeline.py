@@ -55,7 +55,8 @@ def _skeleton(seed=0):
 # ------------------------------------------------------------------------ the photo
 def test_messi_fit_is_a_person_in_front_of_the_camera(messi):
     assert messi.detection is not None
-    assert messi.confidence.shape == (26,) and messi.keypoints3d.shape == (26, 3)
+    # kama26 + the hand points (kama26+hands, the photo path's default on anny)
+    assert messi.confidence.shape == (32,) and messi.keypoints3d.shape == (32, 3)
     assert np.isfinite(messi.keypoints3d).all()  # the correction fills head top and small toes
     assert messi.intrinsics_source.startswith("default")
     z = float(messi.fit.translation[0, 2])

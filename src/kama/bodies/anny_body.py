@@ -122,7 +122,8 @@ class AnnyBody(SkinnedBody):
         ref_vertices = rot(reference["vertices"][0])
         kama26 = _kama26_regressor(coco, ref_vertices, m)
         ref_heads = rot(reference["bone_poses"][0, :, :3, 3])
-        hands = _hand_regressor(ref_vertices, ref_heads, list(m.bone_labels))
+        hands = _hand_regressor(ref_vertices, ref_heads, list(m.bone_labels), m.vertex_bone_weights,
+                                m.vertex_bone_indices)
         regressors = {"kama26": kama26, "kama26+hands": torch.cat([kama26, hands])}
 
         super().__init__(
@@ -292,27 +293,38 @@ def _kama26_regressor(coco: dict[str, torch.Tensor], ref_vertices: torch.Tensor,
     return torch.stack(rows)
 
 
-#: kama26+hands' hand points on anny: the bone whose head (its joint) each one marks. BlazePose's
-#: pinky and index points sit at the knuckles (the MCP joints: the heads of the first phalanges,
-#: finger5-1 and finger2-1) and its thumb point toward the thumb's end (its IP joint, the head of
-#: finger1-3, the last thumb bone).
-HAND_JOINTS = {"pinky": "finger5-1", "index": "finger2-1", "thumb": "finger1-3"}
-#: a hand point is the mean of the reference-mesh vertices within this distance of its joint
-#: (the skin ring around a finger joint; its centroid is within 3 mm of the joint)
-HAND_POINT_RADIUS_M = 0.01
+#: kama26+hands' hand points on anny, placed where BlazePose puts its pinky, index and thumb
+#: landmarks: measured on its world landmarks of the test photos (six hands, 0.22-0.25 m
+#: forearms like anny's 0.23 m), they lie 4-7 cm (pinky, mean 5.4), 5-7.5 cm (index, mean 6.5)
+#: and 1.5-2.7 cm (thumb, mean 1.8) from its wrist: on the back of the hand between the wrist and
+#: the knuckles, and at the base of the thumb, not at the knuckles or the thumb's tip. Each point:
+#: (the bone whose head ends the segment from the wrist joint, the fraction along it).
+HAND_POINTS = {"pinky": ("finger5-1", 0.5), "index": ("finger2-1", 0.62), "thumb": ("finger1-1", 0.4)}
+#: a hand point is the mean of the reference-mesh hand vertices (skinned mostly to the wrist,
+#: a metacarpal or a finger) within this distance of its place: both faces of the hand, so the
+#: mean is inside it, within 5 mm of the place
+HAND_POINT_RADIUS_M = 0.025
+_HAND_BONES = ("wrist", "metacarpal", "finger")
 
 
-def _hand_regressor(ref_vertices: torch.Tensor, ref_heads: torch.Tensor, bone_names: list[str]) -> torch.Tensor:
-    """(6, V) rows of kama26+hands' hand points (HAND_NAMES order), each the mean of the
-    reference-mesh vertices around its joint (HAND_JOINTS), so it is skinned like the finger."""
+def _hand_regressor(ref_vertices: torch.Tensor, ref_heads: torch.Tensor, bone_names: list[str],
+                    skin_weights: torch.Tensor, skin_indices: torch.Tensor) -> torch.Tensor:
+    """(6, V) rows of kama26+hands' hand points (HAND_NAMES order): each the mean of the
+    reference mesh's hand vertices around its place (HAND_POINTS), so it moves with the hand."""
+    hand_bone = torch.tensor([n.startswith(_HAND_BONES) for n in bone_names])
+    dominant = skin_indices.long().gather(1, skin_weights.argmax(1, keepdim=True)).squeeze(1)
+    on_hand = hand_bone[dominant]
     rows = []
     for name in HAND_NAMES:
         side, point = name.split("_")
-        joint = ref_heads[bone_names.index(f"{HAND_JOINTS[point]}.{side[0].upper()}")]
-        d = (ref_vertices - joint).norm(dim=-1)
+        s = side[0].upper()
+        bone, fraction = HAND_POINTS[point]
+        wrist = ref_heads[bone_names.index(f"wrist.{s}")]
+        place = wrist + fraction * (ref_heads[bone_names.index(f"{bone}.{s}")] - wrist)
+        d = (ref_vertices - place).norm(dim=-1)
         radius = HAND_POINT_RADIUS_M
-        while int((d < radius).sum()) < 8:  # a shape with thinner fingers: widen the ring
+        while int(((d < radius) & on_hand).sum()) < 8:  # a smaller hand: widen the ball
             radius *= 1.25
-        row = (d < radius).to(torch.float64)
+        row = ((d < radius) & on_hand).to(torch.float64)
         rows.append(row / row.sum())
     return torch.stack(rows)

@@ -11,8 +11,9 @@ and head top (head rotation); each ankle's children are the heel and the toes (f
 kama26+hands: kama26 and, per hand, the three hand points BlazePose reports (pinky, index,
 thumb; BlazePose-33 landmarks 17-22) as children of the wrist, so the wrist becomes a
 multi-child keypoint and Kabsch over wrist + elbow + the hand points gives the hand's rotation.
-On a body, pinky and index sit at the knuckles (the little and index fingers' MCP joints) and
-the thumb at its IP joint, where BlazePose puts them.
+On a body they sit where BlazePose's landmarks do (measured on its output, see
+kama.bodies.anny_body.HAND_POINTS): pinky and index on the back of the hand about 5.5 and 6.5 cm
+from the wrist (half-way and more toward the knuckles), the thumb at its base, 2 cm from it.
 """
 
 from kama.keypoints.base import KeypointSet, register_keypoint_set

@@ -13,9 +13,10 @@ shoulders, elbows, wrists, hips, knees and ankles are J_regressor rows; neck = m
 shoulder rows, mid_hip = mean of the two hip rows. Head top: SMPL vertex 411 (commonly used) and
 SMPL-X vertex 8976 (the head-top landmark used by SMPL-Anthropometry).
 
-kama26+hands on SMPL-H and SMPL-X: kama26's rows, then the J_regressor rows of the hand joints
-where BlazePose puts its hand points (pinky1 and index1: the MCP knuckles; thumb3: the thumb's IP
-joint). SMPL has no finger joints, so it has kama26 only.
+kama26+hands on SMPL-H and SMPL-X: kama26's rows, then each hand point where anny has it (see
+kama.bodies.anny_body.HAND_POINTS): a fraction of the way from the wrist joint to a finger joint
+(pinky1, index1: the knuckles; thumb1: the thumb's base), as the same mix of their J_regressor
+rows. SMPL has no finger joints, so it has kama26 only.
 """
 
 from __future__ import annotations
@@ -129,8 +130,9 @@ _KAMA26_JOINTS = {
     "mid_hip": (1, 2),
 }
 
-# kama26+hands' hand points -> the SMPL-H / SMPL-X hand joint each one is
-_HAND_JOINTS = {"pinky": "pinky1", "index": "index1", "thumb": "thumb3"}
+# kama26+hands' hand points on SMPL-H / SMPL-X: (finger joint, fraction of the way to it from the
+# wrist joint), as anny's (kama.bodies.anny_body.HAND_POINTS)
+_HAND_JOINTS = {"pinky": ("pinky1", 0.5), "index": ("index1", 0.62), "thumb": ("thumb1", 0.4)}
 
 # SMPL joint index -> joint row on each model (the hand joints have no exact counterpart)
 SMPL24_ROWS = {
@@ -196,7 +198,9 @@ def smpl_family_regressors(kind: str, J_regressor: np.ndarray) -> dict[str, np.n
         hands = []
         for name in get_keypoint_set("kama26+hands").names[len(kama26.names):]:
             side, point = name.split("_")
-            hands.append(_normalised_rows(J_regressor, (joints.index(f"{side}_{_HAND_JOINTS[point]}"),)))
+            finger, a = _HAND_JOINTS[point]
+            wrist = _normalised_rows(J_regressor, (joints.index(f"{side}_wrist"),))
+            hands.append((1 - a) * wrist + a * _normalised_rows(J_regressor, (joints.index(f"{side}_{finger}"),)))
         out["kama26+hands"] = np.concatenate([W, np.stack(hands)])
     return out
 
