@@ -53,8 +53,10 @@ RIG_MAPS[("anny", "kama26+hands")] = {
 #: Kabsch weights of the members of the wrist's neighbourhood (kama26+hands; the articulation
 #: adds them to its neighbour weights, for either torso): the elbow is on the forearm, which does
 #: not turn with the hand, so the hand's rotation rests on the wrist and the three hand points.
-#: Measured (BENCHMARKS.md "Hands"): elbow 0 recovers exact hands' rotation to 2 deg, elbow 0.25
-#: or more costs 6-8 deg there for 1-3 mm less hand error under medium noise after refinement.
+#: Measured (BENCHMARKS.md "Hands"): an elbow weight of 0.1 saves 12-15 deg and 8-17 mm of hand
+#: error under medium noise before the refinement (within 1.5 deg and 1.5 mm after it), but
+#: the elbow's long lever then takes over large turns: 26 deg off a known 38 deg hand turn from
+#: exact keypoints (7 deg with 0).
 HAND_NEIGHBOUR_WEIGHTS: dict[str, dict[str, float]] = {
     f"{side}_wrist": {f"{side}_elbow": 0.0} for side in ("left", "right")
 }
