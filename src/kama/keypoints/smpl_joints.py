@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from kama.keypoints import kama26 as _kama26  # noqa: F401  (registers kama26 and kama26+hands)
+from kama.keypoints.kama26 import HAND_NAMES
 from kama.keypoints.base import KeypointSet, get_keypoint_set, keypoint_sets, register_keypoint_set
 
 SMPL_JOINT_NAMES = (
@@ -196,7 +196,7 @@ def smpl_family_regressors(kind: str, J_regressor: np.ndarray) -> dict[str, np.n
     if kind != "smpl":
         joints = JOINT_NAMES[kind]
         hands = []
-        for name in get_keypoint_set("kama26+hands").names[len(kama26.names):]:
+        for name in HAND_NAMES:
             side, point = name.split("_")
             finger, a = _HAND_JOINTS[point]
             wrist = _normalised_rows(J_regressor, (joints.index(f"{side}_wrist"),))
