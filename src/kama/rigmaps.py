@@ -6,7 +6,10 @@ parent keypoint's; that local rotation is given to the listed bones, split by th
 (fractions of the rotation vector; since poses are world-aligned parent-relative rotations,
 bones chained along one path compose back to the whole rotation: exp(f1 w) exp(f2 w) = exp(w)).
 Every other bone stays at zero rotation and is left to the refinement. Keypoints without
-children (wrists, toes, heels, eyes, ears, head top) drive nothing.
+children (toes, heels, eyes, ears, head top, and kama26's wrists) drive nothing.
+
+kama26+hands gives each wrist three children (pinky, index, thumb): the wrist's Kabsch rotation
+drives the hand bone (anny's wrist.L/R, SMPL's left/right_wrist). Its other rows are kama26's.
 """
 
 from __future__ import annotations
@@ -41,6 +44,23 @@ RIG_MAPS: dict[tuple[str, str], dict[str, dict[str, float]]] = {
     },
 }
 
+RIG_MAPS[("anny", "kama26+hands")] = {
+    **RIG_MAPS[("anny", "kama26")],
+    "left_wrist": {"wrist.L": 1.0},
+    "right_wrist": {"wrist.R": 1.0},
+}
+
+#: Kabsch weights of the members of the wrist's neighbourhood (kama26+hands; the articulation
+#: adds them to its neighbour weights, for either torso): the elbow is on the forearm, which does
+#: not turn with the hand, so the hand's rotation rests on the wrist and the three hand points.
+#: Measured (BENCHMARKS.md "Hands"): an elbow weight of 0.1 saves 12-15 deg and 8-17 mm of hand
+#: error under medium noise before the refinement (within 1.5 deg and 1.5 mm after it), but
+#: the elbow's long lever then takes over large turns: 26 deg off a known 38 deg hand turn from
+#: exact keypoints (7 deg with 0).
+HAND_NEIGHBOUR_WEIGHTS: dict[str, dict[str, float]] = {
+    f"{side}_wrist": {f"{side}_elbow": 0.0} for side in ("left", "right")
+}
+
 # SMPL, SMPL-H and SMPL-X share the first 22 body joints and their names.
 _SMPL_SPINE = {"spine1": 1 / 3, "spine2": 1 / 3, "spine3": 1 / 3}
 _SMPL_NECK_HEAD = {"neck": 0.5, "head": 0.5}
@@ -66,6 +86,11 @@ for _side in ("left", "right"):
 for _family in ("smpl", "smplh", "smplx"):
     RIG_MAPS[(_family, "kama26")] = _SMPL_KAMA26
     RIG_MAPS[(_family, "smpl24")] = _SMPL24
+# SMPL-H and SMPL-X have the finger joints behind kama26+hands' hand points (SMPL has none)
+for _family in ("smplh", "smplx"):
+    RIG_MAPS[(_family, "kama26+hands")] = {
+        **_SMPL_KAMA26, "left_wrist": {"left_wrist": 1.0}, "right_wrist": {"right_wrist": 1.0},
+    }
 
 
 # Hinge joints, for twist="hinge": keypoint k (shoulder, hip) -> (its child, the hinge: elbow,

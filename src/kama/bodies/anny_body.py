@@ -26,7 +26,7 @@ from kama.bodies.anny_limits import ANNY_LIMITS
 from kama.bodies.base import BodyParts, SkinnedBody
 from kama.cache import cache_dir
 from kama.export import ANNY_TO_KAMA as _ANNY_TO_KAMA
-from kama.keypoints import KAMA26_NAMES, get_keypoint_set
+from kama.keypoints import HAND_NAMES, KAMA26_NAMES, get_keypoint_set
 
 log = logging.getLogger(__name__)
 
@@ -120,7 +120,11 @@ class AnnyBody(SkinnedBody):
         coco = {n: kp.regression_weights[i] for i, n in enumerate(kp.labels)}
         reference = m()  # the mesh at identity deltas: anny's reference pose
         ref_vertices = rot(reference["vertices"][0])
-        regressors = {"kama26": _kama26_regressor(coco, ref_vertices, m)}
+        kama26 = _kama26_regressor(coco, ref_vertices, m)
+        ref_heads = rot(reference["bone_poses"][0, :, :3, 3])
+        hands = _hand_regressor(ref_vertices, ref_heads, list(m.bone_labels), m.vertex_bone_weights,
+                                m.vertex_bone_indices)
+        regressors = {"kama26": kama26, "kama26+hands": torch.cat([kama26, hands])}
 
         super().__init__(
             name="anny",
@@ -285,5 +289,42 @@ def _kama26_regressor(coco: dict[str, torch.Tensor], ref_vertices: torch.Tensor,
             row[ids] = 1.0 / len(ids)
         else:  # pragma: no cover - the table and this function are kept in step
             raise KeyError(name)
+        rows.append(row / row.sum())
+    return torch.stack(rows)
+
+
+#: kama26+hands' hand points on anny, placed where BlazePose puts its pinky, index and thumb
+#: landmarks: measured on its world landmarks of the test photos (six hands, 0.22-0.25 m
+#: forearms like anny's 0.23 m), they lie 4-7 cm (pinky, mean 5.4), 5-7.5 cm (index, mean 6.5)
+#: and 1.5-2.7 cm (thumb, mean 1.8) from its wrist: on the back of the hand between the wrist and
+#: the knuckles, and at the base of the thumb, not at the knuckles or the thumb's tip. Each point:
+#: (the bone whose head ends the segment from the wrist joint, the fraction along it).
+HAND_POINTS = {"pinky": ("finger5-1", 0.5), "index": ("finger2-1", 0.62), "thumb": ("finger1-1", 0.4)}
+#: a hand point is the mean of the reference-mesh hand vertices (skinned mostly to the wrist,
+#: a metacarpal or a finger) within this distance of its place: both faces of the hand, so the
+#: mean is inside it, within 5 mm of the place
+HAND_POINT_RADIUS_M = 0.025
+_HAND_BONES = ("wrist", "metacarpal", "finger")
+
+
+def _hand_regressor(ref_vertices: torch.Tensor, ref_heads: torch.Tensor, bone_names: list[str],
+                    skin_weights: torch.Tensor, skin_indices: torch.Tensor) -> torch.Tensor:
+    """(6, V) rows of kama26+hands' hand points (HAND_NAMES order): each the mean of the
+    reference mesh's hand vertices around its place (HAND_POINTS), so it moves with the hand."""
+    hand_bone = torch.tensor([n.startswith(_HAND_BONES) for n in bone_names])
+    dominant = skin_indices.long().gather(1, skin_weights.argmax(1, keepdim=True)).squeeze(1)
+    on_hand = hand_bone[dominant]
+    rows = []
+    for name in HAND_NAMES:
+        side, point = name.split("_")
+        s = side[0].upper()
+        bone, fraction = HAND_POINTS[point]
+        wrist = ref_heads[bone_names.index(f"wrist.{s}")]
+        place = wrist + fraction * (ref_heads[bone_names.index(f"{bone}.{s}")] - wrist)
+        d = (ref_vertices - place).norm(dim=-1)
+        radius = HAND_POINT_RADIUS_M
+        while int(((d < radius) & on_hand).sum()) < 8:  # a smaller hand: widen the ball
+            radius *= 1.25
+        row = ((d < radius) & on_hand).to(torch.float64)
         rows.append(row / row.sum())
     return torch.stack(rows)

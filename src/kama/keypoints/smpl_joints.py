@@ -12,12 +12,18 @@ these topologies (the OpenPose vertex ids of SMPLify-X / the smplx package's ver
 shoulders, elbows, wrists, hips, knees and ankles are J_regressor rows; neck = mean of the two
 shoulder rows, mid_hip = mean of the two hip rows. Head top: SMPL vertex 411 (commonly used) and
 SMPL-X vertex 8976 (the head-top landmark used by SMPL-Anthropometry).
+
+kama26+hands on SMPL-H and SMPL-X: kama26's rows, then each hand point where anny has it (see
+kama.bodies.anny_body.HAND_POINTS): a fraction of the way from the wrist joint to a finger joint
+(pinky1, index1: the knuckles; thumb1: the thumb's base), as the same mix of their J_regressor
+rows. SMPL has no finger joints, so it has kama26 only.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from kama.keypoints.kama26 import HAND_NAMES
 from kama.keypoints.base import KeypointSet, get_keypoint_set, keypoint_sets, register_keypoint_set
 
 SMPL_JOINT_NAMES = (
@@ -124,6 +130,10 @@ _KAMA26_JOINTS = {
     "mid_hip": (1, 2),
 }
 
+# kama26+hands' hand points on SMPL-H / SMPL-X: (finger joint, fraction of the way to it from the
+# wrist joint), as anny's (kama.bodies.anny_body.HAND_POINTS)
+_HAND_JOINTS = {"pinky": ("pinky1", 0.5), "index": ("index1", 0.62), "thumb": ("thumb1", 0.4)}
+
 # SMPL joint index -> joint row on each model (the hand joints have no exact counterpart)
 SMPL24_ROWS = {
     "smpl": tuple(range(24)),
@@ -161,7 +171,8 @@ def smpl_family_regressors(kind: str, J_regressor: np.ndarray) -> dict[str, np.n
         kind: "smpl", "smplh" or "smplx".
         J_regressor: (J, V) dense joint regressor from the model file.
     Returns:
-        {"kama26": (26, V), "smpl24": (24, V)} float64 vertex regressors, rows summing to 1.
+        {"kama26": (26, V), "smpl24": (24, V)} float64 vertex regressors, rows summing to 1, and
+        for SMPL-H / SMPL-X "kama26+hands" (32, V).
     """
     if kind not in KAMA26_VERTEX_IDS:
         raise ValueError(f"unknown SMPL-family kind {kind!r}; expected one of {sorted(KAMA26_VERTEX_IDS)}")
@@ -181,7 +192,17 @@ def smpl_family_regressors(kind: str, J_regressor: np.ndarray) -> dict[str, np.n
         else:  # pragma: no cover - guards against kama26 growing a name we do not map
             raise ValueError(f"no SMPL-family definition for kama26 keypoint {name!r}")
     smpl24 = np.stack([_normalised_rows(J_regressor, (r,)) for r in SMPL24_ROWS[kind]])
-    return {"kama26": W, "smpl24": smpl24}
+    out = {"kama26": W, "smpl24": smpl24}
+    if kind != "smpl":
+        joints = JOINT_NAMES[kind]
+        hands = []
+        for name in HAND_NAMES:
+            side, point = name.split("_")
+            finger, a = _HAND_JOINTS[point]
+            wrist = _normalised_rows(J_regressor, (joints.index(f"{side}_wrist"),))
+            hands.append((1 - a) * wrist + a * _normalised_rows(J_regressor, (joints.index(f"{side}_{finger}"),)))
+        out["kama26+hands"] = np.concatenate([W, np.stack(hands)])
+    return out
 
 
 __all__ = [
