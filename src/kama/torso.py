@@ -35,6 +35,7 @@ import roma
 import torch
 
 from kama.errors import InputError
+from kama.keypoints import set_lineage
 
 DATA_DIR = pathlib.Path(__file__).resolve().parent / "data"
 #: (body, keypoint set) -> the shipped map (a JSON file written by scripts/fit_torso_map.py)
@@ -115,8 +116,10 @@ _LOADED: dict[pathlib.Path, dict[str, TorsoMap]] = {}
 
 
 def shipped_torso_maps(body_name: str, keypoint_set: str) -> dict[str, TorsoMap] | None:
-    """The shipped maps of (body, keypoint set), or None where there are none."""
-    path = SHIPPED.get((body_name, keypoint_set))
+    """The shipped maps of (body, keypoint set), or None where there are none. A set built on
+    another (kama26+hands on kama26) uses its base's maps: they map bone rotations, and the
+    extra points sit on limbs the maps leave alone."""
+    path = next((SHIPPED[(body_name, name)] for name in set_lineage(keypoint_set) if (body_name, name) in SHIPPED), None)
     if path is None:
         return None
     if path not in _LOADED:
