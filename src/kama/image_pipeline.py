@@ -389,6 +389,9 @@ def _fit_body(body, model_path, device, p3, p2, conf, K, refine, iterations, tim
 
     t0 = time.perf_counter()
     b = body if not isinstance(body, str) else load_body(body, path=model_path, device=device)
+    # loading the body model (once per process) is not the articulation's time
+    timings["body"] = (time.perf_counter() - t0) * 1000
+    t0 = time.perf_counter()
     dtype = b.dtype
     keypoint_set = "kama26+hands" if p3.shape[-2] == 32 and b.can_articulate("kama26+hands") else "kama26"
     n = get_keypoint_set(keypoint_set).num_keypoints
