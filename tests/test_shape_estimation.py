@@ -86,3 +86,26 @@ def test_articulate_with_the_estimated_shape(anny64, bodies):
     assert torch.allclose(fits["mean"].shape, anny64.mean_shape(8))
     with pytest.raises(InputError, match="shape must be one of"):
         articulate(kp, body=anny64, shape="tall")
+
+
+def test_rest_keypoint_model_is_the_forward_pass_with_the_alignment_held(anny64, tmp_path):
+    """The affine zero-pose model the shape search probes equals the body's own forward pass at
+    the held alignment (anny) and everywhere (an SMPL-H file: no alignments), in float64."""
+    import kama
+    import smpl_synthetic as synth
+
+    synth.write_npz(tmp_path / "h.npz", synth.make_humanoid_arrays("smplh", seed=2))
+    smplh = kama.load_body("smplh", path=tmp_path / "h.npz", dtype=torch.float64)
+    for body in (anny64, smplh):
+        g = torch.Generator().manual_seed(5)
+        shape = random_shape(body, 6, g).to(torch.float64)
+        held = body.shape_prior()[0]
+        K0, D = body.rest_keypoint_model("kama26", held)
+        model = K0 + torch.einsum("bc,ckd->bkd", body.blend_coefficients(shape), D)
+        A = body.shape_state(held[None])[2]
+        forward = body.forward(shape=shape, vertices=False, keypoint_set="kama26",
+                               alignment=None if A is None else A.expand(6, -1, -1, -1)).keypoints
+        assert (model - forward).norm(dim=-1).max() < 1e-9
+        if A is not None:  # the shapes' own alignments do move the keypoints: the model holds them
+            own = body.forward(shape=shape, vertices=False, keypoint_set="kama26").keypoints
+            assert (own - forward).norm(dim=-1).max() > 1e-4

@@ -162,23 +162,30 @@ def _solve(body, keypoint_set, pairs, target, w, iterations, prior_scale) -> tor
     bounds = body.shape_bounds
     eye = torch.eye(S, dtype=target.dtype, device=target.device)[:, None]  # (S, 1, S): one probe per parameter
     h = 1e-4 if target.dtype == torch.float64 else 1e-2
-    last_alignment = body.shape_state(mu[None])[2]
+    # the zero-pose keypoints are affine in the blend coefficients with the bone alignments held
+    # (SkinnedBody.rest_keypoint_model): every probe is one small product, not a forward pass
+    K0, D = body.rest_keypoint_model(keypoint_set, mu)
+    K0, D = K0.to(target), D.to(target)
+
+    def lengths(shape):
+        kp = K0 + torch.einsum("bc,ckd->bkd", body.blend_coefficients(shape), D)
+        return segment_lengths(kp, pairs)
+
     for it in range(iterations):
         step = torch.full_like(s, h)
         if bounds is not None:  # step inwards at an upper bound (the shape space ends there)
             step = torch.where(s + h > bounds[:, 1].to(s), -step, step)
-        # the bone alignments (anny's per-shape bone frames) move the lengths by millimetres
-        # only: the mean shape's until the last iteration, then the estimate's own (one
-        # alignment solve per frame), held fixed for the Jacobian's probes
-        if last_alignment is not None and it < iterations - 1:
-            A = last_alignment.expand(B, -1, -1, -1)
-        else:
-            _, _, A = body.shape_state(s)
-        L0 = segment_lengths(body.forward(shape=s, vertices=False, keypoint_set=keypoint_set, alignment=A).keypoints, pairs)
+        # anny's per-shape bone alignments move the lengths by millimetres only: the prior mean's
+        # (the affine model, exact for them) until the last iteration, then the estimate's own
+        # (one alignment solve per frame), held fixed for the Jacobian's probes
         probe = (s[None] + step.T[..., None] * eye).reshape(-1, S)  # (S B, S)
-        A_probe = None if A is None else A.repeat(S, 1, 1, 1)
-        kp = body.forward(shape=probe, vertices=False, keypoint_set=keypoint_set, alignment=A_probe).keypoints
-        L = segment_lengths(kp, pairs).reshape(S, B, P)
+        if body.aligns_bones and it == iterations - 1:
+            _, _, A = body.shape_state(s)
+            L0 = segment_lengths(body.forward(shape=s, vertices=False, keypoint_set=keypoint_set, alignment=A).keypoints, pairs)
+            kp = body.forward(shape=probe, vertices=False, keypoint_set=keypoint_set, alignment=A.repeat(S, 1, 1, 1)).keypoints
+            L = segment_lengths(kp, pairs).reshape(S, B, P)
+        else:
+            L0, L = lengths(s), lengths(probe).reshape(S, B, P)
         J = ((L - L0[None]) / step.T[..., None]).permute(1, 2, 0)  # (B, P, S)
         r = (L0 - target) / LENGTH_SIGMA_M  # (B, P), in units of the lengths' spread
         J = J / LENGTH_SIGMA_M

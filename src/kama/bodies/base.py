@@ -432,6 +432,11 @@ class SkinnedBody(torch.nn.Module):
         """(B, C) -> (B, J, 3, 3) rotations A_c from rest to reference bones, or None for I."""
         return None
 
+    @property
+    def aligns_bones(self) -> bool:
+        """Whether the bones' alignments depend on the shape (`bone_alignment` is not None)."""
+        return self._mean_state()[2] is not None
+
     # anny moves the root's children by the root's posed rotation alone (its A_0 is I for the
     # offsets while the root's skin still uses A_0); SMPL has A = I anyway.
     root_offsets_unaligned = False
@@ -529,12 +534,7 @@ class SkinnedBody(torch.nn.Module):
         if alignment is not None:
             A = alignment.expand(B, -1, -1, -1)
         G = self.global_rotations(R)
-        GA = G if A is None else G @ A
-        GA_off = torch.cat([G[:, :1], GA[:, 1:]], 1) if self.root_offsets_unaligned and A is not None else GA
-        offsets = h - h[:, self._parent_index]
-        offsets = (GA_off[:, self._parent_index] @ offsets.unsqueeze(-1)).squeeze(-1)
-        offsets[:, 0] = h[:, 0]
-        joints = torch.einsum("ij,bjd->bid", self._ancestors, offsets)  # (B, J, 3)
+        GA, joints = self._posed_joints(G, A, h)
         trans_skin = joints - (GA @ h.unsqueeze(-1)).squeeze(-1)  # (B, J, 3)
         pose_feat = self.pose_features(R) if self.pose_dirs is not None else None
 
@@ -576,6 +576,50 @@ class SkinnedBody(torch.nn.Module):
             vertices=place(verts),
             keypoint_names=[] if keypoint_set is None else self.keypoint_names(keypoint_set),
         )
+
+    def _posed_joints(self, G: torch.Tensor, A: torch.Tensor | None, h: torch.Tensor):
+        """Global rotations G (B, J, 3, 3), bone alignments A (or None) and rest joints h (B, J, 3)
+        -> the aligned rotations G A and the posed joints (B, J, 3)."""
+        GA = G if A is None else G @ A
+        GA_off = torch.cat([G[:, :1], GA[:, 1:]], 1) if self.root_offsets_unaligned and A is not None else GA
+        offsets = h - h[:, self._parent_index]
+        offsets = (GA_off[:, self._parent_index] @ offsets.unsqueeze(-1)).squeeze(-1)
+        offsets[:, 0] = h[:, 0]
+        return GA, torch.einsum("ij,bjd->bid", self._ancestors, offsets)
+
+    def rest_keypoint_model(self, keypoint_set: str = "kama26", shape: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The zero-pose keypoints as an affine function of the blend coefficients, with the bone
+        alignments held at those of `shape` ((S,) or (1, S); None: the mean shape):
+        keypoints(c) = K0 + sum_i c_i D_i, K0 (K, 3), D (C, K, 3).
+
+        Exact for a held alignment (rest joints, skin moments and hence keypoints are affine in c
+        at zero pose); a shape's own alignment differs from the held one by a few degrees per
+        bone. Lets a search over shapes (kama.shape_estimation) evaluate thousands of candidate
+        bodies with one small product each instead of a forward pass. Cached per keypoint set,
+        held shape, dtype and device.
+        """
+        held = self.mean_shape(1) if shape is None else shape.reshape(1, -1).to(self.dtype)
+        cache = self.__dict__.setdefault("_rest_model_cache", {})
+        key = (keypoint_set, tuple(held.flatten().tolist()), self.dtype, str(self.device))
+        if key not in cache:
+            self._check_set(keypoint_set)
+            C, J = self.shape_dirs.shape[0], self.num_joints
+            with torch.no_grad():
+                A = self.shape_state(held.to(self.device))[2]
+                coeffs = torch.cat([torch.zeros(1, C, dtype=self.dtype, device=self.device),
+                                    torch.eye(C, dtype=self.dtype, device=self.device)])
+                h = self.template_joints + torch.einsum("bc,cjd->bjd", coeffs, self.joint_dirs)
+                A = None if A is None else A.expand(C + 1, -1, -1, -1)
+                G = torch.eye(3, dtype=self.dtype, device=self.device).expand(C + 1, J, 3, 3)
+                GA, joints = self._posed_joints(G, A, h)
+                if keypoint_set in self._joint_sets:
+                    kp = joints[:, self._joint_sets[keypoint_set]]
+                else:
+                    kp = self._fast_keypoints(keypoint_set, coeffs, GA, joints, h, None)
+            if len(cache) > 16:
+                cache.clear()
+            cache[key] = (kp[0], kp[1:] - kp[:1])
+        return cache[key]
 
     def _fast_keypoints(self, keypoint_set, coeffs, GA, joints, h, pose_feat, mean_shape=False, shared_shape=False):
         """keypoint_k = sum_c a_kc p_c + G_c A_c m_kc with m_kc = n_kc - a_kc h_c.
