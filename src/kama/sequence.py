@@ -93,6 +93,13 @@ class SequenceSettings:
         acceleration term in (m/s^2)^-2 per keypoint: lam = w_accel fps^4 / w3d (frames^4, w3d
         the Adam weights' 2e4 per m^2).
     lambda_scale: factor on the cross-validated lam.
+    lambda_floor: the least lam (frames^4) of the cross-validated choice, one for every axis or
+        (x, y, z); the 2D tracks get x's and y's. 0 (default): GCV's choice as it is. GCV
+        assumes noise independent from frame to frame; a detector run in tracking mode
+        (MediaPipe's filtered landmarks) has errors correlated over many frames, which GCV
+        takes for motion and leaves in (it picks lam ~0.1 on BlazePose's tracks), so video
+        input passes a floor (kama.video.VIDEO_SETTINGS; BENCHMARKS.md, "Synthetic clips with
+        ground truth").
     solver: "lm" (per-frame Levenberg-Marquardt, the body held) or "adam" (Adam over the chunk).
     lm_pull: LM's targets: inf (default) the smoothed keypoints; a number rho the weighted mean
         (x + rho y) / (1 + rho) of the raw x and the smoothed y (a pull of rho toward y).
@@ -117,6 +124,7 @@ class SequenceSettings:
 
     w_accel: float | None = None
     lambda_scale: float = 1.0
+    lambda_floor: float | tuple[float, float, float] = 0.0
     solver: str = "lm"
     lm_pull: float = math.inf
     w_pose_accel: float = 0.0
@@ -288,7 +296,8 @@ def fit_sequence(
         # the 2D keypoints through the same smoother (pixels; lambdas of their own)
         un = u.detach().cpu().double().numpy()
         c2 = (c * torch.isfinite(u).all(-1)).detach().cpu().double().numpy()
-        lam2 = gcv_lambda(un, c2) * settings.lambda_scale if settings.w_accel is None else lam[:2]
+        lam2 = (np.maximum(gcv_lambda(un, c2) * settings.lambda_scale, _floor(settings)[:2])
+                if settings.w_accel is None else lam[:2])
         u_start = torch.as_tensor(np.where(c2[..., None] > 0, smooth_tracks(un, c2, lam2), un)).to(u)
     overlap = overlap if smoothing == "temporal" and not use_lm else 0
     trans = torch.zeros(F, 3, dtype=body.dtype, device=body.device)
@@ -347,7 +356,18 @@ def _temporal_lambdas(x: torch.Tensor, c: torch.Tensor, fps: float, settings: Se
     if settings.w_accel is not None:
         return np.full(3, settings.w_accel * fps ** 4 / settings.weights.w3d)
     lam = gcv_lambda(x.detach().cpu().double().numpy(), c.detach().cpu().double().numpy())
-    return lam * settings.lambda_scale
+    return np.maximum(lam * settings.lambda_scale, _floor(settings))
+
+
+def _floor(settings: SequenceSettings) -> np.ndarray:
+    """(3,) `SequenceSettings.lambda_floor` per camera axis."""
+    try:
+        floor = np.broadcast_to(np.asarray(settings.lambda_floor, dtype=np.float64), (3,)).copy()
+    except (TypeError, ValueError):
+        floor = np.full(3, np.nan)
+    if not np.isfinite(floor).all() or (floor < 0).any():
+        raise InputError(f"lambda_floor must be finite and >= 0, got {settings.lambda_floor!r}")
+    return floor
 
 
 class _DropRefusals(logging.Filter):

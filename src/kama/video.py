@@ -21,10 +21,12 @@ Stages (each timed in `VideoResult.timings_ms`):
    between its two people twice) or after a second without one. Each track is fitted on its
    own, so no body or smoothing spans two people; `track` ("longest", "largest") keeps only one
    of them (choose_tracks), the others' frames are marked NOT_FOLLOWED.
-5. fit: kama.sequence.fit_sequence per track: one body (shape, scale) per track, temporal
-   smoothing ("temporal": an acceleration term in the refinement; "filter": One-Euro-filtered
-   keypoints; "none": per frame), the 2D keypoints in the refinement, the short gaps inside a
-   track bridged by interpolation (their status says so; they are not drawn in the overlay).
+5. fit: kama.sequence.fit_sequence per track on kama26+hands (kama26 for bodies without hand
+   points): one body (shape, scale) per track, temporal smoothing ("temporal": Whittaker-
+   smoothed keypoint tracks with the floor of VIDEO_SETTINGS, per-frame fits, smoothed
+   parameters; "filter": One-Euro-filtered keypoints; "none": per frame), the 2D keypoints in
+   the refinement, the short gaps inside a track bridged by interpolation (their status says
+   so; they are not drawn in the overlay).
 6. render (render_video): the mesh over each frame with the photo renderer (kama.render, inside
    the mesh's bounding box only) and a side view whose camera follows each track slowly at one
    distance for the clip, written with cv2.VideoWriter (mp4v).
@@ -56,10 +58,11 @@ from kama.fit import Fit
 from kama.image_pipeline import CONFIDENT, place_keypoints, resolve_intrinsics
 from kama.io import CameraIntrinsics
 from kama.io.atomic import checked_input_file
+from kama.keypoints import get_keypoint_set
 from kama.keypoints.conventions import convert
 from kama.render import render_mesh
 from kama.runtime import torch_threads
-from kama.sequence import BRIDGED, SMOOTHINGS, fit_sequence
+from kama.sequence import BRIDGED, SMOOTHINGS, SequenceSettings, fit_sequence
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +79,17 @@ TRACK_JUMP = 1.0
 # ... or after this long without a detection (seconds)
 MAX_GAP_S = 1.0
 SIDE_SIZE = 512
+#: the temporal smoothing of BlazePose's tracks. Its tracking-mode landmarks are filtered by
+#: MediaPipe, so their errors are correlated over many frames: generalised cross-validation
+#: takes that slow error for motion and picks lam ~0.1 (next to no smoothing), so the keypoint
+#: tracks get a floor of lam 30 frames^4 on every axis (a cut-off near 2.5 Hz at 30 fps), and the
+#: fitted parameters are smoothed at lam = 1 x that (kama.sequence.SequenceSettings). On rendered
+#: clips with ground truth (BENCHMARKS.md, "Synthetic clips with ground truth") this took the
+#: acceleration error from 12.1 to 7.4 mm/frame^2 and MPVE from 117.3 to 114.8 mm; floors from 10
+#: to 300 and parameter factors 0.5 to 2 all land within 0.2 mm/frame^2 of it, on the score of a
+#: motionless body (the true motion's own acceleration, 7.6): the detector's error is larger than
+#: the motion's accelerations at 30 fps, so no smoothing follows the latter much.
+VIDEO_SETTINGS = SequenceSettings(lambda_floor=30.0, post_smooth=1.0)
 _HIPS = (BLAZEPOSE33_NAMES.index("left_hip"), BLAZEPOSE33_NAMES.index("right_hip"))
 
 
@@ -198,8 +212,9 @@ class VideoResult:
     info: the container's VideoInfo; fps: frames per second of the selection (fps / every).
     frame_indices: (F,) the frames' indices in the video; times: (F,) seconds.
     intrinsics, intrinsics_source: the camera and where it came from.
-    keypoints3d (F, 26, 3), keypoints2d (F, 26, 2), confidence (F, 26): the fit's targets (NaN /
-        0 on missing frames); raw2d (F, 26, 2): BlazePose's own 2D landmarks (plain mapping).
+    keypoints3d (F, K, 3), keypoints2d (F, K, 2), confidence (F, K): the fit's targets (NaN /
+        0 on missing frames; K = 32 for kama26+hands, else 26); raw2d (F, 26, 2): BlazePose's
+        own 2D landmarks (plain mapping to kama26).
     tracks: (F,) track number per frame (-1: no detection).
     metrics: see `video_metrics`. timings_ms: stage -> milliseconds. notes: caveats.
     """
@@ -245,6 +260,8 @@ def fit_video(
     progress: bool = False,
     threads: int | None = 1,
     track: str = "all",
+    hands: bool = True,
+    settings: SequenceSettings | None = None,
 ) -> VideoResult:
     """Fit a body mesh to every selected frame of a video (the tracked person).
 
@@ -266,6 +283,9 @@ def fit_video(
         track: which tracks to fit (TRACK_CHOICES, see `choose_tracks`): "all" (default), or
             only the "longest" or the "largest" one; the other tracks' frames get the status
             NOT_FOLLOWED and no mesh.
+        hands: fit kama26+hands (BlazePose's pinky, index and thumb turn the hands, as for a
+            photo) on bodies that have it; False: kama26, the hands stay at rest.
+        settings: kama.sequence.SequenceSettings of the fit (None: VIDEO_SETTINGS).
     Returns:
         VideoResult.
     Raises:
@@ -322,14 +342,18 @@ def fit_video(
         raise InputError(f"no person found in any of the {F} selected frame(s) of {path}")
 
     t0 = time.perf_counter()
-    p3 = np.full((F, 26, 3), np.nan)
-    p2 = np.full((F, 26, 2), np.nan)
-    conf = np.zeros((F, 26))
+    b = body if not isinstance(body, str) else load_body(body, path=model_path, device=device)
+    keypoint_set = "kama26+hands" if hands and b.can_articulate("kama26+hands") else "kama26"
+    n = get_keypoint_set(keypoint_set).num_keypoints
+    p3 = np.full((F, n, 3), np.nan)
+    p2 = np.full((F, n, 2), np.nan)
+    conf = np.zeros((F, n))
     raw2 = np.full((F, 26, 2), np.nan)
     for k, d in enumerate(dets):
         if d is None:
             continue
-        p3[k], p2[k], conf[k], _ = place_keypoints(d.landmarks3d, d.landmarks2d, d.visibility, K, correction)
+        p3[k], p2[k], conf[k], _ = place_keypoints(d.landmarks3d, d.landmarks2d, d.visibility, K, correction,
+                                                   hands=keypoint_set != "kama26")
         raw2[k], _ = convert(d.landmarks2d.astype(np.float64), d.visibility, source="blazepose33", target="kama26")
     tracks = split_tracks(dets, info.fps / every)
     timings["keypoints"] = (time.perf_counter() - t0) * 1000
@@ -350,8 +374,8 @@ def fit_video(
 
     t0 = time.perf_counter()
     with torch_threads(threads if torch.device(device).type == "cpu" else None):
-        fit = _fit_all(p3, p2, conf, tracks, K, body, model_path, device, refine, iterations, smoothing,
-                       info.fps / every, progress)
+        fit = _fit_all(p3, p2, conf, tracks, K, b, keypoint_set, refine, iterations, smoothing,
+                       info.fps / every, progress, VIDEO_SETTINGS if settings is None else settings)
     timings["fit"] = (time.perf_counter() - t0) * 1000
     if dropped.any():
         fit.status = [NOT_FOLLOWED if d else st for d, st in zip(dropped, fit.status)]
@@ -414,14 +438,14 @@ def choose_tracks(tracks: np.ndarray, dets, mode: str = "all") -> np.ndarray:
 _FIELDS = ("pose", "shape", "scale", "translation", "keypoints", "residuals", "target", "confidence")
 
 
-def _fit_all(p3, p2, conf, tracks, K, body, model_path, device, refine, iterations, smoothing, fps, progress) -> Fit:
+def _fit_all(p3, p2, conf, tracks, K, b, keypoint_set, refine, iterations, smoothing, fps, progress,
+             settings: SequenceSettings) -> Fit:
     """Each track fitted on its own by kama.sequence.fit_sequence (one body per track; its
     frames from its first to its last detection, gaps bridged by fit_sequence), gathered into
     one Fit of all frames. Frames outside every track get zero pose, the track's shape and
     scale, translation 0, NaN keypoints and targets. Status: "ok", or MISSING (outside any
     track) / MISSING + BRIDGED (a gap inside a track, parameters interpolated), or what the
     fit says of a frame it could not fit."""
-    b = body if not isinstance(body, str) else load_body(body, path=model_path, device=device)
     F = len(tracks)
     n_tracks = int(tracks.max()) + 1
     bar = _progress(int(np.ptp(np.flatnonzero(tracks >= 0))) + 1, "fit", progress)
@@ -436,8 +460,8 @@ def _fit_all(p3, p2, conf, tracks, K, body, model_path, device, refine, iteratio
             done[0] = n
 
         part = fit_sequence(
-            p3[idx], conf[idx], np.nan_to_num(p2[idx]), camera=K, body=b, keypoint_set="kama26",
-            smoothing=smoothing, fps=fps, refine=refine, iterations=iterations, progress=step,
+            p3[idx], conf[idx], np.nan_to_num(p2[idx]), camera=K, body=b, keypoint_set=keypoint_set,
+            smoothing=smoothing, fps=fps, refine=refine, iterations=iterations, progress=step, settings=settings,
         )
         if full is None:
             full = {}
@@ -454,7 +478,7 @@ def _fit_all(p3, p2, conf, tracks, K, body, model_path, device, refine, iteratio
             status[k] = f"{MISSING} {BRIDGED}" if tracks[k] < 0 else s
         methods.add(part.method)
     bar.close()
-    return Fit(body=b, keypoint_set="kama26", method=" + ".join(sorted(methods)), status=status, **full)
+    return Fit(body=b, keypoint_set=keypoint_set, method=" + ".join(sorted(methods)), status=status, **full)
 
 
 # ----------------------------------------------------------------------------------- metrics
@@ -483,9 +507,11 @@ def video_metrics(result: VideoResult) -> dict:
     the module docstring; the same keypoints for both), and their means / medians.
     """
     fit, K = result.fit, result.intrinsics
-    uv = project(fit.keypoints.detach().cpu().double(), K).numpy()
-    good = (result.confidence >= CONFIDENT) & np.isfinite(result.keypoints2d).all(-1) & result.ok[:, None]
-    err = np.linalg.norm(uv - np.nan_to_num(result.keypoints2d), axis=-1)
+    n = result.raw2d.shape[1]  # kama26: the hand points of kama26+hands follow its 26
+    uv = project(fit.keypoints.detach().cpu().double()[:, :n], K).numpy()
+    target, conf = result.keypoints2d[:, :n], result.confidence[:, :n]
+    good = (conf >= CONFIDENT) & np.isfinite(target).all(-1) & result.ok[:, None]
+    err = np.linalg.norm(uv - np.nan_to_num(target), axis=-1)
     reproj = np.array([err[k, good[k]].mean() if good[k].any() else np.nan for k in range(len(err))])
     same = good & np.isfinite(result.raw2d).all(-1)
     jit_mesh = _second_difference(uv, same, result.tracks)
