@@ -130,6 +130,23 @@ def test_gcv_lambda_follows_the_noise():
     assert err(1.0) < err(0.1) and err(1.0) < err(10.0) and err(1.0) < 0.6 * np.abs(noisy - x).mean()
 
 
+def test_lambda_floor_smooths_correlated_noise(body, clip):
+    """Noise correlated over frames (a tracker's filtered output: white noise through a 9-frame
+    moving average) looks like motion to cross-validation, which then leaves it in; a floor on
+    lam removes it."""
+    true = clip["true"].double().numpy()
+    rng = np.random.default_rng(1)
+    white = rng.standard_normal((F + 8,) + true.shape[1:])
+    slow = np.stack([white[k:k + 9].mean(0) for k in range(F)]) * 0.03 * 3  # 3 cm per axis
+    noisy = torch.as_tensor(true + slow, dtype=body.dtype)
+    assert np.all(gcv_lambda(noisy.double().numpy(), np.ones((F, 26))) <= 1.0)  # next to no smoothing
+    plain = fit_sequence(noisy, body=body, smoothing="temporal", settings=FAST)
+    floored = fit_sequence(noisy, body=body, smoothing="temporal", settings=replace(FAST, lambda_floor=30.0))
+    a_plain, a_floor = accel_error_mm(plain.keypoints, clip["true"]), accel_error_mm(floored.keypoints, clip["true"])
+    # measured: 6.93 (GCV's choice) against 1.24 mm/frame^2
+    assert a_floor < 0.6 * a_plain, (a_plain, a_floor)
+
+
 @pytest.mark.parametrize("smoothing", ["filter", "temporal"])
 def test_missing_frames_are_marked_and_bridged(body, clip, smoothing, caplog):
     x = clip["noisy"].clone()
@@ -185,6 +202,8 @@ def test_without_refinement_one_scale_and_the_mean_shape(body, clip):
     ({"refine": False}, "smoothing='temporal' is a refinement"),
     ({"iterations": -1}, "iterations must be an int >= 0"),
     ({"keypoints2d": np.zeros((4, 26, 2))}, "2D keypoints need camera intrinsics"),
+    ({"settings": SequenceSettings(lambda_floor=-1.0)}, "lambda_floor must be finite and >= 0"),
+    ({"settings": SequenceSettings(lambda_floor=(1.0, 2.0))}, "lambda_floor must be finite and >= 0"),
 ])
 def test_bad_input_is_refused(body, clip, kwargs, message):
     args = {"keypoints": clip["noisy"][:4].numpy(), "body": body, **kwargs}

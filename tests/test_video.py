@@ -119,6 +119,7 @@ def test_outputs_and_frame_counts(run_clip):
     cap.release()
     rec = load_params(out / "params.npz")
     assert rec["num_frames"] == 7 and list(rec["frame_ids"]) == list(range(7))
+    assert rec["keypoint_set"] == "kama26+hands"  # BlazePose's hand points turn the hands, as for a photo
     assert rec["camera"]["width"] == 548 and rec["camera"]["height"] == 342
     meta = rec["meta"]
     assert meta["fps"] == FPS and meta["times_s"] == pytest.approx([k / FPS for k in range(7)])

@@ -72,12 +72,13 @@ def test_rendered_clip_gives_the_true_body(synthetic_clip):
     print(f"{r['ok']} of {r['frames']} frames fitted, {r['missing']} missing; "
           + ", ".join(f"{k} {v:.1f} mm" for k, v in summary.items()))
     assert r["missing"] == 0 and r["ok"] == FRAMES
-    # measured (temporal smoothing, the default): MPVE 99.9, PA-MPJPE 56.0, root 109, accel 5.6,
-    # accel-v 6.9 mm; the bounds leave about 40 % margin (BlazePose and the renderer's rounding)
+    # measured (temporal smoothing with the video path's lambda floor, kama26+hands, the
+    # defaults): MPVE 99.9, PA-MPJPE 59.0, root 118, accel 4.5, accel-v 5.5 mm (cross-validation
+    # alone: accel 17.7); the bounds leave about 40 % margin (BlazePose and the renderer's rounding)
     assert summary["mpve"] < 140
-    assert summary["pa_mpjpe"] < 80
-    assert summary["root"] < 160  # camera-space placement with the true focal length
-    assert summary["accel"] < 8.5 and summary["accel_v"] < 10
+    assert summary["pa_mpjpe"] < 83
+    assert summary["root"] < 165  # camera-space placement with the true focal length
+    assert summary["accel"] < 6.5 and summary["accel_v"] < 8
 
 
 # --------------------------------------------------------------------------- two tracks, one GLB

@@ -65,12 +65,14 @@ def add_parser(sub):
     p.add_argument("--fps", type=_positive, default=None, help="override the container's frame rate")
     p.add_argument("--smoothing", choices=SMOOTHING, default=None,
                    help="temporal smoothing per track (kama.sequence): temporal (default with the refinement: "
-                        "an acceleration term), filter (One-Euro-filtered keypoints; the default with "
+                        "smoothed keypoint tracks and parameters), filter (One-Euro-filtered keypoints; the default with "
                         "--no-refine), none (per frame)")
     p.add_argument("--track", choices=TRACK_CHOICES, default="all",
                    help="whom to fit when BlazePose switches between people (the clip splits into tracks): all "
                         "(default: every track, each with its own body in animation.glb), longest (the track "
                         "with the most detections) or largest (the person tallest in the image on average)")
+    p.add_argument("--no-hands", action="store_true",
+                   help="fit kama26 only (the hands stay at rest) instead of kama26+hands")
     p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
                    help="refine the articulation against the 3D and 2D keypoints (default: on)")
     p.add_argument("--iterations", type=A.non_negative_int, default=None,
@@ -122,7 +124,7 @@ def run(args) -> int:
     result = fit_video(
         args.video, focal=args.focal, start=args.start, end=args.end, every=args.every, fps=args.fps,
         refine=args.refine, iterations=args.iterations, smoothing=args.smoothing, body=args.body,
-        model_path=args.model_path, device=args.device, progress=True, track=args.track,
+        model_path=args.model_path, device=args.device, progress=True, track=args.track, hands=not args.no_hands,
     )
     with staged_folder(out, command="kama video") as tmp:
         write_outputs(result, tmp, progress=True)
