@@ -188,6 +188,8 @@ def sweep(body, clips, levels, only=None):
         ("temporal, 2 LM iterations", "temporal", base, 2),
         ("temporal, 8 LM iterations", "temporal", base, 8),
         ("temporal, fixed lam 1.2 (w_accel 0.03)", "temporal", S(w_accel=0.03), None),
+        ("temporal, lambda floor 30 (the video path's, kama.video.VIDEO_SETTINGS)", "temporal",
+         S(lambda_floor=30.0, post_smooth=1.0), None),
         ("temporal-adam (previous design)", "temporal", ADAM_TEMPORAL, None),
         ("temporal-adam, lambda by GCV", "temporal", S(solver="adam"), None),
         ("filter, Adam", "filter", S(solver="adam"), None),

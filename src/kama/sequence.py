@@ -18,7 +18,9 @@ one Fit of F frames, in four stages:
      smoother (`smooth_tracks`: least squares with a second-difference penalty lam per camera
      axis) whose lam is chosen from the data by generalised cross-validation (`gcv_lambda`):
      next to none on exact keypoints, more the noisier they are, more along depth than across
-     the image when the depth is the noisier. The articulation of the smoothed keypoints
+     the image when the depth is the noisier (GCV assumes noise independent from frame to
+     frame; for a tracker's correlated errors `SequenceSettings.lambda_floor` bounds it from
+     below: kama.video passes one). The articulation of the smoothed keypoints
      starts per-frame fits to them, and a Whittaker smoothing of the fitted parameters
      (`smooth_parameters`, lam = `SequenceSettings.post_smooth` times the median of the
      keypoints' lams) removes the frame-to-frame jitter the fits add back (each frame's
