@@ -143,8 +143,28 @@ def test_lambda_floor_smooths_correlated_noise(body, clip):
     plain = fit_sequence(noisy, body=body, smoothing="temporal", settings=FAST)
     floored = fit_sequence(noisy, body=body, smoothing="temporal", settings=replace(FAST, lambda_floor=30.0))
     a_plain, a_floor = accel_error_mm(plain.keypoints, clip["true"]), accel_error_mm(floored.keypoints, clip["true"])
-    # measured: 6.93 (GCV's choice) against 1.24 mm/frame^2
-    assert a_floor < 0.6 * a_plain, (a_plain, a_floor)
+    # the floor on the body's motion about the keypoints' centroid only (kama.video's choice):
+    # here the noise moves every point on its own, so most of it is in that motion too
+    body_only = fit_sequence(noisy, body=body, smoothing="temporal",
+                             settings=replace(FAST, lambda_floor=30.0, floor_path=False))
+    a_body = accel_error_mm(body_only.keypoints, clip["true"])
+    # measured: 6.93 (GCV's choice) against 1.24 (floor) and 3.93 (floor about the centroid) mm/frame^2
+    assert a_floor < 0.6 * a_plain and a_body < 0.75 * a_plain, (a_plain, a_floor, a_body)
+
+
+def test_parameter_smoothing_of_the_translation_alone():
+    """lam_translation smooths the translation with its own strength: 0 leaves it as it came
+    while the pose is smoothed, and the pose is the same whatever the translation's lam."""
+    g = torch.Generator().manual_seed(0)
+    F_, J = 30, 4
+    pose = 0.3 * torch.randn(F_, J, 3, generator=g, dtype=torch.float64)
+    trans = torch.randn(F_, 3, generator=g, dtype=torch.float64)
+    ok = torch.ones(F_, dtype=torch.bool)
+    p0, t0 = seq.smooth_parameters(pose, trans, ok, 100.0, lam_translation=0.0)
+    p1, t1 = seq.smooth_parameters(pose, trans, ok, 100.0)
+    assert torch.allclose(t0, trans, atol=1e-12) and torch.allclose(p0, p1, atol=1e-12)
+    acc = lambda v: (v[2:] - 2 * v[1:-1] + v[:-2]).norm(dim=-1).mean()  # noqa: E731
+    assert acc(t1) < 0.1 * acc(trans) and acc(p0) < 0.5 * acc(pose)
 
 
 @pytest.mark.parametrize("smoothing", ["filter", "temporal"])

@@ -73,7 +73,7 @@ def test_rendered_clip_gives_the_true_body(synthetic_clip):
           + ", ".join(f"{k} {v:.1f} mm" for k, v in summary.items()))
     assert r["missing"] == 0 and r["ok"] == FRAMES
     # measured (temporal smoothing with the video path's lambda floor, kama26+hands, the
-    # defaults): MPVE 99.9, PA-MPJPE 59.0, root 118, accel 4.5, accel-v 5.5 mm (cross-validation
+    # defaults): MPVE 99.8, PA-MPJPE 58.4, root 118, accel 4.4, accel-v 5.2 mm (cross-validation
     # alone: accel 17.7); the bounds leave about 40 % margin (BlazePose and the renderer's rounding)
     assert summary["mpve"] < 140
     assert summary["pa_mpjpe"] < 83

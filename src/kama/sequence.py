@@ -102,6 +102,10 @@ class SequenceSettings:
         takes for motion and leaves in (it picks lam ~0.1 on BlazePose's tracks), so video
         input passes a floor (kama.video.VIDEO_SETTINGS; BENCHMARKS.md, "Synthetic clips with
         ground truth").
+    lambda_floor_2d: the floor of the 2D tracks' lam (None: lambda_floor's x and y).
+    floor_path: False: the floor holds for the keypoints about their centroid (the body's
+        motion) only; the centroid's path (where the body is) and the translation keep
+        cross-validation's lam, so the body does not lag behind the detections in the image.
     solver: "lm" (per-frame Levenberg-Marquardt, the body held) or "adam" (Adam over the chunk).
     lm_pull: LM's targets: inf (default) the smoothed keypoints; a number rho the weighted mean
         (x + rho y) / (1 + rho) of the raw x and the smoothed y (a pull of rho toward y).
@@ -127,6 +131,8 @@ class SequenceSettings:
     w_accel: float | None = None
     lambda_scale: float = 1.0
     lambda_floor: float | tuple[float, float, float] = 0.0
+    lambda_floor_2d: float | None = None
+    floor_path: bool = True
     solver: str = "lm"
     lm_pull: float = math.inf
     w_pose_accel: float = 0.0
@@ -268,8 +274,19 @@ def fit_sequence(
         x_filt = _filtered(x, valid, fps, settings) if need_filter else x
         x_start = x_filt
         lam = _temporal_lambdas(x, c, fps, settings) if smoothing == "temporal" else np.zeros(3)
+        lam_path = None
         if smoothing == "temporal" and settings.temporal_start == "smoothed":
-            xs = smooth_tracks(x.detach().cpu().double().numpy(), c.detach().cpu().double().numpy(), lam)
+            xn, cn = x.detach().cpu().double().numpy(), c.detach().cpu().double().numpy()
+            if not settings.floor_path and settings.w_accel is None and (_floor(settings) > 0).any():
+                # the centroid of the points seen (uniform weights) and the points about it
+                seen = (cn > 0).astype(np.float64)
+                n = seen.sum(1, keepdims=True)
+                m = (np.where(seen[..., None] > 0, xn, 0.0).sum(1, keepdims=True) / np.maximum(n, 1)[..., None])
+                wm = (n > 0).astype(np.float64)
+                lam_path = gcv_lambda(m, wm) * settings.lambda_scale
+                xs = smooth_tracks(xn - m, cn, lam) + smooth_tracks(m, wm, lam_path)
+            else:
+                xs = smooth_tracks(xn, cn, lam)
             x_start = torch.as_tensor(xs).to(device=x.device, dtype=x.dtype)
         # the articulation's intermediates ((B, K, 3, 3) rotations per keypoint) are bounded too
         # the articulation's own warning ("frames could not be fitted") is not the outcome here: the
@@ -298,7 +315,8 @@ def fit_sequence(
         # the 2D keypoints through the same smoother (pixels; lambdas of their own)
         un = u.detach().cpu().double().numpy()
         c2 = (c * torch.isfinite(u).all(-1)).detach().cpu().double().numpy()
-        lam2 = (np.maximum(gcv_lambda(un, c2) * settings.lambda_scale, _floor(settings)[:2])
+        floor2 = _floor(settings)[:2] if settings.lambda_floor_2d is None else max(float(settings.lambda_floor_2d), 0.0)
+        lam2 = (np.maximum(gcv_lambda(un, c2) * settings.lambda_scale, floor2)
                 if settings.w_accel is None else lam[:2])
         u_start = torch.as_tensor(np.where(c2[..., None] > 0, smooth_tracks(un, c2, lam2), un)).to(u)
     overlap = overlap if smoothing == "temporal" and not use_lm else 0
@@ -336,7 +354,8 @@ def fit_sequence(
     trans = _bridge_linear(trans, ok)
     post = settings.post_smooth * float(np.median(lam))
     if smoothing == "temporal" and post > 0 and refine:
-        out_pose, trans = smooth_parameters(out_pose, trans, ok, post)
+        out_pose, trans = smooth_parameters(out_pose, trans, ok, post, None if lam_path is None else
+                                            settings.post_smooth * float(np.median(lam_path)))
         # the bridged frames keep the documented interpolation of their smoothed neighbours
         out_pose, trans = _bridge_pose(out_pose, ok), _bridge_linear(trans, ok)
     return _make_fit(body, keypoint_set, x, c, valid, out_pose, shape, scale, trans, art, ok, smoothing, fps,
@@ -552,26 +571,27 @@ def gcv_lambda(x: np.ndarray, weight: np.ndarray, lambdas=GCV_LAMBDAS) -> np.nda
 SMOOTH_WINDOW, SMOOTH_MARGIN = 2048, 64
 
 
-def smooth_parameters(pose: torch.Tensor, translation: torch.Tensor, ok: torch.Tensor, lam: float):
+def smooth_parameters(pose: torch.Tensor, translation: torch.Tensor, ok: torch.Tensor, lam: float,
+                      lam_translation: float | None = None):
     """The Whittaker smoother (`smooth_tracks`) over the fitted frames' parameters: each bone's
     rotation as a unit quaternion (signs aligned frame to frame, renormalised after) and the
     translation. It removes the frame-to-frame jitter the per-frame solutions leave (each
     follows the noise left in its own targets). Frames not ok get no weight (they follow their
-    neighbours). Long clips go in windows of SMOOTH_WINDOW frames, each solved with
+    neighbours). lam_translation: the translation's lam (None: lam). Long clips go in windows of SMOOTH_WINDOW frames, each solved with
     SMOOTH_MARGIN frames of context on either side."""
     F = pose.shape[0]
     if F <= SMOOTH_WINDOW + 2 * SMOOTH_MARGIN:
-        return _smooth_parameters(pose, translation, ok, lam)
+        return _smooth_parameters(pose, translation, ok, lam, lam_translation)
     out_pose, out_trans = torch.empty_like(pose), torch.empty_like(translation)
     for a in range(0, F, SMOOTH_WINDOW):
         b = min(F, a + SMOOTH_WINDOW)
         lo, hi = max(0, a - SMOOTH_MARGIN), min(F, b + SMOOTH_MARGIN)
-        p, t = _smooth_parameters(pose[lo:hi], translation[lo:hi], ok[lo:hi], lam)
+        p, t = _smooth_parameters(pose[lo:hi], translation[lo:hi], ok[lo:hi], lam, lam_translation)
         out_pose[a:b], out_trans[a:b] = p[a - lo:b - lo], t[a - lo:b - lo]
     return out_pose, out_trans
 
 
-def _smooth_parameters(pose, translation, ok, lam):
+def _smooth_parameters(pose, translation, ok, lam, lam_translation=None):
     J = pose.shape[1]
     q = roma.rotvec_to_unitquat(pose.detach().to("cpu", torch.float64))  # (F, J, 4)
     # align each quaternion's sign with the previous frame's (q and -q are one rotation): the
@@ -582,7 +602,8 @@ def _smooth_parameters(pose, translation, ok, lam):
     qs = np.concatenate([smooth_tracks(q[..., :3].numpy(), w, lam), smooth_tracks(q[..., 3:].numpy().repeat(3, -1), w, lam)[..., :1]], -1)
     qs = torch.as_tensor(qs)
     qs = qs / qs.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    ts = smooth_tracks(translation.detach().cpu().double().numpy()[:, None], w[:, :1], lam)[:, 0]
+    lt = lam if lam_translation is None else lam_translation
+    ts = smooth_tracks(translation.detach().cpu().double().numpy()[:, None], w[:, :1], lt)[:, 0]
     cast = dict(dtype=pose.dtype, device=pose.device)
     return roma.unitquat_to_rotvec(qs).to(**cast), torch.as_tensor(ts).to(**cast)
 

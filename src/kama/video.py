@@ -81,15 +81,17 @@ MAX_GAP_S = 1.0
 SIDE_SIZE = 512
 #: the temporal smoothing of BlazePose's tracks. Its tracking-mode landmarks are filtered by
 #: MediaPipe, so their errors are correlated over many frames: generalised cross-validation
-#: takes that slow error for motion and picks lam ~0.1 (next to no smoothing), so the keypoint
-#: tracks get a floor of lam 30 frames^4 on every axis (a cut-off near 2.5 Hz at 30 fps), and the
-#: fitted parameters are smoothed at lam = 1 x that (kama.sequence.SequenceSettings). On rendered
-#: clips with ground truth (BENCHMARKS.md, "Synthetic clips with ground truth") this took the
-#: acceleration error from 12.1 to 7.4 mm/frame^2 and MPVE from 117.3 to 114.8 mm; floors from 10
-#: to 300 and parameter factors 0.5 to 2 all land within 0.2 mm/frame^2 of it, on the score of a
-#: motionless body (the true motion's own acceleration, 7.6): the detector's error is larger than
-#: the motion's accelerations at 30 fps, so no smoothing follows the latter much.
-VIDEO_SETTINGS = SequenceSettings(lambda_floor=30.0, post_smooth=1.0)
+#: takes that slow error for motion and picks lam ~0.1 (next to no smoothing). So the 3D
+#: keypoints about their centroid (the body's own motion) get a floor of lam 30 frames^4 on
+#: every axis (a cut-off near 2.5 Hz at 30 fps), and the fitted pose is smoothed at lam = 1 x
+#: that (kama.sequence.SequenceSettings); where the body is (the centroid's path, the
+#: translation) and the 2D tracks keep cross-validation's lam, so the body does not lag behind
+#: the person in the image. On rendered clips with ground truth (BENCHMARKS.md, "Synthetic clips
+#: with ground truth") the acceleration error went from 12.1 to 7.5 mm/frame^2 and MPVE from
+#: 117.3 to 113.9 mm; floors from 10 to 300 land within 0.2 mm/frame^2 of it, on the score of a
+#: motionless body (the true motion's own acceleration, 7.6): the detector's error is larger
+#: than the motion's accelerations at 30 fps, so no smoothing follows the latter much.
+VIDEO_SETTINGS = SequenceSettings(lambda_floor=30.0, lambda_floor_2d=0.0, floor_path=False, post_smooth=1.0)
 _HIPS = (BLAZEPOSE33_NAMES.index("left_hip"), BLAZEPOSE33_NAMES.index("right_hip"))
 
 
