@@ -88,7 +88,7 @@ SIDE_SIZE = 512
 #: translation) and the 2D tracks keep cross-validation's lam, so the body does not lag behind
 #: the person in the image. On rendered clips with ground truth (BENCHMARKS.md, "Synthetic clips
 #: with ground truth") the acceleration error went from 12.1 to 7.5 mm/frame^2 and MPVE from
-#: 117.3 to 113.9 mm; floors from 10 to 300 land within 0.2 mm/frame^2 of it, on the score of a
+#: 117.3 to 113.9 mm (with the hand points; 114.8 without); floors from 10 to 300 land within 0.2 mm/frame^2 of it, on the score of a
 #: motionless body (the true motion's own acceleration, 7.6): the detector's error is larger
 #: than the motion's accelerations at 30 fps, so no smoothing follows the latter much.
 VIDEO_SETTINGS = SequenceSettings(lambda_floor=30.0, lambda_floor_2d=0.0, floor_path=False, post_smooth=1.0)
