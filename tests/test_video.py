@@ -338,3 +338,10 @@ def test_side_camera_keeps_the_frames_in_view():
         assert (uv > 0).all() and (uv < 256).all(), f
     # it follows the steady drift (to the ends of each track) and not the wobble
     assert np.abs(c - drift).max() < 0.02 and np.abs(path - drift).max() > 0.09
+
+
+def test_no_hands_fits_kama26(clip, tmp_path):
+    code, _, stderr = _run("video", str(clip), "-o", str(tmp_path / "out"), "--iterations", "5", "--no-hands")
+    assert code == 0, stderr
+    rec = load_params(tmp_path / "out" / "params.npz")
+    assert rec["keypoint_set"] == "kama26" and np.asarray(rec["keypoints"]).shape[1:] == (26, 3)
