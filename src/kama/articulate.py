@@ -56,7 +56,7 @@ from kama.keypoints import get_keypoint_set, set_lineage
 from kama.rigmaps import HAND_NEIGHBOUR_WEIGHTS, HINGES, rig_map
 from kama.runtime import torch_threads
 from kama.shape_estimation import estimate_shape
-from kama.torso import TORSO_BONES, shipped_torso_maps, torso_bones_moved, torso_candidates
+from kama.torso import ARMS, HIPS, NECK, SPINE, TORSO_BONES, shipped_torso_maps, torso_bones_moved, torso_candidates
 
 log = logging.getLogger(__name__)
 
@@ -487,7 +487,10 @@ def _torso_from_map(body, plan: _Plan, keypoint_set, maps, x, c, shape, part, fa
     per frame, the torso split that fits its keypoints best (the least confidence-weighted sum of
     squared residuals): the articulation's own ("bend") or one of the torso maps' (kama.torso),
     with the scale and translation re-solved for it. Refused frames keep their harmless
-    parameters."""
+    parameters. `_FAST_TORSO`: every map at once (`_torso_from_map_fast`), else map by map
+    through kama.torso.torso_candidates (the reference the tests hold the fast one to)."""
+    if _FAST_TORSO:
+        return _torso_from_map_fast(body, plan, keypoint_set, maps, x, c, shape, part, failed)
     pose, scale, trans, fitted = part
     B = pose.shape[0]
     moved = torso_bones_moved(body.joint_names)
@@ -529,6 +532,121 @@ def _torso_from_map(body, plan: _Plan, keypoint_set, maps, x, c, shape, part, fa
         rows = torch.nonzero(best == i).squeeze(1)
         if len(rows):
             new_pose[rows[:, None], moved_t] = _rotmat_to_rotvec(cands[i][0][rows])
+    return [new_pose, scale, trans, fitted]
+
+
+def _torso_plan(body, plan: _Plan, maps, device, dtype) -> dict:
+    """Index data and stacked map weights of `_torso_from_map_fast` (per plan, maps, device and
+    dtype, computed once)."""
+    cache = plan.__dict__.setdefault("_torso_cache", {})
+    key = (tuple(id(m) for m in maps.values()), str(device), dtype)
+    if key not in cache:
+        moved = torso_bones_moved(body.joint_names)
+        sub = [body.joint_names[b] for b in moved]
+        limbs = set(moved[len(TORSO_BONES):])
+        active = [0] + sorted((set(plan.active_bend) | set(moved)) - {0})
+        pos = lambda bones: [sub.index(b) for b in bones]  # noqa: E731
+        rest_limbs = [(moved.index(b), k, plan.children[k][0]) for k, entries in plan.drives.items() for b, _ in entries
+                      if b in limbs and len(plan.children[k]) == 1]
+        n_bones = len(TORSO_BONES)
+        W = np.stack([m.weights for m in maps.values()], 1)  # (F, M, 3 n_bones)
+        cache[key] = {
+            "moved": torch.tensor(moved, dtype=torch.long, device=device),
+            "active": active,
+            "pos": torch.tensor([active.index(b) for b in moved], dtype=torch.long, device=device),
+            "spine": pos(SPINE), "neck": pos(NECK),
+            "collars": [pos(ARMS[s][0]) for s in ("L", "R")],
+            "arm_kept": [pos((*ARMS[s][0], ARMS[s][1])) for s in ("L", "R")],
+            "hips": [pos(HIPS[s]) for s in ("L", "R")],
+            "rest_limbs": rest_limbs,
+            "W": torch.as_tensor(W.reshape(W.shape[0], -1), dtype=dtype, device=device),
+            "M": len(maps), "n_bones": n_bones,
+        }
+    return cache[key]
+
+
+def _chain_fast(R: torch.Tensor, idx: list[int]) -> torch.Tensor:
+    out = R[:, idx[0]]
+    for i in idx[1:]:
+        out = out @ R[:, i]
+    return out
+
+
+def _spread_fast(R: torch.Tensor, idx: list[int], target: torch.Tensor) -> None:
+    """kama.torso._spread in place, with the fused rotation maps."""
+    n = len(idx)
+    suffix = [R[:, idx[-1]]]
+    for b in reversed(idx[:-1]):
+        suffix.append(R[:, b] @ suffix[-1])
+    suffix.reverse()
+    need = target
+    for i, b in enumerate(idx):
+        miss = need @ suffix[i].transpose(-1, -2)
+        if i < n - 1:
+            miss = _rotvec_to_rotmat(_rotmat_to_rotvec(miss) / (n - i))
+        R[:, b] = miss @ R[:, b]
+        need = R[:, b].transpose(-1, -2) @ need
+
+
+def _torso_candidates_fast(pose, tp, c):
+    """kama.torso.torso_candidates for every map at once, the maps stacked along the batch:
+    (M * B, 19, 3, 3), map-major; limbs whose keypoints were missing stay at rest."""
+    B = pose.shape[0]
+    M, nb = tp["M"], tp["n_bones"]
+    R = _rotvec_to_rotmat(pose.index_select(1, tp["moved"]))  # (B, 19, 3, 3)
+    spine, neck = _chain_fast(R, tp["spine"]), _chain_fast(R, tp["neck"])
+    collars = [_chain_fast(R, idx) for idx in tp["collars"]]
+    feats = _rotmat_to_rotvec(torch.stack([spine, neck, *collars], 1)).reshape(B, -1)
+    f = torch.cat([feats, feats.new_ones(B, 1)], -1)
+    y = (f @ tp["W"]).reshape(B, M, nb, 3).transpose(0, 1).reshape(M * B, nb, 3)
+    rep = lambda t: t.repeat(M, *([1] * (t.dim() - 1)))  # noqa: E731
+    out = torch.cat([_rotvec_to_rotmat(y), rep(R[:, nb:])], 1)
+    _spread_fast(out, tp["spine"], rep(spine))
+    _spread_fast(out, tp["neck"], rep(neck))
+    for (collar, kept_idx) in zip(tp["collars"], tp["arm_kept"]):
+        out[:, kept_idx[-1]] = _chain_fast(out, collar).transpose(-1, -2) @ rep(_chain_fast(R, kept_idx))
+    for p, ch in tp["hips"]:
+        out[:, ch] = out[:, p].transpose(-1, -2) @ rep(R[:, p] @ R[:, ch])
+    eye = torch.eye(3, dtype=out.dtype, device=out.device)
+    for i, k, ch in tp["rest_limbs"]:
+        undetermined = rep(~((c[:, k] > 0) & (c[:, ch] > 0)))
+        out[:, i] = torch.where(undetermined[:, None, None], eye, out[:, i])
+    return out
+
+
+def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, part, failed):
+    """`_torso_from_map` with every map in one pass: the candidates' rotations, keypoints,
+    similarities and costs each one batched call over (map, frame)."""
+    pose, scale, trans, fitted = part
+    B = pose.shape[0]
+    tp = _torso_plan(body, plan, maps, pose.device, pose.dtype)
+    M, active = tp["M"], tp["active"]
+    rep = lambda t: t.repeat(M, *([1] * (t.dim() - 1)))  # noqa: E731
+    terms = None
+    if shape is not None:
+        uniq, inverse = torch.unique(shape, dim=0, return_inverse=True)
+        terms = tuple(rep(t[inverse]) for t in body.reduced_shape_terms(active, uniq, keypoint_set))
+    R_m = _torso_candidates_fast(pose, tp, c)  # (M B, 19, 3, 3)
+    R = rep(_rotvec_to_rotmat(pose[:, active])).index_copy(1, tp["pos"], R_m)
+    model_kp = body.reduced_keypoints(active, R, keypoint_set, terms=terms)
+    xs, cs = rep(x), rep(c)
+    s, t = similarity_fit(model_kp, xs, cs)
+    f = s.view(M * B, 1, 1) * model_kp + t.unsqueeze(1)
+    cost = torch.cat([(c * (fitted - x).square().sum(-1)).sum(-1), (cs * (f - xs).square().sum(-1)).sum(-1)])
+    cost = torch.nan_to_num(cost.view(M + 1, B), nan=math.inf)
+    if failed:
+        cost[1:, failed] = math.inf
+    best = cost.argmin(0)
+    frames = torch.arange(B, device=pose.device)
+    scale = torch.cat([scale, s]).view(M + 1, B)[best, frames]
+    trans = torch.cat([trans, t]).view(M + 1, B, 3)[best, frames]
+    fitted = torch.cat([fitted, f]).view(M + 1, B, *fitted.shape[1:])[best, frames]
+    rows = torch.nonzero(best > 0).squeeze(1)
+    if len(rows) == 0:
+        return [pose, scale, trans, fitted]
+    new_pose = pose.clone()
+    chosen = R_m.view(M, B, *R_m.shape[1:])[best[rows] - 1, rows]
+    new_pose[rows[:, None], tp["moved"]] = _rotmat_to_rotvec(chosen)
     return [new_pose, scale, trans, fitted]
 
 
@@ -927,6 +1045,8 @@ _KABSCH_MIN_BATCH = 0
 SMALL_BATCH = 64
 #: tests set this False to compare the fused walk with the general one
 _FAST_WALK = True
+#: tests set this False to compare the batched torso maps (`_torso_from_map_fast`) with kama.torso's
+_FAST_TORSO = True
 
 
 # ---------------------------------------------------------------- fused rotation math
