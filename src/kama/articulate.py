@@ -573,19 +573,22 @@ def _chain_fast(R: torch.Tensor, idx: list[int]) -> torch.Tensor:
 
 
 def _spread_fast(R: torch.Tensor, idx: list[int], target: torch.Tensor) -> None:
-    """kama.torso._spread in place, with the fused rotation maps."""
+    """kama.torso._spread in place, in closed form. There bone i takes 1 / (n - i) of D_i, the
+    rotation the chain from it on still misses (applied before it). Taking m_i = D_i^(1/(n-i))
+    leaves D_(i+1) = R_i^T D_i^((n-i-1)/(n-i)) R_i: a conjugate, so its rotation vector is R_i^T
+    that of D_i^((n-i-1)/(n-i)), and u_i = log(D_i) / (n - i) follows u_(i+1) = R_i^T u_i from
+    u_0 = log(target (R_0 ... R_(n-1))^T) / n (every power keeps the principal angle, below a
+    half turn). So one rotation log, n - 1 rotated vectors and one batched exponential replace
+    a log and an exponential per bone; the corrected chain composes to `target` to rounding."""
     n = len(idx)
-    suffix = [R[:, idx[-1]]]
+    full = R[:, idx[-1]]
     for b in reversed(idx[:-1]):
-        suffix.append(R[:, b] @ suffix[-1])
-    suffix.reverse()
-    need = target
-    for i, b in enumerate(idx):
-        miss = need @ suffix[i].transpose(-1, -2)
-        if i < n - 1:
-            miss = _rotvec_to_rotmat(_rotmat_to_rotvec(miss) / (n - i))
-        R[:, b] = miss @ R[:, b]
-        need = R[:, b].transpose(-1, -2) @ need
+        full = R[:, b] @ full
+    u = [_rotmat_to_rotvec(target @ full.transpose(-1, -2)) / n]
+    for b in idx[:-1]:
+        u.append((R[:, b].transpose(-1, -2) @ u[-1].unsqueeze(-1)).squeeze(-1))
+    sel = torch.tensor(idx, dtype=torch.long, device=R.device)
+    R.index_copy_(1, sel, _rotvec_to_rotmat(torch.stack(u, 1)) @ R.index_select(1, sel))
 
 
 def _torso_candidates_fast(pose, tp, c):
