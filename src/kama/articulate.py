@@ -432,9 +432,9 @@ def _articulate(body, plan, keypoint_set, x, c, valid, mode, chunk_size, shape, 
         # one shape for every frame ((1, S)) serves every chunk
         chunk_shape = None if shape_t is None else shape_t if shape_t.shape[0] == 1 else shape_t[sl]
         rest, terms = _rest_for(body, plan, keypoint_set, chunk_shape, bend)
-        *part, why = _articulate_chunk(body, plan, keypoint_set, x[sl], c[sl], valid[sl], mode, rest, terms, bend)
+        *part, model_kp, why = _articulate_chunk(body, plan, keypoint_set, x[sl], c[sl], valid[sl], mode, rest, terms, bend)
         if table is not None:
-            part = _torso_from_map(body, plan, keypoint_set, table, x[sl], c[sl], chunk_shape, part, [i for i, _ in why])
+            part = _torso_from_map(body, plan, keypoint_set, table, x[sl], c[sl], chunk_shape, part, [i for i, _ in why], model_kp)
         parts.append(part)
         problems.extend((start + i, reason) for i, reason in why)
     if len(parts) == 1:
@@ -482,15 +482,16 @@ def prepare_shape(shape, batch_size: int, body: SkinnedBody) -> torch.Tensor:
 
 
 @torch.no_grad()
-def _torso_from_map(body, plan: _Plan, keypoint_set, maps, x, c, shape, part, failed):
+def _torso_from_map(body, plan: _Plan, keypoint_set, maps, x, c, shape, part, failed, model_kp=None):
     """torso="mocap": one chunk's articulation (pose, scale, translation, fitted keypoints) with,
     per frame, the torso split that fits its keypoints best (the least confidence-weighted sum of
     squared residuals): the articulation's own ("bend") or one of the torso maps' (kama.torso),
     with the scale and translation re-solved for it. Refused frames keep their harmless
-    parameters. `_FAST_TORSO`: every map at once (`_torso_from_map_fast`), else map by map
-    through kama.torso.torso_candidates (the reference the tests hold the fast one to)."""
+    parameters. `model_kp`: the articulation's keypoints before scale and translation.
+    `_FAST_TORSO`: every map at once (`_torso_from_map_fast`), else map by map through
+    kama.torso.torso_candidates (the reference the tests hold the fast one to)."""
     if _FAST_TORSO:
-        return _torso_from_map_fast(body, plan, keypoint_set, maps, x, c, shape, part, failed)
+        return _torso_from_map_fast(body, plan, keypoint_set, maps, x, c, shape, part, failed, model_kp)
     pose, scale, trans, fitted = part
     B = pose.shape[0]
     moved = torso_bones_moved(body.joint_names)
@@ -535,7 +536,7 @@ def _torso_from_map(body, plan: _Plan, keypoint_set, maps, x, c, shape, part, fa
     return [new_pose, scale, trans, fitted]
 
 
-def _torso_plan(body, plan: _Plan, maps, device, dtype) -> dict:
+def _torso_plan(body, plan: _Plan, keypoint_set, maps, device, dtype) -> dict:
     """Index data and stacked map weights of `_torso_from_map_fast` (per plan, maps, device and
     dtype, computed once)."""
     cache = plan.__dict__.setdefault("_torso_cache", {})
@@ -561,8 +562,79 @@ def _torso_plan(body, plan: _Plan, maps, device, dtype) -> dict:
             "rest_limbs": rest_limbs,
             "W": torch.as_tensor(W.reshape(W.shape[0], -1), dtype=dtype, device=device),
             "M": len(maps), "n_bones": n_bones,
+            "delta": _torso_delta_plan(body, keypoint_set, active, moved, device),
         }
     return cache[key]
+
+
+def _torso_delta_plan(body, keypoint_set, active, moved, device):
+    """What `_torso_keypoints` needs of the body's reduced model over `active`, or None where its
+    shortcut does not hold (then the candidates' keypoints come from the whole model).
+
+    A re-split keeps the root and the global rotations of the bones hanging from the moved ones
+    (upper arms and thighs, and below them the lower limbs), so only the moved bones' frames
+    change, and a bone below them only moves with its nearest moved ancestor, rigidly."""
+    order, qpos, e, alpha, beta, h0, _ = body._reduced_plan(tuple(active), keypoint_set)
+    if list(order) != list(active):
+        return None
+    pos = {b: i for i, b in enumerate(order)}
+    kept = set(moved[len(TORSO_BONES):])  # the limbs: their global rotations are kept
+    mset = set(moved)
+    steps = []  # (row in moved, position in order, parent's row in moved or -1 for the root)
+    for b in sorted(moved):
+        q = qpos[pos[b]]
+        if q != 0 and order[q] not in mset:
+            return None
+        steps.append((moved.index(b), pos[b], -1 if q == 0 else moved.index(order[q])))
+    Alpha = alpha[:, [pos[b] for b in moved]].clone()  # (K, 19): a moved bone carries its rigid followers
+    for i, b in enumerate(order):
+        if b == 0 or b in mset:
+            continue
+        j = i
+        while qpos[j] != 0 and order[qpos[j]] not in mset:
+            j = qpos[j]
+        anc = order[qpos[j]]
+        if anc == 0:
+            continue  # moves with the root: unchanged
+        if anc not in kept:
+            return None
+        Alpha[:, moved.index(anc)] += alpha[:, i]
+    return {"steps": steps, "Alpha": Alpha, "beta": beta[:, [pos[b] for b in moved]].contiguous(),
+            "e": e[[pos[b] for b in moved]], "h0": h0, "cols": torch.tensor([pos[b] for b in moved], dtype=torch.long, device=device)}
+
+
+def _torso_keypoints(dp, R0, R_all, B, terms):
+    """Keypoints (M B, K, 3) of the candidates from the articulation's, in closed form: with
+    the moved bones' frames (G, P) of the base pose and of each candidate, keypoint k moves by
+    sum over moved bones m of Alpha_km dP_m + dG_m beta_km. R0 (B, 3, 3) the root rotations,
+    R_all ((M + 1) B, 19, 3, 3) the moved bones' rotations, the base's first."""
+    N = R_all.shape[0]
+    n = N // B
+    rep = lambda t: t.repeat(n, *([1] * (t.dim() - 1)))  # noqa: E731
+    if terms is None:
+        e, beta, h0 = dp["e"].unsqueeze(0), dp["beta"], dp["h0"].expand(N, 3)
+    else:
+        e = rep(terms[0].index_select(1, dp["cols"]))
+        beta = terms[1].index_select(2, dp["cols"])
+        h0 = rep(terms[2])
+    G0 = rep(R0)
+    G = [None] * R_all.shape[1]
+    P = [None] * R_all.shape[1]
+    for i, _, q in dp["steps"]:
+        Gq, Pq = (G0, h0) if q < 0 else (G[q], P[q])
+        G[i] = Gq @ R_all[:, i]
+        P[i] = Pq + (Gq @ e[:, i].unsqueeze(-1)).squeeze(-1)
+    G = torch.stack(G, 1).view(n, B, -1, 3, 3)
+    P = torch.stack(P, 1).view(n, B, -1, 3)
+    dG = (G[1:] - G[:1]).flatten(0, 1)  # ((n - 1) B, 19, 3, 3)
+    dP = (P[1:] - P[:1]).flatten(0, 1)
+    delta = dp["Alpha"] @ dP
+    if terms is None:
+        S = dG.shape[1]
+        delta = delta + (dG.permute(0, 2, 1, 3).reshape(-1, 3, S * 3) @ beta.permute(1, 2, 0).reshape(S * 3, -1)).transpose(1, 2)
+    else:
+        delta = delta + torch.einsum("bsxy,bksy->bkx", dG, beta.repeat(n - 1, 1, 1, 1))
+    return delta
 
 
 def _chain_fast(R: torch.Tensor, idx: list[int]) -> torch.Tensor:
@@ -593,7 +665,8 @@ def _spread_fast(R: torch.Tensor, idx: list[int], target: torch.Tensor) -> None:
 
 def _torso_candidates_fast(pose, tp, c):
     """kama.torso.torso_candidates for every map at once, the maps stacked along the batch:
-    (M * B, 19, 3, 3), map-major; limbs whose keypoints were missing stay at rest."""
+    (M * B, 19, 3, 3), map-major (limbs whose keypoints were missing stay at rest), and the
+    moved bones' rotations in `pose` (B, 19, 3, 3)."""
     B = pose.shape[0]
     M, nb = tp["M"], tp["n_bones"]
     R = _rotvec_to_rotmat(pose.index_select(1, tp["moved"]))  # (B, 19, 3, 3)
@@ -614,24 +687,41 @@ def _torso_candidates_fast(pose, tp, c):
     for i, k, ch in tp["rest_limbs"]:
         undetermined = rep(~((c[:, k] > 0) & (c[:, ch] > 0)))
         out[:, i] = torch.where(undetermined[:, None, None], eye, out[:, i])
-    return out
+    return out, R
 
 
-def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, part, failed):
+def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, part, failed, model_kp=None):
     """`_torso_from_map` with every map in one pass: the candidates' rotations, keypoints,
     similarities and costs each one batched call over (map, frame)."""
     pose, scale, trans, fitted = part
     B = pose.shape[0]
-    tp = _torso_plan(body, plan, maps, pose.device, pose.dtype)
+    tp = _torso_plan(body, plan, keypoint_set, maps, pose.device, pose.dtype)
     M, active = tp["M"], tp["active"]
     rep = lambda t: t.repeat(M, *([1] * (t.dim() - 1)))  # noqa: E731
-    terms = None
+    terms_b = terms = None  # the frames' reduced-model terms, and those repeated for each map
     if shape is not None:
         uniq, inverse = torch.unique(shape, dim=0, return_inverse=True)
-        terms = tuple(rep(t[inverse]) for t in body.reduced_shape_terms(active, uniq, keypoint_set))
-    R_m = _torso_candidates_fast(pose, tp, c)  # (M B, 19, 3, 3)
-    R = rep(_rotvec_to_rotmat(pose[:, active])).index_copy(1, tp["pos"], R_m)
-    model_kp = body.reduced_keypoints(active, R, keypoint_set, terms=terms)
+        terms_b = tuple(t[inverse] for t in body.reduced_shape_terms(active, uniq, keypoint_set))
+        terms = tuple(rep(t) for t in terms_b)
+    R_m, R_moved = _torso_candidates_fast(pose, tp, c)  # (M B, 19, 3, 3), (B, 19, 3, 3)
+    dp = tp["delta"]
+    if dp is None or model_kp is None:
+        R = rep(_rotvec_to_rotmat(pose[:, active])).index_copy(1, tp["pos"], R_m)
+        model_kp = body.reduced_keypoints(active, R, keypoint_set, terms=terms)
+    else:
+        R0 = _rotvec_to_rotmat(pose[:, 0])
+        model_kp = rep(model_kp) + _torso_keypoints(dp, R0, torch.cat([R_moved, R_m]), B, terms_b)
+        # a limb whose keypoints were missing stays at rest: its global rotation then changes
+        # with the re-split, and so do those of the bones below it: the whole model there
+        odd = torch.zeros(B, dtype=torch.bool, device=pose.device)
+        for _, k, ch in tp["rest_limbs"]:
+            odd |= ~((c[:, k] > 0) & (c[:, ch] > 0))
+        rows = torch.nonzero(odd).squeeze(1)
+        if len(rows):
+            rows_m = (rows.unsqueeze(0) + B * torch.arange(M, device=pose.device).unsqueeze(1)).reshape(-1)
+            R = rep(_rotvec_to_rotmat(pose[rows][:, active])).index_copy(1, tp["pos"], R_m[rows_m])
+            sub_terms = None if terms is None else tuple(t[rows_m] for t in terms)
+            model_kp[rows_m] = body.reduced_keypoints(active, R, keypoint_set, terms=sub_terms)
     xs, cs = rep(x), rep(c)
     s, t = similarity_fit(model_kp, xs, cs)
     f = s.view(M * B, 1, 1) * model_kp + t.unsqueeze(1)
@@ -1036,7 +1126,7 @@ def _finish(body, plan: _Plan, keypoint_set, x, c, valid, L_src, rest, terms, L_
         scale = torch.where(bad, torch.ones_like(scale), scale)
         trans = torch.where(bad.unsqueeze(-1), t_rest, trans)
     fitted = scale.view(B, 1, 1) * model_kp + trans.unsqueeze(1)
-    return pose, scale, trans, fitted, problems
+    return pose, scale, trans, fitted, model_kp, problems
 
 
 #: the fused walk uses its Kabsch (`_kabsch`) from this many neighbourhoods per call, below it
