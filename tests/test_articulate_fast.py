@@ -92,3 +92,47 @@ def test_rotation_maps_equal_roma(dtype, tol):
     b[:5] = -a[:5]  # anti-parallel
     a[5] = 0.0  # zero length
     assert (art._minimal_rotation(a, b) - minimal_rotation(a, b)).abs().max() < tol
+
+
+def both_torsos(monkeypatch, *args, **kwargs):
+    fast = kama.articulate(*args, **kwargs)
+    monkeypatch.setattr(art, "_FAST_TORSO", False)
+    reference = kama.articulate(*args, **kwargs)
+    monkeypatch.setattr(art, "_FAST_TORSO", True)
+    return fast, reference
+
+
+@pytest.mark.parametrize("shape_kind", ["mean", "given", "estimate"])
+def test_batched_torso_maps_equal_map_by_map_float64(anny64, monkeypatch, shape_kind):
+    X, conf, shape = random_bodies(anny64, 120, seed=4)
+    conf[:60] = 1.0  # every limb seen: the closed-form keypoints; the rest has missing points
+    conf[70, :] = 0.0
+    conf[70, :4] = 1.0  # a sparse frame
+    X[75] = X[75, :1]  # all points at one place: a refused frame
+    s = {"mean": None, "given": shape, "estimate": "estimate"}[shape_kind]
+    fast, ref = both_torsos(monkeypatch, X, conf, body=anny64, shape=s)
+    bend = kama.articulate(X, conf, body=anny64, shape=s, torso="bend")
+    resplit = (ref.pose - bend.pose).abs().amax((1, 2)) > 1e-6
+    assert resplit[:60].sum() > 10 and resplit[60:].sum() > 10  # the maps won frames on both paths
+    for k in ("pose", "keypoints", "scale", "translation", "shape"):
+        assert (getattr(fast, k) - getattr(ref, k)).abs().max() < 1e-9, k
+    assert fast.status == ref.status and fast.status[75].startswith("failed")
+
+
+def test_torso_chain_correction_closed_form_equals_stepwise():
+    from kama.torso import _spread
+
+    g = torch.Generator().manual_seed(5)
+    n = 400
+    R = roma.rotvec_to_rotmat(0.6 * roma.rotmat_to_rotvec(roma.random_rotmat(n * 5, generator=g, dtype=torch.float64)))
+    R = R.view(n, 5, 3, 3)
+    target = roma.random_rotmat(n, generator=g, dtype=torch.float64)  # any turn, up to half a turn
+    for idx in ([0, 1, 2, 3, 4], [1, 3, 4]):
+        ref = _spread(R, idx, target)
+        got = R.clone()
+        art._spread_fast(got, idx, target)
+        assert (got - ref).abs().max() < 1e-12
+        composite = got[:, idx[0]]
+        for i in idx[1:]:
+            composite = composite @ got[:, i]
+        assert (composite - target).abs().max() < 1e-12
