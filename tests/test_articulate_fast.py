@@ -102,14 +102,14 @@ def both_torsos(monkeypatch, *args, **kwargs):
     return fast, reference
 
 
-@pytest.mark.parametrize("shape_kind", ["mean", "given", "estimate"])
+@pytest.mark.parametrize("shape_kind", ["mean", "given", "one", "estimate"])
 def test_batched_torso_maps_equal_map_by_map_float64(anny64, monkeypatch, shape_kind):
     X, conf, shape = random_bodies(anny64, 120, seed=4)
     conf[:60] = 1.0  # every limb seen: the closed-form keypoints; the rest has missing points
     conf[70, :] = 0.0
     conf[70, :4] = 1.0  # a sparse frame
     X[75] = X[75, :1]  # all points at one place: a refused frame
-    s = {"mean": None, "given": shape, "estimate": "estimate"}[shape_kind]
+    s = {"mean": None, "given": shape, "one": shape[3], "estimate": "estimate"}[shape_kind]
     fast, ref = both_torsos(monkeypatch, X, conf, body=anny64, shape=s)
     bend = kama.articulate(X, conf, body=anny64, shape=s, torso="bend")
     resplit = (ref.pose - bend.pose).abs().amax((1, 2)) > 1e-6

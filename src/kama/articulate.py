@@ -611,8 +611,12 @@ def _torso_keypoints(dp, R0, R_all, B, terms):
     N = R_all.shape[0]
     n = N // B
     rep = lambda t: t.repeat(n, *([1] * (t.dim() - 1)))  # noqa: E731
+    if terms is not None and terms[0].shape[0] == 1:  # one shape for every frame
+        terms, one = None, (terms[0].index_select(1, dp["cols"]), terms[1][0].index_select(1, dp["cols"]), terms[2].expand(N, 3))
+    else:
+        one = (dp["e"].unsqueeze(0), dp["beta"], dp["h0"].expand(N, 3))
     if terms is None:
-        e, beta, h0 = dp["e"].unsqueeze(0), dp["beta"], dp["h0"].expand(N, 3)
+        e, beta, h0 = one
     else:
         e = rep(terms[0].index_select(1, dp["cols"]))
         beta = terms[1].index_select(2, dp["cols"])
