@@ -724,7 +724,7 @@ def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, par
         if len(rows):
             rows_m = (rows.unsqueeze(0) + B * torch.arange(M, device=pose.device).unsqueeze(1)).reshape(-1)
             R = rep(_rotvec_to_rotmat(pose[rows][:, active])).index_copy(1, tp["pos"], R_m[rows_m])
-            sub_terms = None if terms is None else tuple(t[rows_m] for t in terms)
+            sub_terms = terms_b if terms_b is None or terms_b[0].shape[0] == 1 else tuple(t[rows_m] for t in terms)
             model_kp[rows_m] = body.reduced_keypoints(active, R, keypoint_set, terms=sub_terms)
     xs, cs = rep(x), rep(c)
     s, t = similarity_fit(model_kp, xs, cs)
