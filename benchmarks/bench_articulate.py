@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bench_articulate.py [--frames 100000] [--threads N]
         [--skip-accuracy] [--skip-exactness] [--skip-throughput] [--skip-file]
         [--single-frame-threads 1,2] [--skip-torso] [--torso-size 500] [--skip-shape]
-        [--baseline-rev caa6466] [--device cpu]
+        [--baseline-rev caa6466] [--torso mocap,bend] [--device cpu]
 
 1. Accuracy on 500 random plausible anny bodies (kama.synth: limb twist on, every main
    bone posed, random adult shapes, random headings), ground-truth kama26 keypoints:
@@ -16,7 +16,9 @@
 2. Throughput: articulations per second at B = 1 and B = 4096 (float32), keypoints-only and
    with the full mesh skinned; the same keypoints through the articulation as of
    --baseline-rev (read from git, run in this process, calls interleaved with the current
-   one), wall and CPU time, and the machine's load; B = 4096 with 4096 distinct given shapes.
+   one), wall and CPU time, and the machine's load; B = 4096 with 4096 distinct given shapes;
+   with --torso, each of those torso models through both (where the baseline has them) and the
+   current one with shape="estimate" (the photo path's), its shape estimate alone beside it.
 2b. Torso: torso="bend" against "rigid" on `kama eval`'s random and cmu sets (ground-truth
    keypoints, --torso-size frames, seeds 0 and 1), MPVE / PA-MPJPE.
 2c. Shape: articulating exact keypoints of non-mean-shape bodies with their true shape
@@ -50,6 +52,7 @@ from kama.eval.metrics import mpve, pa_mpjpe  # noqa: E402
 from kama.eval.metrics import upper_arm_twist_error  # noqa: E402
 from kama.geometry import minimal_rotation  # noqa: E402
 from kama.io import KeypointData, save_keypoints  # noqa: E402
+from kama.shape_estimation import estimate_shape  # noqa: E402
 from kama.synth import random_global, random_pose, random_shape  # noqa: E402
 from kama.keypoints import EVAL14_INDICES  # noqa: E402
 
@@ -168,7 +171,7 @@ def _interleaved(fns: dict, min_time: float, device: str = "cpu") -> dict:
     return {k: (med(wall[k]), med(cpu[k])) for k in fns}
 
 
-def speed(rev: str, device: str = "cpu") -> None:
+def speed(rev: str, device: str = "cpu", torsos: list[str] | None = None) -> None:
     body = kama.load_body("anny", dtype=torch.float32, device=device)
     gen = torch.Generator().manual_seed(1)
     old = _baseline(rev)
@@ -181,8 +184,9 @@ def speed(rev: str, device: str = "cpu") -> None:
         pose = random_pose(body, B, gen, twist=True, bones="articulated").float().to(device)
         X = body(pose=pose, vertices=False).keypoints + torch.tensor([0.0, 0.0, 4.0], device=device)
         fns = {"current": lambda: kama.articulate(X, body=body)}
+        has_torso = old is not None and "torso" in inspect.signature(old.articulate).parameters
         if old is not None:
-            if "torso" in inspect.signature(old.articulate).parameters:  # the same model: compare the defaults
+            if has_torso:  # the same model: compare the defaults
                 a, b, what = old.articulate(X, body=body), kama.articulate(X, body=body), "current vs {rev}, both defaults"
             else:  # before the torso model: the rigid torso is the old model
                 a, b = old.articulate(X, body=body, twist="hinge"), kama.articulate(X, body=body, torso="rigid")
@@ -190,6 +194,13 @@ def speed(rev: str, device: str = "cpu") -> None:
             print(f"(B={B}: {what.format(rev=rev)}: max pose difference {(a.pose - b.pose).abs().max().item():.2e} rad, "
                   f"keypoints {(a.keypoints - b.keypoints).abs().max().item() * 1000:.2e} mm)")
             fns = {rev: lambda: old.articulate(X, body=body), "current, torso rigid": lambda: kama.articulate(X, body=body, torso="rigid"), **fns}
+        for t in torsos or []:
+            if has_torso:
+                fns[f"{rev}, torso {t}"] = lambda t=t: old.articulate(X, body=body, torso=t)
+            fns[f"current, torso {t}"] = lambda t=t: kama.articulate(X, body=body, torso=t)
+        if torsos:
+            fns["current, shape estimate"] = lambda: kama.articulate(X, body=body, shape="estimate")
+            fns["shape estimate alone"] = lambda: estimate_shape(X, torch.ones(X.shape[:2], device=device), body, "kama26")
         if B == 4096:
             shapes = random_shape(body, B, gen).float().to(device)
             fns["current, 4096 distinct shapes"] = lambda: kama.articulate(X, body=body, shape=shapes)
@@ -282,6 +293,8 @@ def main() -> None:
     ap.add_argument("--skip-shape", action="store_true")
     ap.add_argument("--baseline-rev", default="caa6466", help="git revision whose articulation the speed section compares")
     ap.add_argument("--device", default="cpu", help="device of the speed section (the others run on the CPU)")
+    ap.add_argument("--torso", default="", help="comma-separated torso models (mocap, bend, rigid) the speed section also times, "
+                    "through the baseline too, with the estimated shape's cost")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -292,7 +305,7 @@ def main() -> None:
     if not args.skip_exactness:
         exactness()
     if not args.skip_throughput:
-        speed(args.baseline_rev, args.device)
+        speed(args.baseline_rev, args.device, [t for t in args.torso.split(",") if t])
         throughput()
     if not args.skip_torso:
         torso(args.torso_size)
