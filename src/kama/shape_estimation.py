@@ -23,6 +23,7 @@ scale comes out near 1 when the estimated shape is right.
 
 from __future__ import annotations
 
+import weakref
 from typing import Sequence
 
 import torch
@@ -153,6 +154,22 @@ def estimate_shape(
     return _solve(body, keypoint_set, pairs, lengths, w, iterations, prior_scale)
 
 
+#: below this many frames the estimate's and its probes' keypoints come from one body call (its
+#: fixed cost dominates there); from it on two, which keeps the larger call's memory at S B rows
+ONE_CALL_BELOW = 64
+#: body -> {(dtype, device, mean): the prior mean's bone alignment}: the same for every call
+_MEAN_ALIGNMENT: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _mean_alignment(body, mu: torch.Tensor):
+    cache = _MEAN_ALIGNMENT.setdefault(body, {})
+    key = (mu.dtype, str(mu.device), tuple(mu.tolist()))
+    if key not in cache:
+        with torch.no_grad():
+            cache[key] = body.shape_state(mu[None])[2]
+    return cache[key]
+
+
 def _solve(body, keypoint_set, pairs, target, w, iterations, prior_scale) -> torch.Tensor:
     B, P = target.shape
     mu, sigma = body.shape_prior()
@@ -162,7 +179,7 @@ def _solve(body, keypoint_set, pairs, target, w, iterations, prior_scale) -> tor
     bounds = body.shape_bounds
     eye = torch.eye(S, dtype=target.dtype, device=target.device)[:, None]  # (S, 1, S): one probe per parameter
     h = 1e-4 if target.dtype == torch.float64 else 1e-2
-    last_alignment = body.shape_state(mu[None])[2]
+    last_alignment = _mean_alignment(body, mu)
     for it in range(iterations):
         step = torch.full_like(s, h)
         if bounds is not None:  # step inwards at an upper bound (the shape space ends there)
@@ -174,11 +191,16 @@ def _solve(body, keypoint_set, pairs, target, w, iterations, prior_scale) -> tor
             A = last_alignment.expand(B, -1, -1, -1)
         else:
             _, _, A = body.shape_state(s)
-        L0 = segment_lengths(body.forward(shape=s, vertices=False, keypoint_set=keypoint_set, alignment=A).keypoints, pairs)
         probe = (s[None] + step.T[..., None] * eye).reshape(-1, S)  # (S B, S)
-        A_probe = None if A is None else A.repeat(S, 1, 1, 1)
-        kp = body.forward(shape=probe, vertices=False, keypoint_set=keypoint_set, alignment=A_probe).keypoints
-        L = segment_lengths(kp, pairs).reshape(S, B, P)
+        if B < ONE_CALL_BELOW:  # the estimate and its probes in one call (rows are independent)
+            A_all = None if A is None else A.repeat(S + 1, 1, 1, 1)
+            kp = body.forward(shape=torch.cat([s, probe]), vertices=False, keypoint_set=keypoint_set, alignment=A_all).keypoints
+            L0, L = segment_lengths(kp, pairs).split([B, S * B])
+        else:
+            L0 = segment_lengths(body.forward(shape=s, vertices=False, keypoint_set=keypoint_set, alignment=A).keypoints, pairs)
+            A_probe = None if A is None else A.repeat(S, 1, 1, 1)
+            L = segment_lengths(body.forward(shape=probe, vertices=False, keypoint_set=keypoint_set, alignment=A_probe).keypoints, pairs)
+        L = L.reshape(S, B, P)
         J = ((L - L0[None]) / step.T[..., None]).permute(1, 2, 0)  # (B, P, S)
         r = (L0 - target) / LENGTH_SIGMA_M  # (B, P), in units of the lengths' spread
         J = J / LENGTH_SIGMA_M
