@@ -431,10 +431,14 @@ def _articulate(body, plan, keypoint_set, x, c, valid, mode, chunk_size, shape, 
         sl = slice(start, start + chunk_size)
         # one shape for every frame ((1, S)) serves every chunk
         chunk_shape = None if shape_t is None else shape_t if shape_t.shape[0] == 1 else shape_t[sl]
-        rest, terms = _rest_for(body, plan, keypoint_set, chunk_shape, bend)
-        *part, model_kp, why = _articulate_chunk(body, plan, keypoint_set, x[sl], c[sl], valid[sl], mode, rest, terms, bend)
+        # with the torso maps and a given shape, the articulation's reduced model spans the bones
+        # the maps move too: its shape terms then serve the maps' candidates as well
+        active = _torso_active(body, plan) if table is not None and chunk_shape is not None and _FAST_TORSO else None
+        rest, terms = _rest_for(body, plan, keypoint_set, chunk_shape, bend, active)
+        *part, model_kp, why = _articulate_chunk(body, plan, keypoint_set, x[sl], c[sl], valid[sl], mode, rest, terms, bend, active)
         if table is not None:
-            part = _torso_from_map(body, plan, keypoint_set, table, x[sl], c[sl], chunk_shape, part, [i for i, _ in why], model_kp)
+            part = _torso_from_map(body, plan, keypoint_set, table, x[sl], c[sl], chunk_shape, part, [i for i, _ in why], model_kp,
+                                   terms if active is not None else None)
         parts.append(part)
         problems.extend((start + i, reason) for i, reason in why)
     if len(parts) == 1:
@@ -482,16 +486,17 @@ def prepare_shape(shape, batch_size: int, body: SkinnedBody) -> torch.Tensor:
 
 
 @torch.no_grad()
-def _torso_from_map(body, plan: _Plan, keypoint_set, maps, x, c, shape, part, failed, model_kp=None):
+def _torso_from_map(body, plan: _Plan, keypoint_set, maps, x, c, shape, part, failed, model_kp=None, terms=None):
     """torso="mocap": one chunk's articulation (pose, scale, translation, fitted keypoints) with,
     per frame, the torso split that fits its keypoints best (the least confidence-weighted sum of
     squared residuals): the articulation's own ("bend") or one of the torso maps' (kama.torso),
     with the scale and translation re-solved for it. Refused frames keep their harmless
-    parameters. `model_kp`: the articulation's keypoints before scale and translation.
+    parameters. `model_kp`: the articulation's keypoints before scale and translation; `terms`:
+    its reduced-model shape terms where they span `_torso_active`'s bones (else None).
     `_FAST_TORSO`: every map at once (`_torso_from_map_fast`), else map by map through
     kama.torso.torso_candidates (the reference the tests hold the fast one to)."""
     if _FAST_TORSO:
-        return _torso_from_map_fast(body, plan, keypoint_set, maps, x, c, shape, part, failed, model_kp)
+        return _torso_from_map_fast(body, plan, keypoint_set, maps, x, c, shape, part, failed, model_kp, terms)
     pose, scale, trans, fitted = part
     B = pose.shape[0]
     moved = torso_bones_moved(body.joint_names)
@@ -536,6 +541,11 @@ def _torso_from_map(body, plan: _Plan, keypoint_set, maps, x, c, shape, part, fa
     return [new_pose, scale, trans, fitted]
 
 
+def _torso_active(body, plan: _Plan) -> list[int]:
+    """The bones of the torso maps' reduced model: the articulation's and those the maps move."""
+    return [0] + sorted((set(plan.active_bend) | set(torso_bones_moved(body.joint_names))) - {0})
+
+
 def _torso_plan(body, plan: _Plan, keypoint_set, maps, device, dtype) -> dict:
     """Index data and stacked map weights of `_torso_from_map_fast` (per plan, maps, device and
     dtype, computed once)."""
@@ -545,7 +555,7 @@ def _torso_plan(body, plan: _Plan, keypoint_set, maps, device, dtype) -> dict:
         moved = torso_bones_moved(body.joint_names)
         sub = [body.joint_names[b] for b in moved]
         limbs = set(moved[len(TORSO_BONES):])
-        active = [0] + sorted((set(plan.active_bend) | set(moved)) - {0})
+        active = _torso_active(body, plan)
         pos = lambda bones: [sub.index(b) for b in bones]  # noqa: E731
         rest_limbs = [(moved.index(b), k, plan.children[k][0]) for k, entries in plan.drives.items() for b, _ in entries
                       if b in limbs and len(plan.children[k]) == 1]
@@ -694,7 +704,7 @@ def _torso_candidates_fast(pose, tp, c):
     return out, R
 
 
-def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, part, failed, model_kp=None):
+def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, part, failed, model_kp=None, terms=None):
     """`_torso_from_map` with every map in one pass: the candidates' rotations, keypoints,
     similarities and costs each one batched call over (map, frame)."""
     pose, scale, trans, fitted = part
@@ -702,11 +712,11 @@ def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, par
     tp = _torso_plan(body, plan, keypoint_set, maps, pose.device, pose.dtype)
     M, active = tp["M"], tp["active"]
     rep = lambda t: t.repeat(M, *([1] * (t.dim() - 1)))  # noqa: E731
-    terms_b = terms = None  # the frames' reduced-model terms, and those repeated for each map
-    if shape is not None:
+    terms_b = terms  # the frames' reduced-model terms ((1, ...) for one shape), and per map below
+    if shape is not None and terms_b is None:
         uniq, inverse = torch.unique(shape, dim=0, return_inverse=True)
         terms_b = tuple(t[inverse] for t in body.reduced_shape_terms(active, uniq, keypoint_set))
-        terms = tuple(rep(t) for t in terms_b)
+    terms = None if terms_b is None else terms_b if terms_b[0].shape[0] == 1 else tuple(rep(t) for t in terms_b)
     R_m, R_moved = _torso_candidates_fast(pose, tp, c)  # (M B, 19, 3, 3), (B, 19, 3, 3)
     dp = tp["delta"]
     if dp is None or model_kp is None:
@@ -747,7 +757,7 @@ def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, par
     return [new_pose, scale, trans, fitted]
 
 
-def _rest_for(body: SkinnedBody, plan: _Plan, keypoint_set: str, shape: torch.Tensor | None, bend: bool = False):
+def _rest_for(body: SkinnedBody, plan: _Plan, keypoint_set: str, shape: torch.Tensor | None, bend: bool = False, active=None):
     """Rest keypoints (Bs, K, 3) and reduced-model terms (None for the mean shape) of the frames'
     shapes; Bs is 1 when every frame has the same body. Distinct shapes are computed once."""
     if shape is None:
@@ -756,7 +766,8 @@ def _rest_for(body: SkinnedBody, plan: _Plan, keypoint_set: str, shape: torch.Te
         uniq, inverse = (shape, None) if shape.shape[0] == 1 else torch.unique(shape, dim=0, return_inverse=True)
         if uniq.shape[0] == 1:
             inverse = None
-        active = plan.active_bend if bend else plan.active
+        if active is None:
+            active = plan.active_bend if bend else plan.active
         e, beta, h0 = body.reduced_shape_terms(active, uniq, keypoint_set)
         eye = torch.eye(3, dtype=body.dtype, device=body.device).expand(uniq.shape[0], len(active), 3, 3)
         rest = body.reduced_keypoints(active, eye, keypoint_set, terms=(e, beta, h0))
@@ -834,7 +845,7 @@ def _levels(plan: _Plan, K: int) -> list[_Level]:
 
 
 @torch.no_grad()
-def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode, rest, terms=None, bend=False):
+def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode, rest, terms=None, bend=False, active=None):
     """One batch of frames: local rotations of the driving keypoints, then the body's pose,
     keypoints, scale and translation. "hinge" and "top-down" take the fused walk
     (`_walk_fast`); its frames whose neighbourhoods do not fix a rotation, and the other
@@ -851,7 +862,7 @@ def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode, rest, 
     else:
         L, L_clav = _walk(plan, x, c, valid, mode, rest, bend)
         L_src = L[:, src]
-    return _finish(body, plan, keypoint_set, x, c, valid, L_src, rest, terms, L_clav)
+    return _finish(body, plan, keypoint_set, x, c, valid, L_src, rest, terms, L_clav, active)
 
 
 def _walk(plan: _Plan, x, c, valid, mode, rest, bend=False):
@@ -1049,12 +1060,13 @@ def _take(t: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     return t.index_select(1, index.reshape(-1)).view(t.shape[0], *index.shape, *t.shape[2:])
 
 
-def _finish_plan(plan: _Plan, device, dtype, bend: bool = False) -> dict:
+def _finish_plan(plan: _Plan, device, dtype, bend: bool = False, active: tuple | None = None) -> dict:
     """Where `_finish` finds each active bone's rotation: a row of L_src (whole rotations), the
     identity slot after them, the collar bones' rows (with `bend`), or one of the fractional
     exponentials after those."""
     cache = plan.__dict__.setdefault("_finish_cache", {})
-    key = (str(device), dtype, bend)
+    active = tuple(plan.active_bend if bend else plan.active) if active is None else active
+    key = (str(device), dtype, bend, active)
     if key not in cache:
         rows = plan.rows(bend)
         n = len(rows)
@@ -1063,7 +1075,7 @@ def _finish_plan(plan: _Plan, device, dtype, bend: bool = False) -> dict:
         slot = []
         collars = list(plan.clavicles.values()) if bend else []
         after = n + 1 + len(collars)
-        for a in (plan.active_bend if bend else plan.active):
+        for a in active:
             if a in collars:
                 slot.append(n + 1 + collars.index(a))
                 continue
@@ -1092,7 +1104,7 @@ def _pad_columns(index: torch.Tensor, fill: int, width: int) -> torch.Tensor:
     return torch.cat([index, index.new_full((index.shape[0], width - index.shape[1]), fill)], 1)
 
 
-def _finish(body, plan: _Plan, keypoint_set, x, c, valid, L_src, rest, terms, L_clav=None):
+def _finish(body, plan: _Plan, keypoint_set, x, c, valid, L_src, rest, terms, L_clav=None, active=None):
     """Local rotations of the driving keypoints (B, n, 3, 3) -> pose, scale, translation,
     fitted keypoints and the refused frames."""
     B, K = c.shape
@@ -1109,12 +1121,13 @@ def _finish(body, plan: _Plan, keypoint_set, x, c, valid, L_src, rest, terms, L_
     # the active bones' rotations: a bone given its keypoint's whole rotation takes the matrix
     # itself, a fraction of one (spine, neck) the exponential of that fraction (one per keypoint
     # and fraction, shared by the bones that split it)
-    fin = _finish_plan(plan, device, dtype, bend)
+    if active is None:  # the bones of the reduced model (`terms` are over them); extra ones stay at rest
+        active = plan.active_bend if bend else plan.active
+    fin = _finish_plan(plan, device, dtype, bend, tuple(active))
     parts = [L_src, torch.eye(3, dtype=dtype, device=device).expand(B, 1, 3, 3)] + ([L_clav] if bend else [])
     if len(fin["part_rows"]):
         parts.append(_rotvec_to_rotmat(fin["part_frac"] * _take(rv, fin["part_rows"])))
     R_act = _take(torch.cat(parts, 1), fin["active_slot"])
-    active = plan.active_bend if bend else plan.active
     model_kp = body.reduced_keypoints(active, R_act, keypoint_set, terms=terms)
     scale, trans = similarity_fit(model_kp, x, c)
     problems = _frame_problems(x, valid, scale)
