@@ -993,7 +993,10 @@ def _walk_fast(plan: _Plan, x, c, valid, mode, rest, bend=False):
     source = _take(rest, nbr)
     source = source - source.mean(-2, keepdim=True)  # near its centroid: float32 sums keep their digits
     w_nbr = _take(cp, nbr)
-    w_nbr = w_nbr * _neighbour_scale(plan, nbr, fp["multi_k"], K, device, dtype, bend)
+    key = ("neighbour_scale", dtype, bend)
+    if key not in fp:
+        fp[key] = _neighbour_scale(plan, nbr, fp["multi_k"], K, device, dtype, bend)
+    w_nbr = w_nbr * fp[key]
     theta, rank_ok = kabsch(source, _take(xp, nbr), w_nbr)  # source broadcasts over frames
     G = torch.eye(3, dtype=dtype, device=device).repeat(B, K + 1, 1, 1)
     if bend and plan.pelvis is not None and PELVIS_TILT_SHARE != 1.0:
