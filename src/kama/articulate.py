@@ -33,6 +33,10 @@ Speed: "hinge" and "top-down" run a fused walk (`_walk_fast`): every Kabsch fit 
 call (an SVD-free quaternion solver from 64 neighbourhoods up), the limbs one batched step per
 tree depth, rotation maps written out as a few tensor operations; frames whose neighbourhoods
 do not fix a rotation are redone by the general walk (`_walk`), which the tests hold it to.
+torso="mocap" tries the maps all at once (`_torso_from_map_fast`): the candidates stacked
+along the batch, the chains' correction in closed form, and their keypoints from the
+articulation's by what the moved bones change (a re-split keeps the limbs' global rotations);
+kama.torso's map-by-map path is the reference the tests hold it to.
 
 Everything is batched over frames in torch (a loop over the 26 keypoints, never over frames).
 """
