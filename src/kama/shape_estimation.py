@@ -154,9 +154,9 @@ def estimate_shape(
     return _solve(body, keypoint_set, pairs, lengths, w, iterations, prior_scale)
 
 
-#: below this many frames the estimate's and its probes' keypoints come from one body call (its
-#: fixed cost dominates there); from it on two, which keeps the larger call's memory at S B rows
-ONE_CALL_BELOW = 64
+#: rows (shapes) per body call of the estimate: the call's dense (rows, K, J, 3) keypoint moments
+#: fit the caches (measured on anny: 1024 rows 2x faster per row than 28,672; 256 about as 1024)
+CHUNK_ROWS = 512
 #: body -> {(dtype, device, mean): the prior mean's bone alignment}: the same for every call
 _MEAN_ALIGNMENT: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
@@ -168,6 +168,17 @@ def _mean_alignment(body, mu: torch.Tensor):
         with torch.no_grad():
             cache[key] = body.shape_state(mu[None])[2]
     return cache[key]
+
+
+def _rest_lengths(body, keypoint_set, pairs, shapes, alignment) -> torch.Tensor:
+    """(N, P) segment lengths of the zero-pose bodies of (N, S) shapes, with the bone alignments
+    (N, J, 3, 3) (None: each shape's own), CHUNK_ROWS shapes per body call."""
+    out = []
+    for i in range(0, shapes.shape[0], CHUNK_ROWS):
+        A = None if alignment is None else alignment[i:i + CHUNK_ROWS]
+        kp = body.forward(shape=shapes[i:i + CHUNK_ROWS], vertices=False, keypoint_set=keypoint_set, alignment=A).keypoints
+        out.append(segment_lengths(kp, pairs))
+    return out[0] if len(out) == 1 else torch.cat(out)
 
 
 def _solve(body, keypoint_set, pairs, target, w, iterations, prior_scale) -> torch.Tensor:
@@ -192,14 +203,10 @@ def _solve(body, keypoint_set, pairs, target, w, iterations, prior_scale) -> tor
         else:
             _, _, A = body.shape_state(s)
         probe = (s[None] + step.T[..., None] * eye).reshape(-1, S)  # (S B, S)
-        if B < ONE_CALL_BELOW:  # the estimate and its probes in one call (rows are independent)
-            A_all = None if A is None else A.repeat(S + 1, 1, 1, 1)
-            kp = body.forward(shape=torch.cat([s, probe]), vertices=False, keypoint_set=keypoint_set, alignment=A_all).keypoints
-            L0, L = segment_lengths(kp, pairs).split([B, S * B])
-        else:
-            L0 = segment_lengths(body.forward(shape=s, vertices=False, keypoint_set=keypoint_set, alignment=A).keypoints, pairs)
-            A_probe = None if A is None else A.repeat(S, 1, 1, 1)
-            L = segment_lengths(body.forward(shape=probe, vertices=False, keypoint_set=keypoint_set, alignment=A_probe).keypoints, pairs)
+        # the estimate and its probes in one pass of row chunks (rows are independent): a
+        # call's fixed cost dominates small batches, its (rows, K, J, 3) moments large ones
+        A_all = None if A is None else A.repeat(S + 1, 1, 1, 1)
+        L0, L = _rest_lengths(body, keypoint_set, pairs, torch.cat([s, probe]), A_all).split([B, S * B])
         L = L.reshape(S, B, P)
         J = ((L - L0[None]) / step.T[..., None]).permute(1, 2, 0)  # (B, P, S)
         r = (L0 - target) / LENGTH_SIGMA_M  # (B, P), in units of the lengths' spread
