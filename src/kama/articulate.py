@@ -33,6 +33,10 @@ Speed: "hinge" and "top-down" run a fused walk (`_walk_fast`): every Kabsch fit 
 call (an SVD-free quaternion solver from 64 neighbourhoods up), the limbs one batched step per
 tree depth, rotation maps written out as a few tensor operations; frames whose neighbourhoods
 do not fix a rotation are redone by the general walk (`_walk`), which the tests hold it to.
+torso="mocap" tries the maps all at once (`_torso_from_map_fast`): the candidates stacked
+along the batch, the chains' correction in closed form, and their keypoints from the
+articulation's by what the moved bones change (a re-split keeps the limbs' global rotations);
+kama.torso's map-by-map path is the reference the tests hold it to.
 
 Everything is batched over frames in torch (a loop over the 26 keypoints, never over frames).
 """
@@ -56,7 +60,7 @@ from kama.keypoints import get_keypoint_set, set_lineage
 from kama.rigmaps import HAND_NEIGHBOUR_WEIGHTS, HINGES, rig_map
 from kama.runtime import torch_threads
 from kama.shape_estimation import estimate_shape
-from kama.torso import TORSO_BONES, shipped_torso_maps, torso_bones_moved, torso_candidates
+from kama.torso import ARMS, HIPS, NECK, SPINE, TORSO_BONES, shipped_torso_maps, torso_bones_moved, torso_candidates
 
 log = logging.getLogger(__name__)
 
@@ -431,10 +435,14 @@ def _articulate(body, plan, keypoint_set, x, c, valid, mode, chunk_size, shape, 
         sl = slice(start, start + chunk_size)
         # one shape for every frame ((1, S)) serves every chunk
         chunk_shape = None if shape_t is None else shape_t if shape_t.shape[0] == 1 else shape_t[sl]
-        rest, terms = _rest_for(body, plan, keypoint_set, chunk_shape, bend)
-        *part, why = _articulate_chunk(body, plan, keypoint_set, x[sl], c[sl], valid[sl], mode, rest, terms, bend)
+        # with the torso maps and a given shape, the articulation's reduced model spans the bones
+        # the maps move too: its shape terms then serve the maps' candidates as well
+        active = _torso_active(body, plan) if table is not None and chunk_shape is not None and _FAST_TORSO else None
+        rest, terms = _rest_for(body, plan, keypoint_set, chunk_shape, bend, active)
+        *part, model_kp, why = _articulate_chunk(body, plan, keypoint_set, x[sl], c[sl], valid[sl], mode, rest, terms, bend, active)
         if table is not None:
-            part = _torso_from_map(body, plan, keypoint_set, table, x[sl], c[sl], chunk_shape, part, [i for i, _ in why])
+            part = _torso_from_map(body, plan, keypoint_set, table, x[sl], c[sl], chunk_shape, part, [i for i, _ in why], model_kp,
+                                   terms if active is not None else None)
         parts.append(part)
         problems.extend((start + i, reason) for i, reason in why)
     if len(parts) == 1:
@@ -482,12 +490,17 @@ def prepare_shape(shape, batch_size: int, body: SkinnedBody) -> torch.Tensor:
 
 
 @torch.no_grad()
-def _torso_from_map(body, plan: _Plan, keypoint_set, maps, x, c, shape, part, failed):
+def _torso_from_map(body, plan: _Plan, keypoint_set, maps, x, c, shape, part, failed, model_kp=None, terms=None):
     """torso="mocap": one chunk's articulation (pose, scale, translation, fitted keypoints) with,
     per frame, the torso split that fits its keypoints best (the least confidence-weighted sum of
     squared residuals): the articulation's own ("bend") or one of the torso maps' (kama.torso),
     with the scale and translation re-solved for it. Refused frames keep their harmless
-    parameters."""
+    parameters. `model_kp`: the articulation's keypoints before scale and translation; `terms`:
+    its reduced-model shape terms where they span `_torso_active`'s bones (else None).
+    `_FAST_TORSO`: every map at once (`_torso_from_map_fast`), else map by map through
+    kama.torso.torso_candidates (the reference the tests hold the fast one to)."""
+    if _FAST_TORSO:
+        return _torso_from_map_fast(body, plan, keypoint_set, maps, x, c, shape, part, failed, model_kp, terms)
     pose, scale, trans, fitted = part
     B = pose.shape[0]
     moved = torso_bones_moved(body.joint_names)
@@ -532,7 +545,223 @@ def _torso_from_map(body, plan: _Plan, keypoint_set, maps, x, c, shape, part, fa
     return [new_pose, scale, trans, fitted]
 
 
-def _rest_for(body: SkinnedBody, plan: _Plan, keypoint_set: str, shape: torch.Tensor | None, bend: bool = False):
+def _torso_active(body, plan: _Plan) -> list[int]:
+    """The bones of the torso maps' reduced model: the articulation's and those the maps move."""
+    return [0] + sorted((set(plan.active_bend) | set(torso_bones_moved(body.joint_names))) - {0})
+
+
+def _torso_plan(body, plan: _Plan, keypoint_set, maps, device, dtype) -> dict:
+    """Index data and stacked map weights of `_torso_from_map_fast` (per plan, maps, device and
+    dtype, computed once)."""
+    cache = plan.__dict__.setdefault("_torso_cache", {})
+    key = (tuple(id(m) for m in maps.values()), str(device), dtype)
+    if key not in cache:
+        moved = torso_bones_moved(body.joint_names)
+        sub = [body.joint_names[b] for b in moved]
+        limbs = set(moved[len(TORSO_BONES):])
+        active = _torso_active(body, plan)
+        pos = lambda bones: [sub.index(b) for b in bones]  # noqa: E731
+        rest_limbs = [(moved.index(b), k, plan.children[k][0]) for k, entries in plan.drives.items() for b, _ in entries
+                      if b in limbs and len(plan.children[k]) == 1]
+        n_bones = len(TORSO_BONES)
+        W = np.stack([m.weights for m in maps.values()], 1)  # (F, M, 3 n_bones)
+        cache[key] = {
+            "moved": torch.tensor(moved, dtype=torch.long, device=device),
+            "active": active,
+            "pos": torch.tensor([active.index(b) for b in moved], dtype=torch.long, device=device),
+            "spine": pos(SPINE), "neck": pos(NECK),
+            "collars": [pos(ARMS[s][0]) for s in ("L", "R")],
+            "arm_kept": [pos((*ARMS[s][0], ARMS[s][1])) for s in ("L", "R")],
+            "hips": [pos(HIPS[s]) for s in ("L", "R")],
+            "rest_limbs": rest_limbs,
+            "W": torch.as_tensor(W.reshape(W.shape[0], -1), dtype=dtype, device=device),
+            "M": len(maps), "n_bones": n_bones,
+            "delta": _torso_delta_plan(body, keypoint_set, active, moved, device),
+        }
+    return cache[key]
+
+
+def _torso_delta_plan(body, keypoint_set, active, moved, device):
+    """What `_torso_keypoints` needs of the body's reduced model over `active`, or None where its
+    shortcut does not hold (then the candidates' keypoints come from the whole model).
+
+    A re-split keeps the root and the global rotations of the bones hanging from the moved ones
+    (upper arms and thighs, and below them the lower limbs), so only the moved bones' frames
+    change, and a bone below them only moves with its nearest moved ancestor, rigidly."""
+    order, qpos, e, alpha, beta, h0, _ = body._reduced_plan(tuple(active), keypoint_set)
+    if list(order) != list(active):
+        return None
+    pos = {b: i for i, b in enumerate(order)}
+    kept = set(moved[len(TORSO_BONES):])  # the limbs: their global rotations are kept
+    mset = set(moved)
+    steps = []  # (row in moved, position in order, parent's row in moved or -1 for the root)
+    for b in sorted(moved):
+        q = qpos[pos[b]]
+        if q != 0 and order[q] not in mset:
+            return None
+        steps.append((moved.index(b), pos[b], -1 if q == 0 else moved.index(order[q])))
+    Alpha = alpha[:, [pos[b] for b in moved]].clone()  # (K, 19): a moved bone carries its rigid followers
+    for i, b in enumerate(order):
+        if b == 0 or b in mset:
+            continue
+        j = i
+        while qpos[j] != 0 and order[qpos[j]] not in mset:
+            j = qpos[j]
+        anc = order[qpos[j]]
+        if anc == 0:
+            continue  # moves with the root: unchanged
+        if anc not in kept:
+            return None
+        Alpha[:, moved.index(anc)] += alpha[:, i]
+    return {"steps": steps, "Alpha": Alpha, "beta": beta[:, [pos[b] for b in moved]].contiguous(),
+            "e": e[[pos[b] for b in moved]], "h0": h0, "cols": torch.tensor([pos[b] for b in moved], dtype=torch.long, device=device)}
+
+
+def _torso_keypoints(dp, R0, R_all, B, terms):
+    """Keypoints (M B, K, 3) of the candidates from the articulation's, in closed form: with
+    the moved bones' frames (G, P) of the base pose and of each candidate, keypoint k moves by
+    sum over moved bones m of Alpha_km dP_m + dG_m beta_km. R0 (B, 3, 3) the root rotations,
+    R_all ((M + 1) B, 19, 3, 3) the moved bones' rotations, the base's first."""
+    N = R_all.shape[0]
+    n = N // B
+    rep = lambda t: t.repeat(n, *([1] * (t.dim() - 1)))  # noqa: E731
+    if terms is not None and terms[0].shape[0] == 1:  # one shape for every frame
+        terms, one = None, (terms[0].index_select(1, dp["cols"]), terms[1][0].index_select(1, dp["cols"]), terms[2].expand(N, 3))
+    else:
+        one = (dp["e"].unsqueeze(0), dp["beta"], dp["h0"].expand(N, 3))
+    if terms is None:
+        e, beta, h0 = one
+    else:
+        e = rep(terms[0].index_select(1, dp["cols"]))
+        beta = terms[1].index_select(2, dp["cols"])
+        h0 = rep(terms[2])
+    G0 = rep(R0)
+    G = [None] * R_all.shape[1]
+    P = [None] * R_all.shape[1]
+    for i, _, q in dp["steps"]:
+        Gq, Pq = (G0, h0) if q < 0 else (G[q], P[q])
+        G[i] = Gq @ R_all[:, i]
+        P[i] = Pq + (Gq @ e[:, i].unsqueeze(-1)).squeeze(-1)
+    G = torch.stack(G, 1).view(n, B, -1, 3, 3)
+    P = torch.stack(P, 1).view(n, B, -1, 3)
+    dG = (G[1:] - G[:1]).flatten(0, 1)  # ((n - 1) B, 19, 3, 3)
+    dP = (P[1:] - P[:1]).flatten(0, 1)
+    delta = dp["Alpha"] @ dP
+    if terms is None:
+        S = dG.shape[1]
+        delta = delta + (dG.permute(0, 2, 1, 3).reshape(-1, 3, S * 3) @ beta.permute(1, 2, 0).reshape(S * 3, -1)).transpose(1, 2)
+    else:
+        delta = delta + torch.einsum("bsxy,bksy->bkx", dG, beta.repeat(n - 1, 1, 1, 1))
+    return delta
+
+
+def _chain_fast(R: torch.Tensor, idx: list[int]) -> torch.Tensor:
+    out = R[:, idx[0]]
+    for i in idx[1:]:
+        out = out @ R[:, i]
+    return out
+
+
+def _spread_fast(R: torch.Tensor, idx: list[int], target: torch.Tensor) -> None:
+    """kama.torso._spread in place, in closed form. There bone i takes 1 / (n - i) of D_i, the
+    rotation the chain from it on still misses (applied before it). Taking m_i = D_i^(1/(n-i))
+    leaves D_(i+1) = R_i^T D_i^((n-i-1)/(n-i)) R_i: a conjugate, so its rotation vector is R_i^T
+    that of D_i^((n-i-1)/(n-i)), and u_i = log(D_i) / (n - i) follows u_(i+1) = R_i^T u_i from
+    u_0 = log(target (R_0 ... R_(n-1))^T) / n (every power keeps the principal angle, below a
+    half turn). So one rotation log, n - 1 rotated vectors and one batched exponential replace
+    a log and an exponential per bone; the corrected chain composes to `target` to rounding."""
+    n = len(idx)
+    full = R[:, idx[-1]]
+    for b in reversed(idx[:-1]):
+        full = R[:, b] @ full
+    u = [_rotmat_to_rotvec(target @ full.transpose(-1, -2)) / n]
+    for b in idx[:-1]:
+        u.append((R[:, b].transpose(-1, -2) @ u[-1].unsqueeze(-1)).squeeze(-1))
+    sel = torch.tensor(idx, dtype=torch.long, device=R.device)
+    R.index_copy_(1, sel, _rotvec_to_rotmat(torch.stack(u, 1)) @ R.index_select(1, sel))
+
+
+def _torso_candidates_fast(pose, tp, c):
+    """kama.torso.torso_candidates for every map at once, the maps stacked along the batch:
+    (M * B, 19, 3, 3), map-major (limbs whose keypoints were missing stay at rest), and the
+    moved bones' rotations in `pose` (B, 19, 3, 3)."""
+    B = pose.shape[0]
+    M, nb = tp["M"], tp["n_bones"]
+    R = _rotvec_to_rotmat(pose.index_select(1, tp["moved"]))  # (B, 19, 3, 3)
+    spine, neck = _chain_fast(R, tp["spine"]), _chain_fast(R, tp["neck"])
+    collars = [_chain_fast(R, idx) for idx in tp["collars"]]
+    feats = _rotmat_to_rotvec(torch.stack([spine, neck, *collars], 1)).reshape(B, -1)
+    f = torch.cat([feats, feats.new_ones(B, 1)], -1)
+    y = (f @ tp["W"]).reshape(B, M, nb, 3).transpose(0, 1).reshape(M * B, nb, 3)
+    rep = lambda t: t.repeat(M, *([1] * (t.dim() - 1)))  # noqa: E731
+    out = torch.cat([_rotvec_to_rotmat(y), rep(R[:, nb:])], 1)
+    _spread_fast(out, tp["spine"], rep(spine))
+    _spread_fast(out, tp["neck"], rep(neck))
+    for (collar, kept_idx) in zip(tp["collars"], tp["arm_kept"]):
+        out[:, kept_idx[-1]] = _chain_fast(out, collar).transpose(-1, -2) @ rep(_chain_fast(R, kept_idx))
+    for p, ch in tp["hips"]:
+        out[:, ch] = out[:, p].transpose(-1, -2) @ rep(R[:, p] @ R[:, ch])
+    eye = torch.eye(3, dtype=out.dtype, device=out.device)
+    for i, k, ch in tp["rest_limbs"]:
+        undetermined = rep(~((c[:, k] > 0) & (c[:, ch] > 0)))
+        out[:, i] = torch.where(undetermined[:, None, None], eye, out[:, i])
+    return out, R
+
+
+def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, part, failed, model_kp=None, terms=None):
+    """`_torso_from_map` with every map in one pass: the candidates' rotations, keypoints,
+    similarities and costs each one batched call over (map, frame)."""
+    pose, scale, trans, fitted = part
+    B = pose.shape[0]
+    tp = _torso_plan(body, plan, keypoint_set, maps, pose.device, pose.dtype)
+    M, active = tp["M"], tp["active"]
+    rep = lambda t: t.repeat(M, *([1] * (t.dim() - 1)))  # noqa: E731
+    terms_b = terms  # the frames' reduced-model terms ((1, ...) for one shape), and per map below
+    if shape is not None and terms_b is None:
+        uniq, inverse = torch.unique(shape, dim=0, return_inverse=True)
+        terms_b = tuple(t[inverse] for t in body.reduced_shape_terms(active, uniq, keypoint_set))
+    terms = None if terms_b is None else terms_b if terms_b[0].shape[0] == 1 else tuple(rep(t) for t in terms_b)
+    R_m, R_moved = _torso_candidates_fast(pose, tp, c)  # (M B, 19, 3, 3), (B, 19, 3, 3)
+    dp = tp["delta"]
+    if dp is None or model_kp is None:
+        R = rep(_rotvec_to_rotmat(pose[:, active])).index_copy(1, tp["pos"], R_m)
+        model_kp = body.reduced_keypoints(active, R, keypoint_set, terms=terms)
+    else:
+        R0 = _rotvec_to_rotmat(pose[:, 0])
+        model_kp = rep(model_kp) + _torso_keypoints(dp, R0, torch.cat([R_moved, R_m]), B, terms_b)
+        # a limb whose keypoints were missing stays at rest: its global rotation then changes
+        # with the re-split, and so do those of the bones below it: the whole model there
+        odd = torch.zeros(B, dtype=torch.bool, device=pose.device)
+        for _, k, ch in tp["rest_limbs"]:
+            odd |= ~((c[:, k] > 0) & (c[:, ch] > 0))
+        rows = torch.nonzero(odd).squeeze(1)
+        if len(rows):
+            rows_m = (rows.unsqueeze(0) + B * torch.arange(M, device=pose.device).unsqueeze(1)).reshape(-1)
+            R = rep(_rotvec_to_rotmat(pose[rows][:, active])).index_copy(1, tp["pos"], R_m[rows_m])
+            sub_terms = terms_b if terms_b is None or terms_b[0].shape[0] == 1 else tuple(t[rows_m] for t in terms)
+            model_kp[rows_m] = body.reduced_keypoints(active, R, keypoint_set, terms=sub_terms)
+    xs, cs = rep(x), rep(c)
+    s, t = similarity_fit(model_kp, xs, cs)
+    f = s.view(M * B, 1, 1) * model_kp + t.unsqueeze(1)
+    cost = torch.cat([(c * (fitted - x).square().sum(-1)).sum(-1), (cs * (f - xs).square().sum(-1)).sum(-1)])
+    cost = torch.nan_to_num(cost.view(M + 1, B), nan=math.inf)
+    if failed:
+        cost[1:, failed] = math.inf
+    best = cost.argmin(0)
+    frames = torch.arange(B, device=pose.device)
+    scale = torch.cat([scale, s]).view(M + 1, B)[best, frames]
+    trans = torch.cat([trans, t]).view(M + 1, B, 3)[best, frames]
+    fitted = torch.cat([fitted, f]).view(M + 1, B, *fitted.shape[1:])[best, frames]
+    rows = torch.nonzero(best > 0).squeeze(1)
+    if len(rows) == 0:
+        return [pose, scale, trans, fitted]
+    new_pose = pose.clone()
+    chosen = R_m.view(M, B, *R_m.shape[1:])[best[rows] - 1, rows]
+    new_pose[rows[:, None], tp["moved"]] = _rotmat_to_rotvec(chosen)
+    return [new_pose, scale, trans, fitted]
+
+
+def _rest_for(body: SkinnedBody, plan: _Plan, keypoint_set: str, shape: torch.Tensor | None, bend: bool = False, active=None):
     """Rest keypoints (Bs, K, 3) and reduced-model terms (None for the mean shape) of the frames'
     shapes; Bs is 1 when every frame has the same body. Distinct shapes are computed once."""
     if shape is None:
@@ -541,7 +770,8 @@ def _rest_for(body: SkinnedBody, plan: _Plan, keypoint_set: str, shape: torch.Te
         uniq, inverse = (shape, None) if shape.shape[0] == 1 else torch.unique(shape, dim=0, return_inverse=True)
         if uniq.shape[0] == 1:
             inverse = None
-        active = plan.active_bend if bend else plan.active
+        if active is None:
+            active = plan.active_bend if bend else plan.active
         e, beta, h0 = body.reduced_shape_terms(active, uniq, keypoint_set)
         eye = torch.eye(3, dtype=body.dtype, device=body.device).expand(uniq.shape[0], len(active), 3, 3)
         rest = body.reduced_keypoints(active, eye, keypoint_set, terms=(e, beta, h0))
@@ -619,7 +849,7 @@ def _levels(plan: _Plan, K: int) -> list[_Level]:
 
 
 @torch.no_grad()
-def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode, rest, terms=None, bend=False):
+def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode, rest, terms=None, bend=False, active=None):
     """One batch of frames: local rotations of the driving keypoints, then the body's pose,
     keypoints, scale and translation. "hinge" and "top-down" take the fused walk
     (`_walk_fast`); its frames whose neighbourhoods do not fix a rotation, and the other
@@ -636,7 +866,7 @@ def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode, rest, 
     else:
         L, L_clav = _walk(plan, x, c, valid, mode, rest, bend)
         L_src = L[:, src]
-    return _finish(body, plan, keypoint_set, x, c, valid, L_src, rest, terms, L_clav)
+    return _finish(body, plan, keypoint_set, x, c, valid, L_src, rest, terms, L_clav, active)
 
 
 def _walk(plan: _Plan, x, c, valid, mode, rest, bend=False):
@@ -767,7 +997,10 @@ def _walk_fast(plan: _Plan, x, c, valid, mode, rest, bend=False):
     source = _take(rest, nbr)
     source = source - source.mean(-2, keepdim=True)  # near its centroid: float32 sums keep their digits
     w_nbr = _take(cp, nbr)
-    w_nbr = w_nbr * _neighbour_scale(plan, nbr, fp["multi_k"], K, device, dtype, bend)
+    key = ("neighbour_scale", dtype, bend)
+    if key not in fp:
+        fp[key] = _neighbour_scale(plan, nbr, fp["multi_k"], K, device, dtype, bend)
+    w_nbr = w_nbr * fp[key]
     theta, rank_ok = kabsch(source, _take(xp, nbr), w_nbr)  # source broadcasts over frames
     G = torch.eye(3, dtype=dtype, device=device).repeat(B, K + 1, 1, 1)
     if bend and plan.pelvis is not None and PELVIS_TILT_SHARE != 1.0:
@@ -834,12 +1067,13 @@ def _take(t: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     return t.index_select(1, index.reshape(-1)).view(t.shape[0], *index.shape, *t.shape[2:])
 
 
-def _finish_plan(plan: _Plan, device, dtype, bend: bool = False) -> dict:
+def _finish_plan(plan: _Plan, device, dtype, bend: bool = False, active: tuple | None = None) -> dict:
     """Where `_finish` finds each active bone's rotation: a row of L_src (whole rotations), the
     identity slot after them, the collar bones' rows (with `bend`), or one of the fractional
     exponentials after those."""
     cache = plan.__dict__.setdefault("_finish_cache", {})
-    key = (str(device), dtype, bend)
+    active = tuple(plan.active_bend if bend else plan.active) if active is None else active
+    key = (str(device), dtype, bend, active)
     if key not in cache:
         rows = plan.rows(bend)
         n = len(rows)
@@ -848,7 +1082,7 @@ def _finish_plan(plan: _Plan, device, dtype, bend: bool = False) -> dict:
         slot = []
         collars = list(plan.clavicles.values()) if bend else []
         after = n + 1 + len(collars)
-        for a in (plan.active_bend if bend else plan.active):
+        for a in active:
             if a in collars:
                 slot.append(n + 1 + collars.index(a))
                 continue
@@ -877,7 +1111,7 @@ def _pad_columns(index: torch.Tensor, fill: int, width: int) -> torch.Tensor:
     return torch.cat([index, index.new_full((index.shape[0], width - index.shape[1]), fill)], 1)
 
 
-def _finish(body, plan: _Plan, keypoint_set, x, c, valid, L_src, rest, terms, L_clav=None):
+def _finish(body, plan: _Plan, keypoint_set, x, c, valid, L_src, rest, terms, L_clav=None, active=None):
     """Local rotations of the driving keypoints (B, n, 3, 3) -> pose, scale, translation,
     fitted keypoints and the refused frames."""
     B, K = c.shape
@@ -894,12 +1128,13 @@ def _finish(body, plan: _Plan, keypoint_set, x, c, valid, L_src, rest, terms, L_
     # the active bones' rotations: a bone given its keypoint's whole rotation takes the matrix
     # itself, a fraction of one (spine, neck) the exponential of that fraction (one per keypoint
     # and fraction, shared by the bones that split it)
-    fin = _finish_plan(plan, device, dtype, bend)
+    if active is None:  # the bones of the reduced model (`terms` are over them); extra ones stay at rest
+        active = plan.active_bend if bend else plan.active
+    fin = _finish_plan(plan, device, dtype, bend, tuple(active))
     parts = [L_src, torch.eye(3, dtype=dtype, device=device).expand(B, 1, 3, 3)] + ([L_clav] if bend else [])
     if len(fin["part_rows"]):
         parts.append(_rotvec_to_rotmat(fin["part_frac"] * _take(rv, fin["part_rows"])))
     R_act = _take(torch.cat(parts, 1), fin["active_slot"])
-    active = plan.active_bend if bend else plan.active
     model_kp = body.reduced_keypoints(active, R_act, keypoint_set, terms=terms)
     scale, trans = similarity_fit(model_kp, x, c)
     problems = _frame_problems(x, valid, scale)
@@ -915,7 +1150,7 @@ def _finish(body, plan: _Plan, keypoint_set, x, c, valid, L_src, rest, terms, L_
         scale = torch.where(bad, torch.ones_like(scale), scale)
         trans = torch.where(bad.unsqueeze(-1), t_rest, trans)
     fitted = scale.view(B, 1, 1) * model_kp + trans.unsqueeze(1)
-    return pose, scale, trans, fitted, problems
+    return pose, scale, trans, fitted, model_kp, problems
 
 
 #: the fused walk uses its Kabsch (`_kabsch`) from this many neighbourhoods per call, below it
@@ -927,6 +1162,8 @@ _KABSCH_MIN_BATCH = 0
 SMALL_BATCH = 64
 #: tests set this False to compare the fused walk with the general one
 _FAST_WALK = True
+#: tests set this False to compare the batched torso maps (`_torso_from_map_fast`) with kama.torso's
+_FAST_TORSO = True
 
 
 # ---------------------------------------------------------------- fused rotation math

@@ -153,6 +153,22 @@ def estimate_shape(
     return _solve(body, keypoint_set, pairs, lengths, w, iterations, prior_scale)
 
 
+#: rows (shapes) per body call of the estimate: the call's dense (rows, K, J, 3) keypoint moments
+#: fit the caches (measured on anny: 1024 rows 2x faster per row than 28,672; 256 about as 1024)
+CHUNK_ROWS = 512
+
+
+def _rest_lengths(body, keypoint_set, pairs, shapes, alignment) -> torch.Tensor:
+    """(N, P) segment lengths of the zero-pose bodies of (N, S) shapes, with the bone alignments
+    (N, J, 3, 3) (None: each shape's own), CHUNK_ROWS shapes per body call."""
+    out = []
+    for i in range(0, shapes.shape[0], CHUNK_ROWS):
+        A = None if alignment is None else alignment[i:i + CHUNK_ROWS]
+        kp = body.forward(shape=shapes[i:i + CHUNK_ROWS], vertices=False, keypoint_set=keypoint_set, alignment=A).keypoints
+        out.append(segment_lengths(kp, pairs))
+    return out[0] if len(out) == 1 else torch.cat(out)
+
+
 def _solve(body, keypoint_set, pairs, target, w, iterations, prior_scale) -> torch.Tensor:
     B, P = target.shape
     mu, sigma = body.shape_prior()
@@ -181,9 +197,10 @@ def _solve(body, keypoint_set, pairs, target, w, iterations, prior_scale) -> tor
         probe = (s[None] + step.T[..., None] * eye).reshape(-1, S)  # (S B, S)
         if body.aligns_bones and it == iterations - 1:
             _, _, A = body.shape_state(s)
-            L0 = segment_lengths(body.forward(shape=s, vertices=False, keypoint_set=keypoint_set, alignment=A).keypoints, pairs)
-            kp = body.forward(shape=probe, vertices=False, keypoint_set=keypoint_set, alignment=A.repeat(S, 1, 1, 1)).keypoints
-            L = segment_lengths(kp, pairs).reshape(S, B, P)
+            # the estimate and its probes in one pass of row chunks (rows are independent): a
+            # call's fixed cost dominates small batches, its (rows, K, J, 3) moments large ones
+            L0, L = _rest_lengths(body, keypoint_set, pairs, torch.cat([s, probe]), A.repeat(S + 1, 1, 1, 1)).split([B, S * B])
+            L = L.reshape(S, B, P)
         else:
             L0, L = lengths(s), lengths(probe).reshape(S, B, P)
         J = ((L - L0[None]) / step.T[..., None]).permute(1, 2, 0)  # (B, P, S)
