@@ -1,8 +1,12 @@
-"""Test helpers: pose one limited bone by its anatomical angles, read a posed joint."""
+"""Test helpers: pose one limited bone by its anatomical angles, read a posed joint, a noisy scene."""
 
 import math
 
 import torch
+
+import kama
+from kama.refine.terms import perspective
+from kama.synth import random_scene
 
 DEG = math.pi / 180
 
@@ -17,3 +21,17 @@ def one_bone(lim, bone, angles_deg):
 def joint(body, pose, name):
     """(3,) the posed position of joint `name` (frame 0)."""
     return body(pose, vertices=False, keypoint_set=None).joints[0, body.joint_names.index(name)]
+
+
+def noisy_scene(body, B, seed, noise_m, noise_px):
+    """A random scene seen by random cameras: its articulation from keypoints with `noise_m`
+    Gaussian noise (metres), the noisy 3D and 2D (`noise_px` pixels) keypoints, the cameras
+    (B, 4) and the true body's output. Returns fit, X, uv, cam, gt."""
+    dt = body.dtype
+    sc = random_scene(body, B, generator=seed, twist=True, bones="all")
+    gt = body(pose=sc.pose.to(dt), shape=sc.shape.to(dt), translation=sc.translation.to(dt), vertices=False)
+    cam = torch.tensor([[c.fx, c.fy, c.cx, c.cy] for c in sc.cameras], dtype=dt)
+    g = torch.Generator().manual_seed(seed)
+    X = gt.keypoints + noise_m * torch.randn(gt.keypoints.shape, generator=g, dtype=dt)
+    uv = perspective(gt.keypoints, cam) + noise_px * torch.randn(X.shape[:2] + (2,), generator=g, dtype=dt)
+    return kama.articulate(X, body=body), X, uv, cam, gt, g

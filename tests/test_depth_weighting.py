@@ -18,20 +18,13 @@ from kama.errors import InputError
 from kama.image_pipeline import place_keypoints, ray_rotation
 from kama.refine import RefineWeights, default_weights, initial_state, perspective, refine, set_up
 from kama.refine.terms import keypoints_3d, loss_terms, ray_directions, residuals
-from kama.synth import random_scene
+from posing import noisy_scene
 
 lm = importlib.import_module("kama.refine.lm")
 
 
 def _scene(body, B=2, seed=3, ray=0.1, noise=0.03):
-    dt = body.dtype
-    sc = random_scene(body, B, generator=seed, twist=True, bones="all")
-    gt = body(pose=sc.pose.to(dt), shape=sc.shape.to(dt), translation=sc.translation.to(dt), vertices=False)
-    cam = torch.tensor([[c.fx, c.fy, c.cx, c.cy] for c in sc.cameras], dtype=dt)
-    g = torch.Generator().manual_seed(seed)
-    X = gt.keypoints + noise * torch.randn(gt.keypoints.shape, generator=g, dtype=dt)
-    uv = perspective(gt.keypoints, cam) + 2.0 * torch.randn(X.shape[:2] + (2,), generator=g, dtype=dt)
-    fit = kama.articulate(X, body=body)
+    fit, X, uv, cam, gt, _ = noisy_scene(body, B, seed, noise, 2.0)
     weights = dataclasses.replace(default_weights("lm"), ray=ray)
     return fit, X, uv, cam, weights, gt
 

@@ -18,6 +18,7 @@ from kama.synth import random_scene
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 import smpl_synthetic as synth  # noqa: E402
+from posing import noisy_scene  # noqa: E402
 
 lm = importlib.import_module("kama.refine.lm")  # the package exports a function named refine
 
@@ -25,13 +26,7 @@ lm = importlib.import_module("kama.refine.lm")  # the package exports a function
 def _problem(body, B=3, seed=1, noise=0.02, losses=("2d", "3d", "pose", "shape")):
     """A scene, a noisy target and a start away from the optimum (limits active)."""
     dt = body.dtype
-    sc = random_scene(body, B, generator=seed, twist=True, bones="all")
-    gt = body(pose=sc.pose.to(dt), shape=sc.shape.to(dt), translation=sc.translation.to(dt), vertices=False)
-    cam = torch.tensor([[c.fx, c.fy, c.cx, c.cy] for c in sc.cameras], dtype=dt)
-    g = torch.Generator().manual_seed(seed)
-    X = gt.keypoints + noise * torch.randn(gt.keypoints.shape, generator=g, dtype=dt)
-    uv = perspective(gt.keypoints, cam) + 3.0 * torch.randn(X.shape[:2] + (2,), generator=g, dtype=dt)
-    fit = kama.articulate(X, body=body)
+    fit, X, uv, cam, gt, g = noisy_scene(body, B, seed, noise, 3.0)
     problem = set_up(fit, X, keypoints2d=uv, camera=cam, losses=losses)
     start = initial_state(problem, fit)
     start.pose = start.pose * 1.3 + 0.1 * torch.randn(start.pose.shape, generator=g, dtype=dt)
