@@ -52,7 +52,7 @@ import torch
 from kama.bodies import load_body
 from kama.camera import DEFAULT_FOV_DEG, Intrinsics, default_intrinsics, project
 from kama.detect import BLAZEPOSE33_NAMES
-from kama.detect.video import VideoTracker
+from kama.detect.video import PersonFollower, VideoTracker, describe
 from kama.errors import InputError
 from kama.fit import Fit
 from kama.image_pipeline import CONFIDENT, place_keypoints, resolve_intrinsics
@@ -264,6 +264,7 @@ def fit_video(
     track: str = "all",
     hands: bool = True,
     settings: SequenceSettings | None = None,
+    follow: int | None = None,
 ) -> VideoResult:
     """Fit a body mesh to every selected frame of a video (the tracked person).
 
@@ -288,11 +289,15 @@ def fit_video(
         hands: fit kama26+hands (BlazePose's pinky, index and thumb turn the hands, as for a
             photo) on bodies that have it; False: kama26, the hands stay at rest.
         settings: kama.sequence.SequenceSettings of the fit (None: VIDEO_SETTINGS).
+        follow: None: BlazePose's tracking mode decides whom it follows; an index: follow that
+            person of the first selected frame with people, numbered as `kama image` numbers a
+            photo's (kama.detect.video.PersonFollower; the notes list their boxes).
     Returns:
         VideoResult.
     Raises:
         FileNotFoundError / InputError (one line) for a missing, empty, corrupt or undecodable
-        video, a bad time window, or a clip in which nobody is detected.
+        video, a bad time window, or a clip in which nobody is detected; FollowIndexError (an
+        InputError) when `follow` is not a person of the first frame with people.
     """
     if smoothing is None:
         smoothing = "temporal" if refine else "filter"
@@ -300,6 +305,7 @@ def fit_video(
         raise InputError(f"smoothing must be one of {', '.join(SMOOTHING)}, got {smoothing!r}")
     if track not in TRACK_CHOICES:
         raise InputError(f"track must be one of {', '.join(TRACK_CHOICES)}, got {track!r}")
+    tracker = VideoTracker() if follow is None else PersonFollower(follow)
     timings = {"decode": 0.0, "detect": 0.0}
     notes: list[str] = []
     info = probe_video(path, fps)
@@ -315,7 +321,7 @@ def fit_video(
 
     indices, dets = [], []
     bar = _progress(expected or 0, "detect", progress)
-    with VideoTracker() as tracker:
+    with tracker:
         frames = read_frames(path, first, stop, every)
         while True:
             t0 = time.perf_counter()
@@ -342,6 +348,10 @@ def fit_video(
     found = [d is not None for d in dets]
     if not any(found):
         raise InputError(f"no person found in any of the {F} selected frame(s) of {path}")
+    if follow is not None:
+        notes.append(f"following person {follow} of the {len(tracker.candidates)} on the first frame with people "
+                     f"({tracker.acquired_at:.2f} s: {describe(tracker.candidates)}); searched the whole frame "
+                     f"again on {tracker.reacquired} frame(s) where the person was lost")
 
     t0 = time.perf_counter()
     b = body if not isinstance(body, str) else load_body(body, path=model_path, device=device)

@@ -71,6 +71,10 @@ def add_parser(sub):
                    help="whom to fit when BlazePose switches between people (the clip splits into tracks): all "
                         "(default: every track, each with its own body in animation.glb), longest (the track "
                         "with the most detections) or largest (the person tallest in the image on average)")
+    p.add_argument("--follow", type=A.non_negative_int, default=None, metavar="I",
+                   help="follow person I of the first frame with people (numbered as `kama image` numbers a "
+                        "photo's: largest visible box first; the notes list their boxes) instead of the person "
+                        "BlazePose's tracking picks; a person not on that frame is an error (exit 2)")
     p.add_argument("--no-hands", action="store_true",
                    help="fit kama26 only (the hands stay at rest) instead of kama26+hands")
     p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
@@ -125,6 +129,7 @@ def run(args) -> int:
         args.video, focal=args.focal, start=args.start, end=args.end, every=args.every, fps=args.fps,
         refine=args.refine, iterations=args.iterations, smoothing=args.smoothing, body=args.body,
         model_path=args.model_path, device=args.device, progress=True, track=args.track, hands=not args.no_hands,
+        follow=args.follow,
     )
     with staged_folder(out, command="kama video") as tmp:
         write_outputs(result, tmp, progress=True)
