@@ -19,9 +19,12 @@ MediaPipe's tracker decides whom it follows (the person detector's most prominen
 where anyone is found are numbered as kama.detect.people.detect_people numbers a photo's (by
 visible box area, largest first: the numbering of `kama image`'s person<I>_ files), and person I
 is followed: each later frame runs detect_people on a square crop around the person's predicted
-box and keeps the crop's person whose box overlaps it most; when the person is lost (nobody in
-the crop, or a jump of more than a body height) the whole frame is searched for the person
-nearest the last box.
+box (FOLLOW_EXPAND times the body's recent size; the crop's landmarks are moved back to the
+frame's pixels, the world landmarks are metric about the hips and stay as they are) and keeps
+the crop's person whose box overlaps the prediction most; when the person is lost (nobody in
+the crop, or a jump of more than a body size) the whole frame is searched for the person
+nearest the last box, within a distance that grows with the time since they were seen. No
+landmark filter runs across frames (the fit's temporal smoothing does that).
 
     with PersonFollower(1) as follower:
         for t, rgb in frames:
@@ -129,10 +132,18 @@ class VideoTracker:
 # and never smaller than MIN_CROP_PX (the person detector letterboxes its input to 224 px)
 FOLLOW_EXPAND = 1.5
 MIN_CROP_PX = 192
-# the followed person is lost when the box centre moves by more than this many body heights (the
-# visible landmarks' box height) from the prediction; re-acquisition allows one more body height
-# per second since the person was last seen
+# the followed person is lost when the box centre lands more than this many body sizes (the
+# longer side of the visible landmarks' box: a body's height upright, its length mid-flip) from
+# the prediction; re-acquisition allows REACQUIRE_SPEED more body sizes per second since the
+# person was last seen (a runner covers about two body heights a second)
 FOLLOW_JUMP = 1.0
+REACQUIRE_SPEED = 2.0
+# the body size is the median over the last SIZE_FRAMES detections: one frame where the
+# landmarks bunch up (a tuck, a partial view) does not shrink the crop or the allowance
+SIZE_FRAMES = 15
+# the prediction carries the last velocity on for at most this many frames without the person
+# (a lost person's last motion, a jump or a fall, says little about where they are later)
+MAX_COAST = 5
 
 
 class FollowIndexError(InputError):
@@ -211,6 +222,7 @@ class PersonFollower:
         self.acquired_at: float | None = None
         self.reacquired = 0
         self._box = None  # last box (x0, y0, x1, y1)
+        self._sizes: list[float] = []  # the longer side of the last SIZE_FRAMES boxes
         self._velocity = np.zeros(2)  # box centre motion per frame
         self._since = 0  # frames since the person was last seen
         self._frames = 0
@@ -224,21 +236,25 @@ class PersonFollower:
     def close(self) -> None:
         pass
 
+    @property
+    def size(self) -> float | None:
+        """The followed body's size in pixels (the median longer side of its recent boxes)."""
+        return float(np.median(self._sizes)) if self._sizes else None
+
     def predicted_box(self):
-        """The last box moved on by the last velocity for the frames since (None before the
-        person is found)."""
+        """The last box moved on by the last velocity for the frames since (at most MAX_COAST;
+        None before the person is found)."""
         if self._box is None:
             return None
-        d = self._velocity * (self._since + 1)
+        d = self._velocity * min(self._since + 1, MAX_COAST)
         x0, y0, x1, y1 = self._box
         return (x0 + d[0], y0 + d[1], x1 + d[0], y1 + d[1])
 
     def _accept(self, person: Person) -> Person:
-        if self._box is not None and self._since == 0:
-            self._velocity = _centre(person.box) - _centre(self._box)
-        elif self._box is not None:
+        if self._box is not None:
             self._velocity = (_centre(person.box) - _centre(self._box)) / (self._since + 1)
         self._box = person.box
+        self._sizes = (self._sizes + [max(person.box[2] - person.box[0], person.box[3] - person.box[1])])[-SIZE_FRAMES:]
         self._since = 0
         return person
 
@@ -263,15 +279,17 @@ class PersonFollower:
                     f"{len(people)} ({describe(self.candidates)}); pick 0-{len(people) - 1} or set --start")
             return self._accept(people[self.index])
         pred = self.predicted_box()
-        height = max(pred[3] - pred[1], 1.0)
-        x0, y0, side = square_crop(pred, W, H, self.expand)
+        size = max(float(np.median(self._sizes)), 1.0)
+        c = _centre(pred)
+        x0, y0, side = square_crop((c[0] - size / 2, c[1] - size / 2, c[0] + size / 2, c[1] + size / 2), W, H,
+                                   self.expand)
         found = [shifted(p, x0, y0, W, H) for p in detect_people(_cut(rgb, x0, y0, side), segmentation=False)]
-        person = nearest(found, pred, FOLLOW_JUMP * height)
+        person = nearest(found, pred, FOLLOW_JUMP * size)
         if person is None:
             # lost: the whole frame, the person nearest the last box, allowing for the time since
             self.reacquired += 1
             gap = max(t - self._last_t, 0.0)
-            person = nearest(detect_people(rgb, segmentation=False), pred, FOLLOW_JUMP * height * (1.0 + gap))
+            person = nearest(detect_people(rgb, segmentation=False), self._box, size * (FOLLOW_JUMP + REACQUIRE_SPEED * gap))
         if person is None:
             self._since += 1
             return None
