@@ -13,7 +13,10 @@ Stages (each timed in `VideoResult.timings_ms`):
    follows one person from frame to frame. A frame without a detection is marked
    "failed: no person detected" in the fit's status and gets no mesh in the overlay; the
    animation bridges it by interpolating its neighbours (glTF's linear keys), nothing is
-   invented per frame.
+   invented per frame. `follow=I` (--follow) follows person I of the first frame with people
+   instead (kama.detect.video.PersonFollower: numbered as kama.detect.people numbers a photo's,
+   detected on a crop around the person's predicted box, searched for on the whole frame when
+   lost).
 3. keypoints: as for a photo (kama.image_pipeline.place_keypoints with the learned correction),
    with the video's intrinsics (--focal, else the default 55 degree horizontal field of view).
 4. tracks: the detections are split into tracks where the hips jump by more than a body height
