@@ -146,7 +146,7 @@ def compare(rev: str, batch: int, rounds: int, singles: int, dev: str) -> None:
 
     def call(old, f, sl):
         with (_baseline(rev) if old else contextlib.nullcontext()):
-            return refine(f, X[sl], keypoints2d=uv[sl], camera=cam[sl])
+            return refine(f, X[sl], keypoints2d=uv[sl], camera=cam[sl], robust=False)
 
     for old in (True, False):  # warm-up
         call(old, fits1[0], slice(0, 1))
@@ -178,8 +178,8 @@ def compare(rev: str, batch: int, rounds: int, singles: int, dev: str) -> None:
         out = {}
         for old in (True, False):
             with (_baseline(rev) if old else contextlib.nullcontext()):
-                out[old] = (refine(f, gt.keypoints, keypoints2d=uv, camera=cam),
-                            refine(kama.articulate(gt.keypoints[:1], body=b), gt.keypoints[:1], keypoints2d=uv[:1], camera=cam[:1]))
+                out[old] = (refine(f, gt.keypoints, keypoints2d=uv, camera=cam, robust=False),
+                            refine(kama.articulate(gt.keypoints[:1], body=b), gt.keypoints[:1], keypoints2d=uv[:1], camera=cam[:1], robust=False))
         for i, label in enumerate(("B=32", "B=1")):
             a, n = out[True][i], out[False][i]
             print(f"{dt}, {label}: largest difference now - {rev}: pose {float((a.pose - n.pose).abs().max()):.2e} rad, "
