@@ -345,3 +345,11 @@ def test_no_hands_fits_kama26(clip, tmp_path):
     assert code == 0, stderr
     rec = load_params(tmp_path / "out" / "params.npz")
     assert rec["keypoint_set"] == "kama26" and np.asarray(rec["keypoints"]).shape[1:] == (26, 3)
+
+
+def test_no_videos_writes_the_rest(clip, tmp_path):
+    code, stdout, stderr = _run("video", str(clip), "-o", str(tmp_path / "out"), "--iterations", "2", "--no-videos")
+    assert code == 0, stderr
+    names = sorted(p.name for p in (tmp_path / "out").iterdir())
+    assert names == sorted(set(OUTPUT_FILES) - {"overlay.mp4", "side.mp4"})
+    assert "overlay.mp4" not in stdout and load_params(tmp_path / "out" / "params.npz")["num_frames"] == 7

@@ -31,6 +31,8 @@ from kama.io.staging import check_output_folder, staged_folder
 from kama.video import SMOOTHING, TRACK_CHOICES, fit_video, render_video
 
 OUTPUT_FILES = ("animation.glb", "animation.bvh", "params.npz", "overlay.mp4", "side.mp4", "manifest.json")
+#: the rendered videos, which `--no-videos` leaves out (rendering is most of the per-frame time)
+VIDEO_FILES = ("overlay.mp4", "side.mp4")
 
 
 def _seconds(text: str) -> float:
@@ -81,6 +83,9 @@ def add_parser(sub):
                    help="refine the articulation against the 3D and 2D keypoints (default: on)")
     p.add_argument("--iterations", type=A.non_negative_int, default=None,
                    help="LM iterations per frame of the clip's fit (default: kama.sequence's, 4)")
+    p.add_argument("--videos", action=argparse.BooleanOptionalAction, default=True,
+                   help="render overlay.mp4 and side.mp4 (default: on; rendering is most of kama's time per "
+                        "frame: --no-videos writes the animation and params only)")
     p.add_argument("--body", default="anny", help="body model (see `kama bodies`)")
     p.add_argument("--model-path", default=None, help="model file for SMPL-family bodies")
     A.add_device(p)
@@ -96,11 +101,13 @@ def frames_per_track(result) -> list[np.ndarray]:
     return [t for t in tracks if len(t)]
 
 
-def write_outputs(result, folder: pathlib.Path, progress: bool = False) -> None:
-    """Write the output files of a VideoResult into `folder` (which must exist)."""
+def write_outputs(result, folder: pathlib.Path, progress: bool = False, videos: bool = True) -> None:
+    """Write the output files of a VideoResult into `folder` (which must exist); without
+    `videos`, not overlay.mp4 and side.mp4."""
     fit = result.fit
     ok_idx = np.flatnonzero(result.ok)
-    render_video(result, folder / "overlay.mp4", folder / "side.mp4", progress=progress)
+    if videos:
+        render_video(result, folder / "overlay.mp4", folder / "side.mp4", progress=progress)
     t0 = time.perf_counter()
     save_skinned_tracks_glb(folder / "animation.glb", fit, frames_per_track(result), fps=result.fps)
     # the same motion as BVH: the frames between fitted ones are interpolated as in the GLB
@@ -132,7 +139,7 @@ def run(args) -> int:
         follow=args.follow,
     )
     with staged_folder(out, command="kama video") as tmp:
-        write_outputs(result, tmp, progress=True)
+        write_outputs(result, tmp, progress=True, videos=args.videos)
     info, K, m = result.info, result.intrinsics, result.metrics
     F = len(result.fit)
     print(f"fitted {result.fit.body.name} to {m['frames_fitted']} of {F} frame(s) of {args.video} "
@@ -142,7 +149,8 @@ def run(args) -> int:
         print(f"note: {note}")
     if args.report:
         _report(result)
-    print(f"wrote {', '.join(OUTPUT_FILES)} to {out}")
+    written = [f for f in OUTPUT_FILES if args.videos or f not in VIDEO_FILES]
+    print(f"wrote {', '.join(written)} to {out}")
     return 0
 
 
