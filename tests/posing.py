@@ -5,7 +5,7 @@ import math
 import torch
 
 import kama
-from kama.refine.terms import perspective
+from kama.refine.terms import perspective, residuals
 from kama.synth import random_scene
 
 DEG = math.pi / 180
@@ -35,3 +35,20 @@ def noisy_scene(body, B, seed, noise_m, noise_px):
     X = gt.keypoints + noise_m * torch.randn(gt.keypoints.shape, generator=g, dtype=dt)
     uv = perspective(gt.keypoints, cam) + noise_px * torch.randn(X.shape[:2] + (2,), generator=g, dtype=dt)
     return kama.articulate(X, body=body), X, uv, cam, gt, g
+
+
+def residual_columns(obj, problem, body, theta, cols, eps=1e-6):
+    """LM's residuals r(theta) as a function of its packed unknowns (obj a kama.refine.lm
+    _Objective) and the columns `cols` of their Jacobian by central differences (B, n, len(cols))."""
+
+    def r(t):
+        s = obj.state(t)
+        xh = body(pose=s.pose, shape=s.shape, scale=s.scale, translation=s.translation, vertices=False).keypoints
+        return torch.cat(list(residuals(problem, s.pose, xh, s.shape).parts.values()), 1)
+
+    Jc = []
+    for i in cols:
+        d = torch.zeros_like(theta)
+        d[:, i] = eps
+        Jc.append((r(theta + d) - r(theta - d)) / (2 * eps))
+    return r, torch.stack(Jc, -1)

@@ -18,7 +18,7 @@ from kama.errors import InputError
 from kama.image_pipeline import place_keypoints, ray_rotation
 from kama.refine import RefineWeights, default_weights, initial_state, perspective, refine, set_up
 from kama.refine.terms import keypoints_3d, loss_terms, ray_directions, residuals
-from posing import noisy_scene
+from posing import noisy_scene, residual_columns
 
 lm = importlib.import_module("kama.refine.lm")
 
@@ -75,21 +75,10 @@ def test_lm_model_of_the_ray_weighted_term_matches_finite_differences(anny64):
     model = obj.shape_model(obj.unpack(theta)[1])
     f, H, g, _, _ = obj.evaluate(theta, None, model)
 
-    def r(t):
-        s = obj.state(t)
-        xh = anny64(pose=s.pose, shape=s.shape, scale=s.scale, translation=s.translation, vertices=False).keypoints
-        return torch.cat(list(residuals(problem, s.pose, xh, s.shape).parts.values()), 1)
-
-    assert torch.allclose(f, r(theta).square().sum(1), rtol=1e-12)
-    eps = 1e-6
     P = theta.shape[1]
     cols = [0, 4, 31, 3 * obj.N - 1, P - 4, P - 3, P - 2, P - 1]  # pose samples, log-scale, translation
-    Jc = []
-    for i in cols:
-        d = torch.zeros_like(theta)
-        d[:, i] = eps
-        Jc.append((r(theta + d) - r(theta - d)) / (2 * eps))
-    Jc = torch.stack(Jc, -1)
+    r, Jc = residual_columns(obj, problem, anny64, theta, cols)
+    assert torch.allclose(f, r(theta).square().sum(1), rtol=1e-12)
     gram = Jc.transpose(1, 2) @ Jc
     assert torch.allclose(H[:, cols][:, :, cols], gram, rtol=1e-5, atol=1e-6 * gram.abs().max())
     grad = (Jc * r(theta).unsqueeze(-1)).sum(1)  # J^T r

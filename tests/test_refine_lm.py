@@ -18,7 +18,7 @@ from kama.synth import random_scene
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 import smpl_synthetic as synth  # noqa: E402
-from posing import noisy_scene  # noqa: E402
+from posing import noisy_scene, residual_columns  # noqa: E402
 
 lm = importlib.import_module("kama.refine.lm")  # the package exports a function named refine
 
@@ -110,18 +110,8 @@ def test_gauss_newton_gradient_matches_finite_differences(anny64):
         fd = (F(theta + d) - F(theta - d)) / (2 * eps)
         assert torch.allclose(2 * g[:, i], fd, atol=1e-5 * (1 + fd.abs().max())), (i, 2 * g[:, i], fd)
     # J^T J is the Gram matrix of the residuals' Jacobian (here by central differences)
-    def r(t):
-        s = obj.state(t)
-        xh = anny64(pose=s.pose, shape=s.shape, scale=s.scale, translation=s.translation, vertices=False).keypoints
-        return torch.cat(list(residuals(problem, s.pose, xh, s.shape).parts.values()), 1)
-
     cols = [0, 5, 40, 3 * obj.N - 1, 3 * obj.N, P - 4, P - 1]
-    Jc = []
-    for i in cols:
-        d = torch.zeros_like(theta)
-        d[:, i] = eps
-        Jc.append((r(theta + d) - r(theta - d)) / (2 * eps))
-    Jc = torch.stack(Jc, -1)
+    _, Jc = residual_columns(obj, problem, anny64, theta, cols, eps)
     gram = Jc.transpose(1, 2) @ Jc
     sub = H[:, cols][:, :, cols]
     assert torch.allclose(sub, gram, rtol=1e-5, atol=1e-6 * gram.abs().max()), (sub - gram).abs().max()
