@@ -31,8 +31,6 @@ from kama.io.staging import check_output_folder, staged_folder
 from kama.video import SMOOTHING, TRACK_CHOICES, fit_video, render_video
 
 OUTPUT_FILES = ("animation.glb", "animation.bvh", "params.npz", "overlay.mp4", "side.mp4", "manifest.json")
-#: the rendered videos, which `--no-videos` leaves out (rendering is most of the per-frame time)
-VIDEO_FILES = ("overlay.mp4", "side.mp4")
 
 
 def _seconds(text: str) -> float:
@@ -101,13 +99,16 @@ def frames_per_track(result) -> list[np.ndarray]:
     return [t for t in tracks if len(t)]
 
 
-def write_outputs(result, folder: pathlib.Path, progress: bool = False, videos: bool = True) -> None:
+def write_outputs(result, folder: pathlib.Path, progress: bool = False, videos: bool = True) -> list[str]:
     """Write the output files of a VideoResult into `folder` (which must exist); without
-    `videos`, not overlay.mp4 and side.mp4."""
+    `videos`, not overlay.mp4 and side.mp4 (rendering is most of the per-frame time). Returns
+    the names written."""
     fit = result.fit
     ok_idx = np.flatnonzero(result.ok)
+    names = ["animation.glb", "animation.bvh", "params.npz"]
     if videos:
         render_video(result, folder / "overlay.mp4", folder / "side.mp4", progress=progress)
+        names += ["overlay.mp4", "side.mp4"]
     t0 = time.perf_counter()
     save_skinned_tracks_glb(folder / "animation.glb", fit, frames_per_track(result), fps=result.fps)
     # the same motion as BVH: the frames between fitted ones are interpolated as in the GLB
@@ -126,6 +127,7 @@ def write_outputs(result, folder: pathlib.Path, progress: bool = False, videos: 
     }
     fit.save(folder / "params.npz", meta=meta)
     result.timings_ms["write"] = (time.perf_counter() - t0) * 1000
+    return names
 
 
 def run(args) -> int:
@@ -139,7 +141,7 @@ def run(args) -> int:
         follow=args.follow,
     )
     with staged_folder(out, command="kama video") as tmp:
-        write_outputs(result, tmp, progress=True, videos=args.videos)
+        names = write_outputs(result, tmp, progress=True, videos=args.videos)
     info, K, m = result.info, result.intrinsics, result.metrics
     F = len(result.fit)
     print(f"fitted {result.fit.body.name} to {m['frames_fitted']} of {F} frame(s) of {args.video} "
@@ -149,8 +151,7 @@ def run(args) -> int:
         print(f"note: {note}")
     if args.report:
         _report(result)
-    written = [f for f in OUTPUT_FILES if args.videos or f not in VIDEO_FILES]
-    print(f"wrote {', '.join(written)} to {out}")
+    print(f"wrote {', '.join(names + ['manifest.json'])} to {out}")
     return 0
 
 
