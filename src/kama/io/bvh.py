@@ -48,7 +48,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from kama.errors import InputError
 from kama.io.atomic import atomic_path
-from kama.io.gltf import skin_rig
+from kama.io.gltf import frame_list, skin_rig
 
 #: file units per metre
 UNITS = {"m": 1.0, "cm": 100.0}
@@ -102,19 +102,11 @@ def euler_matrix(angles: np.ndarray, order: str) -> np.ndarray:
 def _selected_frames(fit, frames) -> list[int]:
     n = len(fit)
     status = getattr(fit, "status", None)
-    if frames is None:
-        idx = list(range(n)) if status is None else [k for k in range(n) if status[k] == "ok"]
-        if n and not idx:
+    if frames is None and status is not None:
+        frames = [k for k in range(n) if status[k] == "ok"]
+        if n and not frames:
             raise InputError(f"every frame of the fit failed ({n} frame(s)): no motion to export")
-    else:
-        idx = [int(k) for k in np.asarray(frames).reshape(-1)]
-    if not idx:
-        raise InputError("no frames to export")
-    bad = [k for k in idx if not 0 <= k < n]
-    if bad:
-        raise InputError(f"frame {bad[0]} out of range for a fit of {n} frame(s)")
-    if any(b <= a for a, b in zip(idx, idx[1:])):
-        raise InputError("BVH frames must be increasing")
+    idx = frame_list(fit, frames, "BVH")
     if status is not None:
         failed = [k for k in idx if status[k] != "ok"]
         if failed:

@@ -17,6 +17,7 @@ import numpy as np
 import roma
 import torch
 
+from kama.errors import InputError
 from kama.io.atomic import atomic_path
 
 # glTF constants (the specification's numeric enums).
@@ -287,16 +288,18 @@ def _placement(scale: float, translation: np.ndarray) -> np.ndarray:
     return W
 
 
-def _frame_list(fit, frames) -> list[int]:
+def frame_list(fit, frames, what: str = "animation") -> list[int]:
+    """The frames of `fit` an animation exports: all (None) or the given indices, checked to be
+    in range and increasing (`what` names the animation in the error)."""
     n = len(fit)
     idx = list(range(n)) if frames is None else [int(k) for k in np.asarray(frames).reshape(-1)]
     if not idx:
-        raise ValueError("no frames to export")
+        raise InputError("no frames to export")
     bad = [k for k in idx if not 0 <= k < n]
     if bad:
-        raise ValueError(f"frame {bad[0]} out of range for a fit of {n} frame(s)")
+        raise InputError(f"frame {bad[0]} out of range for a fit of {n} frame(s)")
     if any(b <= a for a, b in zip(idx, idx[1:])):
-        raise ValueError("animation frames must be increasing")
+        raise InputError(f"{what} frames must be increasing")
     return idx
 
 
@@ -420,7 +423,7 @@ def skinned_glb_bytes(fit, frames=None, fps: float = 30.0, camera: dict | None =
     in, node poses of the first selected frame, and with more than one frame an animation with
     one rotation channel per bone and the root's translation and scale, frame k's key at time
     k / fps (k: the frame's index in the fit, so skipped frames leave a gap)."""
-    return _skinned_doc(fit, [_frame_list(fit, frames)], fps, camera, [("body", "root")])
+    return _skinned_doc(fit, [frame_list(fit, frames)], fps, camera, [("body", "root")])
 
 
 def skinned_tracks_glb_bytes(fit, tracks, fps: float = 30.0, camera: dict | None = None) -> bytes:
@@ -433,7 +436,7 @@ def skinned_tracks_glb_bytes(fit, tracks, fps: float = 30.0, camera: dict | None
     viewer plays each person only while they are tracked. One track gives the same file as
     `skinned_glb_bytes`.
     """
-    lists = [_frame_list(fit, t) for t in tracks]
+    lists = [frame_list(fit, t) for t in tracks]
     if not lists:
         raise ValueError("no tracks to export")
     if len(lists) == 1:
