@@ -692,14 +692,20 @@ def _translations(body, keypoint_set, pose, shape, scale, x, c, alignment) -> to
     return ((x - kp) * w.unsqueeze(-1)).sum(1)
 
 
+def _held_body_start(body, keypoint_set, pose0, shape, scale, x, c, ok):
+    """The held body's bone alignments and the translations (B, 3) that put its posed keypoints
+    on x, bridged linearly over the frames that are not `ok`."""
+    with torch.no_grad():
+        alignment = body.bone_alignment(body.blend_coefficients(shape))
+        trans0 = _translations(body, keypoint_set, pose0, shape, scale, x, c, alignment)
+        return alignment, _bridge_linear(trans0, ok) if ok.any() else trans0
+
+
 def _solve_chunk(body, keypoint_set, x, c, valid, ok, pose0, u, cam, shape, scale, iterations, w_frames, fps,
                  settings: SequenceSettings):
     """Pose (B, J, 3) and translation (B, 3) of one chunk with the body (shape, scale) fixed."""
     B = x.shape[0]
-    with torch.no_grad():
-        alignment = body.bone_alignment(body.blend_coefficients(shape))
-        trans0 = _translations(body, keypoint_set, pose0, shape, scale, x, c, alignment)
-        trans0 = _bridge_linear(trans0, ok) if ok.any() else trans0
+    alignment, trans0 = _held_body_start(body, keypoint_set, pose0, shape, scale, x, c, ok)
     if iterations == 0 or not valid.any():
         return pose0, trans0
     xin = torch.where(valid.unsqueeze(-1), x, torch.full_like(x, float("nan")))
@@ -757,10 +763,8 @@ def _solve_chunk_lm(body, keypoint_set, x, c, y, valid, ok, pose0, u, cam, shape
     """Pose (B, J, 3) and translation (B, 3) of one chunk: per-frame Levenberg-Marquardt (the
     shape held) against the keypoints pulled toward their smoothed tracks y, then the clip's
     scale restored with the translations re-solved for it."""
+    alignment, trans0 = _held_body_start(body, keypoint_set, pose0, shape, scale, y, c, ok)
     with torch.no_grad():
-        alignment = body.bone_alignment(body.blend_coefficients(shape))
-        trans0 = _translations(body, keypoint_set, pose0, shape, scale, y, c, alignment)
-        trans0 = _bridge_linear(trans0, ok) if ok.any() else trans0
         if iterations == 0 or not valid.any():
             return pose0, trans0
         B = x.shape[0]
