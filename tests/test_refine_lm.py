@@ -12,7 +12,11 @@ import kama
 from kama.bodies.smpl import SMPLBody
 from kama.errors import InputError
 from kama.geometry import swing_twist_angles
-from kama.refine import POSE_STAGES, default_weights, initial_state, make_fit, perspective, refine, set_up, solver_threads
+from kama.refine import (
+    FRAMES_PER_WORKER, POSE_STAGES, default_weights, initial_state, make_fit, perspective, refine, set_up, solver_threads,
+    worker_threads,
+)
+from kama.runtime import torch_threads
 from kama.refine.terms import loss_terms, residuals
 from kama.synth import random_scene
 
@@ -270,6 +274,28 @@ def test_small_batches_run_on_one_thread():
     X = body(vertices=False).keypoints
     refine(kama.articulate(X, body=body), X, solver="lm", iterations=2)
     assert torch.get_num_threads() == before
+
+
+def test_large_batches_split_over_threads_match_one_call(anny64):
+    """A CPU batch of at least FRAMES_PER_WORKER frames per thread is solved in parts, one per
+    torch thread: per frame the same result as one solve of the whole batch (float64), the
+    robust weights and per-frame counts in frame order."""
+    assert worker_threads(10 * FRAMES_PER_WORKER, "cuda") == 1
+    with torch_threads(3):
+        assert worker_threads(2 * FRAMES_PER_WORKER - 1, "cpu") == 1
+        assert worker_threads(2 * FRAMES_PER_WORKER, "cpu") == 2 and worker_threads(10 * FRAMES_PER_WORKER, "cpu") == 3
+    B = 2 * FRAMES_PER_WORKER
+    fit, X, uv, cam, gt, g = noisy_scene(anny64, B, 7, 0.02, 3.0)
+    X[5, 3] += 0.4  # a wild keypoint: the robust rounds run on some frames only
+    with torch_threads(1):
+        one = refine(fit, X, keypoints2d=uv, camera=cam, iterations=1)
+    with torch_threads(2):
+        assert worker_threads(B, "cpu") == 2
+        split = refine(fit, X, keypoints2d=uv, camera=cam, iterations=1)
+    assert torch.allclose(split.pose, one.pose, atol=1e-8) and torch.allclose(split.keypoints, one.keypoints, atol=1e-9)
+    for k in ("iterations", "converged", "robust_weights", "robust_rounds"):
+        assert torch.equal(split.extras[k], one.extras[k]) if k != "robust_weights" else torch.allclose(split.extras[k], one.extras[k])
+    assert one.extras["robust_weights"][5, 3] < 0.5 and one.extras["robust_rounds"][5] >= 1
 
 
 def test_two_starts_keep_the_lower_objective_per_frame(anny32):

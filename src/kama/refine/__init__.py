@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-
+from concurrent.futures import ThreadPoolExecutor
 from typing import Sequence
 
 import torch
@@ -38,7 +38,7 @@ from kama.refine.problem import (
     procrustes_init,
     set_up,
 )
-from kama.refine.robust import check_robust, keypoint_weights, solve_irls
+from kama.refine.robust import check_robust, frames, keypoint_weights, solve_irls
 from kama.refine.robust import objective as robust_objective
 from kama.refine.terms import ROBUST_KERNELS, Residuals, loss_terms, perspective, residuals
 from kama.runtime import torch_threads
@@ -212,6 +212,40 @@ def solver_threads(batch: int, device) -> int | None:
     return 1 if torch.device(device).type == "cpu" and batch < SMALL_BATCH else None
 
 
+#: a CPU refinement with several torch threads and at least this many frames per thread splits
+#: its frames into one part per thread, each solved on one thread: the frames are independent,
+#: and the solver's small per-frame products use one core each far better than torch's
+#: intra-op threads share one product (BENCHMARKS.md, "Refinement solver")
+FRAMES_PER_WORKER = 64
+
+
+def worker_threads(batch: int, device) -> int:
+    """How many parts a refinement of `batch` frames on `device` is split into (1: none), at the
+    process's current torch thread count."""
+    if torch.device(device).type != "cpu":
+        return 1
+    return max(1, min(torch.get_num_threads(), batch // FRAMES_PER_WORKER))
+
+
+def _split_frames(problem: Problem, start: State, solve, parts: int) -> tuple[LMResult, dict]:
+    """solve(problem, start) -> (LMResult, extras) run on `parts` contiguous parts of the frames
+    at once, one thread each; the results put back in frame order. Per frame the same as one
+    call (LM's damping, acceptance and stopping are per frame)."""
+    cuts = [round(i * problem.batch / parts) for i in range(parts + 1)]
+    rows = [torch.arange(a, b, device=problem.x.device) for a, b in zip(cuts, cuts[1:])]
+    with torch_threads(1), ThreadPoolExecutor(parts) as pool:
+        out = list(pool.map(lambda r: solve(frames(problem, r), start.rows(r)), rows))
+    results = [r for r, _ in out]
+
+    def cat(xs):
+        return None if any(x is None for x in xs) else torch.cat(xs)
+
+    result = LMResult(State.cat([r.state for r in results]), *(cat([getattr(r, k) for r in results])
+                      for k in ("iterations", "converged", "objective", "alignment")))
+    extras = {k: cat([e[k] for _, e in out]) for k in out[0][1]}
+    return result, extras
+
+
 def _solve(problem, fit, init, iterations, solver, lr, optimise_shape, alignment_refresh, return_history) -> Fit:
     start = initial_state(problem, fit, init)
     history = [] if return_history else None
@@ -221,13 +255,16 @@ def _solve(problem, fit, init, iterations, solver, lr, optimise_shape, alignment
         def solve(p, s):
             return solve_staged(p, s, iterations, optimise_shape, history=history)
 
-        if problem.robust is None or iterations == 0:
-            result = solve(problem, start)
-        else:
-            result, more = solve_irls(problem, start, solve)
-            extras.update(more)
-        # a held last stage's alignments are at the final shape; the re-weighted rounds solve
-        # subsets of the frames and leave none (make_fit recomputes them)
+        def solve_robust(p, s):
+            if p.robust is None or iterations == 0:
+                return solve(p, s), {}
+            return solve_irls(p, s, solve)
+
+        parts = 1 if history is not None else worker_threads(problem.batch, problem.body.device)
+        result, more = solve_robust(problem, start) if parts == 1 else _split_frames(problem, start, solve_robust, parts)
+        extras.update(more)
+        # a held last stage's alignments are at the final shape, and the re-weighted rounds
+        # keep the shape (make_fit recomputes them where none are known)
         state, alignment = result.state, result.alignment
         extras.update(iterations=result.iterations, converged=result.converged)
         label = f"LM, at most {iterations} it"
@@ -281,5 +318,5 @@ def make_fit(problem: Problem, state: State, method: str, extras: dict | None = 
 __all__ = [
     "ALL_LOSSES", "ANNY_PRIOR_BONES", "TWO_STARTS", "DEFAULT_ITERATIONS", "DEFAULT_SOLVER", "FAR_START_ITERATIONS", "LM_BODIES", "INITS", "LMResult", "POSE_STAGES", "Residuals", "SOLVERS", "SOLVER_WEIGHTS", "SMPL_BODY_JOINTS", "GMMPosePrior", "Problem", "RefineWeights",
     "ROBUST_KERNELS", "SOLVER_ROBUST", "State", "camera_tensor", "default_robust", "default_solver", "default_weights", "initial_state", "load_pose_prior", "loss_terms", "make_fit", "perspective",
-    "prior_mean_pose", "procrustes_init", "refine", "residuals", "set_up", "solve_adam", "solve_lm", "solve_staged", "solver_threads",
+    "prior_mean_pose", "procrustes_init", "refine", "residuals", "set_up", "solve_adam", "solve_lm", "solve_staged", "solver_threads", "worker_threads", "FRAMES_PER_WORKER",
 ]

@@ -49,7 +49,6 @@ from kama.refine.problem import Problem, State
 from kama.refine.terms import (
     has_gmm,
     keypoint_residuals,
-    limit_residuals,
     prior_residuals,
     ray_directions,
     ray_weighting,
@@ -74,26 +73,6 @@ def left_jacobian(rotvec: torch.Tensor) -> torch.Tensor:
     return eye + a * K + b * (K @ K)
 
 
-def _cholesky3(M: torch.Tensor) -> torch.Tensor:
-    """(..., 3, 3) symmetric positive semi-definite -> (..., 3, 3) lower L with L L^T = M, in
-    closed form (a zero pivot, e.g. a keypoint seen only in 2D or not at all, gives a zero
-    column)."""
-    m00, m10, m11 = M[..., 0, 0], M[..., 1, 0], M[..., 1, 1]
-    m20, m21, m22 = M[..., 2, 0], M[..., 2, 1], M[..., 2, 2]
-
-    def inverse(x):
-        return torch.where(x > 0, 1.0 / torch.where(x > 0, x, torch.ones_like(x)), torch.zeros_like(x))
-
-    l00 = m00.clamp_min(0).sqrt()
-    i0 = inverse(l00)
-    l10, l20 = m10 * i0, m20 * i0
-    l11 = (m11 - l10 * l10).clamp_min(0).sqrt()
-    l21 = (m21 - l20 * l10) * inverse(l11)
-    l22 = (m22 - l20 * l20 - l21 * l21).clamp_min(0).sqrt()
-    o = torch.zeros_like(l00)
-    return torch.stack([l00, o, o, l10, l11, o, l20, l21, l22], -1).view(*M.shape)
-
-
 def _levi_civita(dtype, device) -> torch.Tensor:
     """(3, 3, 3) eps with eps[z, x, y] = eps_xyz (the cross product's: (w x v)_x = eps_xyz w_y v_z)."""
     eps = torch.zeros(3, 3, 3, dtype=dtype, device=device)
@@ -112,34 +91,36 @@ def _hat(v: torch.Tensor) -> torch.Tensor:
     return torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).reshape(*v.shape, 3)
 
 
-def swing_twist_jacobian(rotvec: torch.Tensor) -> torch.Tensor:
+def swing_twist_jacobian(rotvec: torch.Tensor, angles: bool = False):
     """(..., 3) rotation vectors -> (..., 3, 3) d swing_twist_angles / d rotvec (rows: swing_x,
     swing_y, twist), by the chain rule through the same quaternion steps as
-    kama.geometry.swing_twist_angles, with series where its closed forms are 0/0."""
+    kama.geometry.swing_twist_angles, with series where its closed forms are 0/0. With `angles`
+    also the (..., 3) angles themselves (the same steps give both): (jacobian, angles)."""
     r = rotvec
     t2 = (r * r).sum(-1, keepdim=True)
     small = t2 < 1e-8
     t = torch.sqrt(torch.clamp(t2, min=1e-24))
     half = 0.5 * t
-    k = torch.where(small, 0.5 - t2 / 48.0, torch.sin(half) / t)
+    sin_half = torch.sin(half)
+    k = torch.where(small, 0.5 - t2 / 48.0, sin_half / t)
     # dk/dr = kp r
-    kp = torch.where(small, torch.full_like(t2, -1.0 / 24.0), (0.5 * torch.cos(half) * t - torch.sin(half)) / (t2 * t).clamp_min(1e-36))
     w = torch.cos(half)
+    kp = torch.where(small, torch.full_like(t2, -1.0 / 24.0), (0.5 * w * t - sin_half) / (t2 * t).clamp_min(1e-36))
     v = k * r
     eye = torch.eye(3, dtype=r.dtype, device=r.device)
     Dv = k.unsqueeze(-1) * eye + kp.unsqueeze(-1) * r.unsqueeze(-1) * r.unsqueeze(-2)  # (..., 3, 3)
     Dw = -0.5 * k * r  # (..., 3)
-    flip = torch.where(w < 0, -torch.ones_like(w), torch.ones_like(w))
+    flip = torch.where(w < 0, -1.0, 1.0).to(w)
     w, v, Dw, Dv = w * flip, v * flip, Dw * flip, Dv * flip.unsqueeze(-1)
     x, y, z = v[..., 0:1], v[..., 1:2], v[..., 2:3]
-    Dx, Dy, Dz = Dv[..., 0, :], Dv[..., 1, :], Dv[..., 2, :]
+    Dx, Dy, Dz = Dv.unbind(-2)
     s2 = torch.clamp(w * w + z * z, min=1e-24)
     s = torch.sqrt(s2)
     Ds = (w * Dw + z * Dz) / s
     Dtw = 2.0 * (w * Dz - z * Dw) / s2
     sx, sy = (w * x - z * y) / s, (w * y + z * x) / s
-    Dsx = (Dw * x + w * Dx - Dz * y - z * Dy) / s - sx * Ds / s
-    Dsy = (Dw * y + w * Dy + Dz * x + z * Dx) / s - sy * Ds / s
+    Dsx = (Dw * x + w * Dx - Dz * y - z * Dy - sx * Ds) / s
+    Dsy = (Dw * y + w * Dy + Dz * x + z * Dx - sy * Ds) / s
     n2 = sx * sx + sy * sy
     n = torch.sqrt(torch.clamp(n2, min=1e-24))
     F = 2.0 * torch.atan2(n, s) / n
@@ -148,7 +129,10 @@ def swing_twist_jacobian(rotvec: torch.Tensor) -> torch.Tensor:
     G = torch.where(u2 < 1e-4, (2.0 / (s2 * s)) * (-2.0 / 3.0 + 0.8 * u2),
                     (2.0 * s / (n2 + s2) - F) / torch.clamp(n2, min=1e-36))
     DF = G * (sx * Dsx + sy * Dsy) - 2.0 / (n2 + s2) * Ds
-    return torch.stack([DF * sx + F * Dsx, DF * sy + F * Dsy, Dtw], -2)
+    jac = torch.stack([DF * sx + F * Dsx, DF * sy + F * Dsy, Dtw], -2)
+    if not angles:
+        return jac
+    return jac, torch.cat([F * sx, F * sy, 2.0 * torch.atan2(z, w)], -1)
 
 
 @dataclass
@@ -320,9 +304,8 @@ class _Objective:
 
         # the data rows: 3 per keypoint in 3D (sqrt(w3d c) Jx), 2 in 2D (A Jx, A the weighted
         # projection's derivative). Their J^T J is sum_k Jx_k^T M_k Jx_k with the 3 x 3
-        # M_k = w3d c_k I + A_k^T A_k, formed as (L_k^T Jx_k)^T (L_k^T Jx_k), L_k M_k's Cholesky
-        # factor: 3 rows per keypoint instead of 5; J^T r = sum_k Jx_k^T q_k with
-        # q_k = sqrt(w3d c_k) r3_k + A_k^T r2_k
+        # M_k = w3d c_k I + A_k^T A_k: one 3 x 3 per keypoint instead of 5 rows; J^T r =
+        # sum_k Jx_k^T q_k with q_k = sqrt(w3d c_k) r3_k + A_k^T r2_k
         res = keypoint_residuals(sub, xh)
         terms = {k: v.square().sum((1, 2)).double() for k, v in res.items()}
         M = xh.new_zeros(b, K, 3, 3)
@@ -344,17 +327,17 @@ class _Objective:
             A[..., 0, 0], A[..., 1, 1], A[..., :, 2] = fxy[..., 0], fxy[..., 1], dz
             M += A.transpose(-1, -2) @ A
             q += (A.transpose(-1, -2) @ res["2d"].unsqueeze(-1)).squeeze(-1)
-        # L_k^T Jx_k: JwT[:, :, y, k] = sum_x JT[:, :, x, k] L_k[x, y]
-        Jf = torch.einsum("bpxk,bkxy->bpyk", JT, _cholesky3(M)).reshape(b, P, 3 * K)
-        H = Jf @ Jf.transpose(1, 2)
+        # sum_k Jx_k^T M_k Jx_k as one product: (M_k Jx_k)[:, :, y, k] = sum_x JT[:, :, x, k] M_k[x, y]
+        # (M_k symmetric), then against JT over (y, k)
+        JM = torch.einsum("bpxk,bkxy->bpyk", JT, M).reshape(b, P, 3 * K)
+        H = JM @ JT.view(b, P, 3 * K).transpose(1, 2)
         g = (JT.view(b, P, 3 * K) @ q.transpose(1, 2).reshape(b, 3 * K, 1)).squeeze(-1)
         sq = sum(terms.values())
         const = torch.zeros_like(sq)
 
         if self.use_pose:
             pose = (self.pose0 if rows is None else self.pose0[rows]).index_copy(1, self.bones, free)
-            e = limit_residuals(p, pose)  # (b, L, 3)
-            self._add_limits(H, g, pose, e)
+            e = self._add_limits(H, g, pose)  # (b, L, 3)
             pose_term = e.double().square().sum((1, 2))
             if self.gmm:
                 y, c0, k = prior_residuals(p, pose)
@@ -403,27 +386,28 @@ class _Objective:
             self._buffers[name] = buf
         return buf[:n].view(shape)
 
-    def _add_limits(self, H: torch.Tensor, g: torch.Tensor, pose: torch.Tensor, e: torch.Tensor) -> None:
-        """Add the joint-limit hinges' Gauss-Newton terms for the (few) angles outside their
-        ranges: d excess / d r = d angles / d r there (zero inside), through the bone frame
-        (r_local = Q^T (sign * r)) and forward-mode derivatives of the swing-twist angles."""
-        outside = e != 0  # (b, L, 3)
-        bi, li = torch.nonzero(outside.any(-1), as_tuple=True)
-        if bi.numel() == 0:
-            return
+    def _add_limits(self, H: torch.Tensor, g: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+        """Add the joint-limit hinges' Gauss-Newton terms and return their residuals (b, L, 3)
+        (kama.refine.terms.limit_residuals): d excess / d r = d angles / d r outside the ranges
+        (zero inside), through the bone frame (r_local = Q^T (sign * r)) and the swing-twist
+        angles' derivatives, which come with the angles themselves. Every limited bone at once:
+        in a batch some frame has most of them outside, and one frame's few would cost as many
+        (small) operations as all of them."""
         lim = self.problem.limits
-        sign = lim.mirror_sign.to(pose)[li]  # (n, 3)
-        Q = lim.frames.to(pose)[li]  # (n, 3, 3)
-        r_local = (Q.transpose(-1, -2) @ (sign * pose[bi, self.lim_index[li]]).unsqueeze(-1)).squeeze(-1)
-        dang = swing_twist_jacobian(r_local)  # (n, 3, 3)
+        sign = lim.mirror_sign.to(pose)  # (L, 3)
+        Q = lim.frames.to(pose)  # (L, 3, 3)
+        r_local = (Q.transpose(-1, -2) @ (sign * pose[:, self.lim_index]).unsqueeze(-1)).squeeze(-1)  # (b, L, 3)
+        dang, ang = swing_twist_jacobian(r_local, angles=True)
+        excess = torch.clamp(ang - lim.upper.to(ang), min=0) - torch.clamp(lim.lower.to(ang) - ang, min=0)
         w = math.sqrt(self.problem.weights.w_pose * self.problem.weights.limit_weight)
-        de = (w * outside[bi, li].to(pose)).unsqueeze(-1) * (dang @ Q.transpose(-1, -2)) * sign.unsqueeze(-2)
-        de = de * self.lim_moved[li].to(pose)[:, None, None]
-        el = e[bi, li]
-        H.view(H.shape[0], -1).index_put_((bi[:, None], self.lim_flat.view(-1, 9)[li]),
-                                          (de.transpose(-1, -2) @ de).reshape(-1, 9), accumulate=True)
-        g.index_put_((bi[:, None], self.lim_rows.view(-1, 3)[li]),
-                     (de.transpose(-1, -2) @ el.unsqueeze(-1)).reshape(-1, 3), accumulate=True)
+        b, L = excess.shape[:2]
+        # rows of the angles outside their ranges, of the bones this objective moves
+        active = (excess != 0).to(pose) * self.lim_moved.to(pose)[:, None]
+        de = (w * active).unsqueeze(-1) * (dang @ (Q.transpose(-1, -2) * sign.unsqueeze(-2)))
+        e = w * excess
+        H.view(b, -1).index_add_(1, self.lim_flat, (de.transpose(-1, -2) @ de).reshape(b, -1).to(H.dtype))
+        g.index_add_(1, self.lim_rows, (de.transpose(-1, -2) @ e.unsqueeze(-1)).reshape(b, -1).to(g.dtype))
+        return e
 
 
 class _SubProblem:

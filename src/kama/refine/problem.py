@@ -112,6 +112,15 @@ class State:
     scale: torch.Tensor
     translation: torch.Tensor
 
+    def rows(self, rows: torch.Tensor) -> "State":
+        """The state of the frames `rows`."""
+        return State(self.pose[rows], self.shape[rows], self.scale[rows], self.translation[rows])
+
+    @staticmethod
+    def cat(states: "Sequence[State]") -> "State":
+        """The frames of `states` one after the other."""
+        return State(*(torch.cat([getattr(s, k) for s in states]) for k in ("pose", "shape", "scale", "translation")))
+
 
 def camera_tensor(camera, batch: int, dtype=torch.float64, device=None) -> torch.Tensor:
     """(B, 4) [fx, fy, cx, cy] from an Intrinsics-like object, a dict, or a (4,)/(B, 4) array."""

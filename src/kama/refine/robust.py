@@ -109,11 +109,12 @@ def objective(problem: Problem, pose: torch.Tensor, xh: torch.Tensor, shape: tor
     return total
 
 
-def body_keypoints(problem: Problem, state: State) -> torch.Tensor:
-    """(B, K, 3) the keypoints of the body at `state` (exact bone alignments)."""
+def body_keypoints(problem: Problem, state: State, alignment: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, K, 3) the keypoints of the body at `state` (exact bone alignments: `alignment` when
+    they are known at the state's shape, else the shape's own)."""
     with torch.no_grad():
         return problem.body(pose=state.pose, shape=state.shape, scale=state.scale, translation=state.translation,
-                            vertices=False, keypoint_set=problem.keypoint_set).keypoints
+                            vertices=False, keypoint_set=problem.keypoint_set, alignment=alignment).keypoints
 
 
 def frames(problem: Problem, rows: torch.Tensor, **fields) -> Problem:
@@ -122,8 +123,8 @@ def frames(problem: Problem, rows: torch.Tensor, **fields) -> Problem:
     return dataclasses.replace(problem, **{**sliced, **fields})
 
 
-def _state_rows(state: State, rows: torch.Tensor) -> State:
-    return State(state.pose[rows], state.shape[rows], state.scale[rows], state.translation[rows])
+def _rows(x: torch.Tensor | None, rows: torch.Tensor) -> torch.Tensor | None:
+    return None if x is None else x[rows]
 
 
 def _put(state: State, rows: torch.Tensor, part: State) -> State:
@@ -141,16 +142,22 @@ def solve_irls(problem: Problem, start: State, solve, rounds: int = IRLS_ROUNDS,
     resolve: the same for the re-weighted rounds, from the previous round's result (None: LM on
         the pose, scale and translation with the shape held, at most IRLS_POSE_ITERATIONS).
     Returns the result (`iterations` summed over the rounds, `converged` and `objective`, the
-    re-weighted least squares, of each frame's last solve) and extras: "robust_weights" (B, K)
+    re-weighted least squares, of each frame's last solve; `alignment` the plain solve's, which
+    held-shape rounds keep: they do not move the shape) and extras: "robust_weights" (B, K)
     the 3D weights at the result (1 where the term is off), "robust_weights_2d" (B, K) the 2D
     ones (absent without 2D), "robust_rounds" (B,) the re-weighted solves each frame had.
     """
+    held_shape = resolve is None
     if resolve is None:
         def resolve(p, s):
             return solve_lm(p, s, IRLS_POSE_ITERATIONS, optimise_shape=False)
 
     plain = dataclasses.replace(problem, robust=None)
     result = solve(plain, start)
+    # the bone alignments at the plain solve's shape: the default rounds keep the shape, so they
+    # stay exact and every body evaluation below skips recomputing them; a given `resolve` may
+    # move the shape
+    alignment = result.alignment if held_shape else None
     state, used = result.state, result.iterations.clone()
     converged, obj = result.converged.clone(), result.objective.clone()
     B = problem.c.shape[0]
@@ -160,7 +167,7 @@ def solve_irls(problem: Problem, start: State, solve, rounds: int = IRLS_ROUNDS,
     had = torch.zeros(B, dtype=torch.long, device=problem.c.device)
     rows = torch.arange(B, device=problem.c.device)
     for _ in range(rounds):
-        n3, n2 = keypoint_weights(frames(problem, rows), body_keypoints(problem, _state_rows(state, rows)))
+        n3, n2 = keypoint_weights(frames(problem, rows), body_keypoints(problem, state.rows(rows), _rows(alignment, rows)))
         n3 = ones[rows] if n3 is None else n3
         moved = (n3 - w3[rows]).abs().amax(-1)
         if n2 is not None:
@@ -175,18 +182,18 @@ def solve_irls(problem: Problem, start: State, solve, rounds: int = IRLS_ROUNDS,
             n2 = n2[again]
             w2[rows] = n2
             fields["c2"] = problem.c2[rows] * n2
-        part = resolve(frames(problem, rows, **fields), _state_rows(state, rows))
+        part = resolve(frames(problem, rows, **fields), state.rows(rows))
         state = _put(state, rows, part.state)
         used[rows] += part.iterations.to(used)
         converged[rows] = part.converged.to(converged)
         obj[rows] = part.objective.to(obj)
         had[rows] += 1
     # the weights at the end (what the last solve would have been given next)
-    w3, w2 = keypoint_weights(problem, body_keypoints(problem, state))
+    w3, w2 = keypoint_weights(problem, body_keypoints(problem, state, alignment))
     extras = {"robust_weights": ones if w3 is None else w3, "robust_rounds": had}
     if w2 is not None:
         extras["robust_weights_2d"] = w2
-    return LMResult(state, used, converged, obj), extras
+    return LMResult(state, used, converged, obj, alignment), extras
 
 
 __all__ = [
