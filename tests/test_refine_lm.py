@@ -187,6 +187,8 @@ def test_left_jacobian_matches_finite_differences():
         # exp([r + e]) exp([r])^T = exp([J_l e]) to first order
         d = roma.rotmat_to_rotvec(roma.rotvec_to_rotmat(r + e) @ roma.rotvec_to_rotmat(r - e).transpose(-1, -2)) / (2 * eps)
         assert torch.allclose(Jl[..., i], d, atol=1e-6)
+    Jr, R = lm.left_jacobian(r, rotation=True)
+    assert torch.equal(Jr, Jl) and torch.allclose(R, roma.rotvec_to_rotmat(r), atol=1e-13)
 
 
 def test_converges_on_keypoints_the_body_reaches(anny32):

@@ -59,18 +59,26 @@ from kama.refine.terms import (
 _MIN_DEPTH = 1e-3  # the perspective's clamp (kama.refine.terms.perspective)
 
 
-def left_jacobian(rotvec: torch.Tensor) -> torch.Tensor:
+def left_jacobian(rotvec: torch.Tensor, rotation: bool = False):
     """(..., 3) rotation vectors -> (..., 3, 3) left Jacobians of SO(3):
-    exp([r + d]) = exp([J_l(r) d]) exp([r]) to first order in d."""
+    exp([r + d]) = exp([J_l(r) d]) exp([r]) to first order in d. With `rotation` also the
+    rotation matrices exp([r]) (..., 3, 3), from the same angle terms: (J_l, R)."""
     t2 = (rotvec * rotvec).sum(-1, keepdim=True).unsqueeze(-1)
     small = t2 < 1e-8
-    t2s = torch.where(small, torch.ones_like(t2), t2)
+    t2s = torch.where(small, 1.0, t2)
     t = t2s.sqrt()
-    a = torch.where(small, 0.5 - t2 / 24.0, (1.0 - torch.cos(t)) / t2s)
-    b = torch.where(small, 1.0 / 6.0 - t2 / 120.0, (t - torch.sin(t)) / (t2s * t))
+    sin, cos = torch.sin(t), torch.cos(t)
+    # (1 - cos t) / t^2 and (t - sin t) / t^3, and sin t / t, by their series near 0
+    a = torch.where(small, 0.5 - t2 / 24.0, (1.0 - cos) / t2s)
+    b = torch.where(small, 1.0 / 6.0 - t2 / 120.0, (t - sin) / (t2s * t))
     K = _hat(rotvec)
+    KK = K @ K
     eye = torch.eye(3, dtype=rotvec.dtype, device=rotvec.device)
-    return eye + a * K + b * (K @ K)
+    jac = eye + a * K + b * KK
+    if not rotation:
+        return jac
+    c = torch.where(small, 1.0 - t2 / 6.0, sin / t)
+    return jac, eye + c * K + a * KK
 
 
 def _levi_civita(dtype, device) -> torch.Tensor:
@@ -197,6 +205,13 @@ class _Objective:
             cols = 3 * lim_pos[:, None, None] + ij[None, None, :]
             self.lim_flat = (rows * P + cols).reshape(-1)
             self.lim_rows = (3 * lim_pos[:, None] + ij).reshape(-1)
+            cast = dict(dtype=body.dtype, device=device)
+            # d r_local / d r = Q^T diag(sign) (r_local = Q^T (sign * r) in the bone's frame)
+            self.lim_local = lim.frames.transpose(-1, -2).to(**cast) * lim.mirror_sign.to(**cast).unsqueeze(-2)
+            self.lim_lower, self.lim_upper = lim.lower.to(**cast), lim.upper.to(**cast)
+            w = math.sqrt(p.weights.w_pose * p.weights.limit_weight)
+            # the hinge rows' weight, zero for the bones this objective does not move
+            self.lim_weight = w * self.lim_moved.to(**cast)[:, None]
         if self.gmm:
             prior = p.prior
             self.prior_start = 3 * N - prior.dim  # its block: [prior_start, 3 N)
@@ -279,7 +294,8 @@ class _Objective:
         b = theta.shape[0]
         free, shape, log_scale, trans = self.unpack(theta, rows)
         R0 = self.R0 if rows is None else self.R0[rows]
-        R = R0.index_copy(1, self.bones, roma.rotvec_to_rotmat(free))
+        Jl, Rf = left_jacobian(free, rotation=True)
+        R = R0.index_copy(1, self.bones, Rf)
         kj = body.keypoint_jacobian(R, shape, self.bone_list, p.keypoint_set, alignment=model.aligned(shape),
                                     shape_jacobian=model if self.S else False, coefficients=self._coefficients(rows))
         s = log_scale.exp()[:, None, None]
@@ -287,7 +303,7 @@ class _Objective:
         xh = skp + trans[:, None]
         K = xh.shape[1]
         Gp = torch.cat([self.eye3.expand(b, 1, 3, 3), kj.global_rotations], 1).index_select(1, self.bone_parent + 1)
-        W = Gp @ left_jacobian(free)  # (b, N, y, i)
+        W = Gp @ Jl  # (b, N, y, i)
         # d xh / d theta, transposed and keypoint innermost: JT[:, p, x, k] = d xh_kx / d theta_p
         JT = self._buffer("JT", (b, P, 3, K))
         # d xh_k / d r_n,i = s (w_i x v_kn), w_i the i-th column of W_n = G_parent J_l(r_n):
@@ -393,18 +409,13 @@ class _Objective:
         angles' derivatives, which come with the angles themselves. Every limited bone at once:
         in a batch some frame has most of them outside, and one frame's few would cost as many
         (small) operations as all of them."""
-        lim = self.problem.limits
-        sign = lim.mirror_sign.to(pose)  # (L, 3)
-        Q = lim.frames.to(pose)  # (L, 3, 3)
-        r_local = (Q.transpose(-1, -2) @ (sign * pose[:, self.lim_index]).unsqueeze(-1)).squeeze(-1)  # (b, L, 3)
+        r_local = (self.lim_local @ pose[:, self.lim_index].unsqueeze(-1)).squeeze(-1)  # (b, L, 3)
         dang, ang = swing_twist_jacobian(r_local, angles=True)
-        excess = torch.clamp(ang - lim.upper.to(ang), min=0) - torch.clamp(lim.lower.to(ang) - ang, min=0)
-        w = math.sqrt(self.problem.weights.w_pose * self.problem.weights.limit_weight)
-        b, L = excess.shape[:2]
-        # rows of the angles outside their ranges, of the bones this objective moves
-        active = (excess != 0).to(pose) * self.lim_moved.to(pose)[:, None]
-        de = (w * active).unsqueeze(-1) * (dang @ (Q.transpose(-1, -2) * sign.unsqueeze(-2)))
-        e = w * excess
+        excess = torch.clamp(ang - self.lim_upper, min=0) - torch.clamp(self.lim_lower - ang, min=0)
+        b = excess.shape[0]
+        # the rows of the angles outside their ranges
+        de = torch.where(excess != 0, self.lim_weight, 0.0).unsqueeze(-1) * (dang @ self.lim_local)
+        e = math.sqrt(self.problem.weights.w_pose * self.problem.weights.limit_weight) * excess
         H.view(b, -1).index_add_(1, self.lim_flat, (de.transpose(-1, -2) @ de).reshape(b, -1).to(H.dtype))
         g.index_add_(1, self.lim_rows, (de.transpose(-1, -2) @ e.unsqueeze(-1)).reshape(b, -1).to(g.dtype))
         return e

@@ -149,8 +149,8 @@ def solve_irls(problem: Problem, start: State, solve, rounds: int = IRLS_ROUNDS,
     """
     held_shape = resolve is None
     if resolve is None:
-        def resolve(p, s):
-            return solve_lm(p, s, IRLS_POSE_ITERATIONS, optimise_shape=False)
+        def resolve(p, s, alignment=None):
+            return solve_lm(p, s, IRLS_POSE_ITERATIONS, optimise_shape=False, alignment=alignment)
 
     plain = dataclasses.replace(problem, robust=None)
     result = solve(plain, start)
@@ -182,7 +182,8 @@ def solve_irls(problem: Problem, start: State, solve, rounds: int = IRLS_ROUNDS,
             n2 = n2[again]
             w2[rows] = n2
             fields["c2"] = problem.c2[rows] * n2
-        part = resolve(frames(problem, rows, **fields), state.rows(rows))
+        sub = frames(problem, rows, **fields)
+        part = resolve(sub, state.rows(rows), _rows(alignment, rows)) if held_shape else resolve(sub, state.rows(rows))
         state = _put(state, rows, part.state)
         used[rows] += part.iterations.to(used)
         converged[rows] = part.converged.to(converged)
