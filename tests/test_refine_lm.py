@@ -189,6 +189,7 @@ def test_left_jacobian_matches_finite_differences():
         assert torch.allclose(Jl[..., i], d, atol=1e-6)
     Jr, R = lm.left_jacobian(r, rotation=True)
     assert torch.equal(Jr, Jl) and torch.allclose(R, roma.rotvec_to_rotmat(r), atol=1e-13)
+    assert torch.equal(lm.rotation_matrix(r), R)
 
 
 def test_converges_on_keypoints_the_body_reaches(anny32):

@@ -38,10 +38,10 @@ cheaper and converges in a few steps, the shape is what makes the joint problem 
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
-import roma
 import torch
 
 from kama.bodies.base import ShapeTangents, SkinnedBody
@@ -81,6 +81,13 @@ def left_jacobian(rotvec: torch.Tensor, rotation: bool = False):
     return jac, eye + c * K + a * KK
 
 
+def rotation_matrix(rotvec: torch.Tensor) -> torch.Tensor:
+    """(..., 3) rotation vectors -> (..., 3, 3) exp([r]) (as roma.rotvec_to_rotmat, in fewer
+    operations: the solver's small batches pay per operation)."""
+    return left_jacobian(rotvec, rotation=True)[1]
+
+
+@functools.lru_cache(maxsize=None)
 def _levi_civita(dtype, device) -> torch.Tensor:
     """(3, 3, 3) eps with eps[z, x, y] = eps_xyz (the cross product's: (w x v)_x = eps_xyz w_y v_z)."""
     eps = torch.zeros(3, 3, 3, dtype=dtype, device=device)
@@ -233,7 +240,7 @@ class _Objective:
         the rest of the set-up depends on the problem alone, so one objective serves the stages
         of `solve_staged`."""
         self.pose0 = start.pose.detach()
-        self.R0 = roma.rotvec_to_rotmat(self.pose0)
+        self.R0 = rotation_matrix(self.pose0)
         self.shape0 = start.shape.detach()
         # a held shape's blend coefficients, the same at every iteration
         self.coeffs0 = None
@@ -385,7 +392,7 @@ class _Objective:
         sub = p if rows is None else _SubProblem(p, rows)
         free, shape, log_scale, trans = self.unpack(theta, rows)
         R0 = self.R0 if rows is None else self.R0[rows]
-        R = R0.index_copy(1, self.bones, roma.rotvec_to_rotmat(free))
+        R = R0.index_copy(1, self.bones, rotation_matrix(free))
         kp = self.body.keypoint_jacobian(R, shape, self.bone_list, p.keypoint_set, alignment=model.aligned(shape),
                                          shape_jacobian=False, levers=False, coefficients=self._coefficients(rows)).keypoints
         xh = log_scale.exp()[:, None, None] * kp + trans[:, None]
