@@ -246,6 +246,16 @@ def _split_frames(problem: Problem, start: State, solve, parts: int) -> tuple[LM
     return result, extras
 
 
+def _ordinary(result: LMResult) -> LMResult:
+    """The solver's result made of ordinary tensors (clones of those made in inference mode)."""
+    def copy(x):
+        return None if x is None else x.clone()
+
+    st = result.state
+    return LMResult(State(copy(st.pose), copy(st.shape), copy(st.scale), copy(st.translation)), copy(result.iterations),
+                    copy(result.converged), copy(result.objective), copy(result.alignment))
+
+
 def _solve(problem, fit, init, iterations, solver, lr, optimise_shape, alignment_refresh, return_history) -> Fit:
     start = initial_state(problem, fit, init)
     history = [] if return_history else None
@@ -256,9 +266,16 @@ def _solve(problem, fit, init, iterations, solver, lr, optimise_shape, alignment
             return solve_staged(p, s, iterations, optimise_shape, history=history)
 
         def solve_robust(p, s):
-            if p.robust is None or iterations == 0:
-                return solve(p, s), {}
-            return solve_irls(p, s, solve)
+            # the least-squares solver needs no autograd: in inference mode torch skips the
+            # per-operation bookkeeping autograd would need (version counters, view tracking),
+            # what a small batch's many small operations pay for; the results leave it as
+            # ordinary tensors (inference mode is per thread: each part of a split enters it)
+            with torch.inference_mode():
+                if p.robust is None or iterations == 0:
+                    result, more = solve(p, s), {}
+                else:
+                    result, more = solve_irls(p, s, solve)
+            return _ordinary(result), {k: v.clone() for k, v in more.items()}
 
         parts = 1 if history is not None else worker_threads(problem.batch, problem.body.device)
         result, more = solve_robust(problem, start) if parts == 1 else _split_frames(problem, start, solve_robust, parts)

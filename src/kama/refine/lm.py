@@ -38,7 +38,6 @@ cheaper and converges in a few steps, the shape is what makes the joint problem 
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass
 
@@ -85,19 +84,6 @@ def rotation_matrix(rotvec: torch.Tensor) -> torch.Tensor:
     """(..., 3) rotation vectors -> (..., 3, 3) exp([r]) (as roma.rotvec_to_rotmat, in fewer
     operations: the solver's small batches pay per operation)."""
     return left_jacobian(rotvec, rotation=True)[1]
-
-
-@functools.lru_cache(maxsize=None)
-def _levi_civita(dtype, device) -> torch.Tensor:
-    """(3, 3, 3) eps with eps[z, x, y] = eps_xyz (the cross product's: (w x v)_x = eps_xyz w_y v_z)."""
-    eps = torch.zeros(3, 3, 3, dtype=dtype, device=device)
-    for x, y, z in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
-        eps[z, x, y], eps[y, x, z] = 1.0, -1.0
-    return eps
-
-
-_C1 = [1, 2, 0]  # a x b = a[C1] b[C2] - a[C2] b[C1]
-_C2 = [2, 0, 1]
 
 
 def _hat(v: torch.Tensor) -> torch.Tensor:
@@ -231,7 +217,6 @@ class _Objective:
             self.shape_diag = p.weights.w_shape / std.square() if self.use_shape else torch.zeros_like(std)
             self.shape_mean = p.shape_mean.to(device=device, dtype=torch.float64)
         self.eye3 = torch.eye(3, dtype=dtype, device=device)
-        self.eps = _levi_civita(dtype, device)
         self._buffers: dict[str, torch.Tensor] = {}
 
     # ------------------------------------------------------------------ state
@@ -316,7 +301,7 @@ class _Objective:
         # d xh_k / d r_n,i = s (w_i x v_kn), w_i the i-th column of W_n = G_parent J_l(r_n):
         # (w_i x v)_x = sum_z (T_z W)_xi v_z with T_z[x, y] = eps_xyz, per bone one
         # (9, 3) @ (3, K) product over its keypoints, already in JT's order
-        TW = torch.einsum("zxy,bnyi->bnixz", self.eps, s.view(b, 1, 1, 1) * W).reshape(b, N, 9, 3)
+        TW = _hat((s.view(b, 1, 1, 1) * W).transpose(-1, -2)).reshape(b, N, 9, 3)  # [w_i]x per column i
         JT[:, : 3 * N].view(b, N, 9, K).copy_(TW @ kj.lever.permute(0, 2, 3, 1))
         if kj.rotation_extra is not None:
             JT[:, : 3 * N].view(b, N, 3, 3, K).add_(s.view(b, 1, 1, 1, 1) * torch.einsum("bkxnj,bnji->bnixk", kj.rotation_extra, W))
@@ -351,9 +336,13 @@ class _Objective:
             M += A.transpose(-1, -2) @ A
             q += (A.transpose(-1, -2) @ res["2d"].unsqueeze(-1)).squeeze(-1)
         # sum_k Jx_k^T M_k Jx_k as one product: (M_k Jx_k)[:, :, y, k] = sum_x JT[:, :, x, k] M_k[x, y]
-        # (M_k symmetric), then against JT over (y, k)
-        JM = torch.einsum("bpxk,bkxy->bpyk", JT, M).reshape(b, P, 3 * K)
-        H = JM @ JT.view(b, P, 3 * K).transpose(1, 2)
+        # (M_k symmetric; three broadcast multiply-adds, cheaper than einsum's permuted product
+        # at every batch size), then against JT over (y, k)
+        Mk = M.permute(0, 2, 3, 1).unsqueeze(1)  # (b, 1, x, y, K)
+        JM = self._buffer("JM", (b, P, 3, K))
+        torch.mul(JT[:, :, 0:1], Mk[:, :, 0], out=JM)
+        JM.addcmul_(JT[:, :, 1:2], Mk[:, :, 1]).addcmul_(JT[:, :, 2:3], Mk[:, :, 2])
+        H = JM.view(b, P, 3 * K) @ JT.view(b, P, 3 * K).transpose(1, 2)
         g = (JT.view(b, P, 3 * K) @ q.transpose(1, 2).reshape(b, 3 * K, 1)).squeeze(-1)
         sq = sum(terms.values())
         const = torch.zeros_like(sq)

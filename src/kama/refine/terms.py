@@ -203,7 +203,9 @@ def prior_residuals(problem: Problem, pose: torch.Tensor) -> tuple[torch.Tensor,
     x = prior.select(pose, problem.body.joint_names)
     cast = dict(dtype=x.dtype, device=x.device)
     # every component's whitened deviation y_m = U_m^T (x - mu_m), then the best one
-    y = torch.einsum("bmd,mde->bme", x[:, None] - prior.means.to(**cast), prior.precision_chol.to(**cast))
+    # (as one product per component over the batch: einsum's own set-up costs more than the
+    # product for one frame)
+    y = torch.bmm((x.unsqueeze(0) - prior.means.to(**cast).unsqueeze(1)), prior.precision_chol.to(**cast)).transpose(0, 1)
     const = prior.log_const.to(**cast)
     k = (0.5 * y.square().sum(-1) + const).argmin(1)
     y_k = y[torch.arange(x.shape[0], device=x.device), k]
