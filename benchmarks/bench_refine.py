@@ -1,7 +1,7 @@
 """Refinement: Adam-100 against Levenberg-Marquardt, speed and accuracy in the same run.
 
     .venv/bin/python benchmarks/bench_refine.py [--device cpu] [--solver adam,lm-joint,lm]
-        [--batch 256] [--threads N] [--singles 8] [--accuracy 128] [--jacobians]
+        [--batch 256] [--threads N] [--singles 8] [--photos 8] [--accuracy 128] [--jacobians]
         [--baseline-rev REV] [--rounds 5]
 
 With --baseline-rev only the current default (staged LM) against the staged LM of git revision
@@ -14,7 +14,9 @@ Solvers: "adam" (100 steps, Adam's weights), "lm" (the default: staged LM, its o
 
 1. Throughput at B = --batch (float32, full loss with 2D, from the articulation): wall and CPU
    seconds, refined bodies per second (wall), LM's iterations per frame and ms per iteration.
-2. One body (the photo path): median wall and CPU milliseconds over --singles bodies.
+2. One body: median wall and CPU milliseconds over --singles bodies; then --photos bodies the way
+   `kama image` refines them (kama26+hands with 2D, noisy, one wild keypoint each, the photo
+   weights and robust terms, from the shape-estimating articulation).
 3. Accuracy on --accuracy random plausible bodies (ground-truth keypoints and projections), from
    the articulation and from the SMPLify3D start (mean pose), for each solver: MPVE and
    PA-MPJPE (mm), and each solver's own objective reached (mean over bodies).
@@ -45,8 +47,10 @@ from common import machine  # noqa: E402
 import kama  # noqa: E402
 from kama.eval.metrics import mpve, pa_mpjpe  # noqa: E402
 from kama.keypoints import EVAL14_INDICES  # noqa: E402
+from kama.image_pipeline import PHOTO_WEIGHTS  # noqa: E402
 from kama.refine import (  # noqa: E402
-    default_weights, initial_state, make_fit, perspective, refine, set_up, solve_lm, solver_threads,
+    default_robust, default_solver, default_weights, initial_state, make_fit, perspective, refine, set_up, solve_lm,
+    solver_threads,
 )
 from kama.runtime import torch_threads  # noqa: E402
 from kama.refine.terms import loss_terms  # noqa: E402
@@ -187,6 +191,42 @@ def compare(rev: str, batch: int, rounds: int, singles: int, dev: str) -> None:
                   f"iterations equal: {bool((a.extras['iterations'] == n.extras['iterations']).all())}")
 
 
+def photo_like(body, n: int, dev) -> None:
+    """One body at a time as `kama image` refines it: kama26+hands keypoints with 2D, the photo
+    weights and the default robust terms, from the shape-estimating articulation; 3D keypoints
+    off by 3 cm (0.75 cm across, as a lifted depth errs) and 2D by 3 px, confidences in
+    [0.5, 1], one keypoint per body 0.4 m off in 3D (a swapped limb)."""
+    kset = "kama26+hands"
+    sc = random_scene(body, n, generator=2, twist=True, bones="all")
+    dt = body.dtype
+    gt = body(pose=sc.pose.to(dev, dt), shape=sc.shape.to(dev, dt), translation=sc.translation.to(dev, dt),
+              vertices=False, keypoint_set=kset).keypoints
+    cam = torch.tensor([[c.fx, c.fy, c.cx, c.cy] for c in sc.cameras], dtype=dt, device=dev)
+    g = torch.Generator().manual_seed(5)
+    K = gt.shape[1]
+    uv = perspective(gt, cam) + 3.0 * torch.randn(n, K, 2, generator=g).to(dev, dt)
+    ray = gt / gt.norm(dim=-1, keepdim=True)
+    err = 0.0075 * torch.randn(n, K, 3, generator=g).to(dev, dt)
+    X = gt + err + (0.03 * torch.randn(n, K, 1, generator=g).to(dev, dt) - (err * ray).sum(-1, keepdim=True)) * ray
+    wild = torch.randint(0, K, (n,), generator=g)
+    X[torch.arange(n), wild] += 0.4 * torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=-1).to(dev, dt)
+    c = (0.5 + 0.5 * torch.rand(n, K, generator=g)).to(dev, dt)
+    weights = PHOTO_WEIGHTS.get(default_solver(body))
+    walls, cpus, its, errs = [], [], [], []
+    for i in range(n):
+        sl = slice(i, i + 1)
+        fit = kama.articulate(X[sl], c[sl], body=body, keypoint_set=kset, shape="estimate")
+        r, w, cpu = timed(lambda: refine(fit, X[sl], c[sl], keypoints2d=uv[sl], camera=cam[sl], weights=weights), dev)
+        walls.append(w)
+        cpus.append(cpu)
+        its.append(float(r.extras["iterations"].double().mean()))
+        errs.append(1000 * float((r.keypoints - gt[sl]).norm(dim=-1).mean()))
+    med = lambda v: sorted(v)[len(v) // 2]  # noqa: E731
+    print(f"B=1, photo-like ({kset}, 2D, photo weights, robust {default_robust(default_solver(body))}): "
+          f"{1000 * med(walls):.1f} ms wall, {1000 * med(cpus):.1f} ms CPU (medians of {n}, first call included; "
+          f"{sum(its) / n:.1f} iterations; keypoints {sum(errs) / n:.1f} mm from the truth; {load()})", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--device", default="cpu")
@@ -194,6 +234,7 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     ap.add_argument("--singles", type=int, default=8, help="bodies timed one at a time")
+    ap.add_argument("--photos", type=int, default=8, help="photo-like bodies timed one at a time (0: skip)")
     ap.add_argument("--accuracy", type=int, default=128, help="bodies in the accuracy table (0: skip)")
     ap.add_argument("--jacobians", action="store_true", help="time the analytic Jacobian against torch.func")
     ap.add_argument("--baseline-rev", default=None, help="compare the staged LM with the one of this git revision (only)")
@@ -254,6 +295,10 @@ def main() -> None:
         for s in solvers:
             if s != "adam" and "adam" in single:
                 print(f"B=1: {s} is {single['adam'] / single[s]:.1f}x faster than Adam-100")
+
+    # 2b. one body the way a photo gives it
+    if args.photos:
+        photo_like(body, args.photos, dev)
 
     # 3. accuracy on the same bodies
     if args.accuracy:
