@@ -220,6 +220,19 @@ class _Objective:
         self._buffers: dict[str, torch.Tensor] = {}
 
     # ------------------------------------------------------------------ state
+    def use(self, problem: Problem, start: State) -> None:
+        """Serve `problem` from `start`: this objective's problem or one of its re-weighted or
+        sliced copies (kama.refine.robust.frames: the same body, terms, weights, priors and
+        bones, other frames, confidences or targets), whose set-up is this one's."""
+        p = self.problem
+        if problem is not p:
+            same = (problem.body is p.body and problem.losses == p.losses and problem.weights is p.weights
+                    and problem.prior is p.prior and problem.limits is p.limits and torch.equal(problem.bones, p.bones))
+            if not same:
+                raise ValueError("an objective serves only copies of its own problem (same body, terms, weights, priors, bones)")
+            self.problem = problem
+        self.set_start(start)
+
     def set_start(self, start: State) -> None:
         """The bones that are not moved keep `start`'s rotations (and a held shape its shape);
         the rest of the set-up depends on the problem alone, so one objective serves the stages
@@ -476,7 +489,8 @@ def solve_lm(
         `shape_tolerance` away (the frame then iterates on; module docstring).
     damping: the initial damping, relative to the diagonal of J^T J.
     history: if a list, the mean of each term over the frames is appended after every iteration.
-    objective: an _Objective of this problem with the same `optimise_shape` to reuse.
+    objective: an _Objective with the same `optimise_shape` to reuse, of this problem or of one
+        it was sliced or re-weighted from (`_Objective.use`).
     alignment: the bone alignments (B, J, 3, 3) at the start's shape when known (a previous
         held-shape stage's `LMResult.alignment`).
     """
@@ -484,7 +498,7 @@ def solve_lm(
         obj = _Objective(problem, start, optimise_shape)
     else:
         obj = objective
-        obj.set_start(start)
+        obj.use(problem, start)
     B, P, S = problem.batch, obj.P, obj.S
     device = obj.device
     theta = obj.pack(start)
@@ -624,6 +638,21 @@ def solve_lm(
 
 
 
+def held_shape_solver(iterations: int):
+    """(problem, start, alignment=None) -> LMResult: LM on the pose, scale and translation with
+    the shape held, at most `iterations`, keeping its set-up between calls on copies of one
+    problem (kama.refine.robust's re-weighted rounds: other frames and confidences)."""
+    objective = None
+
+    def solve(problem: Problem, start: State, alignment: torch.Tensor | None = None) -> LMResult:
+        nonlocal objective
+        if objective is None:
+            objective = _Objective(problem, start, False)
+        return solve_lm(problem, start, iterations, optimise_shape=False, objective=objective, alignment=alignment)
+
+    return solve
+
+
 #: the held-shape stages around the joint one: (iterations before, iterations after)
 POSE_STAGES = (4, 2)
 
@@ -673,4 +702,4 @@ def solve_staged(
     return LMResult(state, used, result.converged, result.objective, result.alignment)
 
 
-__all__ = ["LMResult", "POSE_STAGES", "left_jacobian", "prior_mean_start", "solve_lm", "solve_staged", "swing_twist_jacobian"]
+__all__ = ["LMResult", "POSE_STAGES", "held_shape_solver", "left_jacobian", "prior_mean_start", "solve_lm", "solve_staged", "swing_twist_jacobian"]

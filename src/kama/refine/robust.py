@@ -45,7 +45,7 @@ import math
 import torch
 
 from kama.errors import InputError
-from kama.refine.lm import LMResult, solve_lm
+from kama.refine.lm import LMResult, held_shape_solver
 from kama.refine.problem import Problem, State
 from kama.refine.terms import ROBUST_KERNELS, perspective, residuals, robust_rho, robust_weight
 
@@ -149,8 +149,7 @@ def solve_irls(problem: Problem, start: State, solve, rounds: int = IRLS_ROUNDS,
     """
     held_shape = resolve is None
     if resolve is None:
-        def resolve(p, s, alignment=None):
-            return solve_lm(p, s, IRLS_POSE_ITERATIONS, optimise_shape=False, alignment=alignment)
+        resolve = held_shape_solver(IRLS_POSE_ITERATIONS)
 
     plain = dataclasses.replace(problem, robust=None)
     result = solve(plain, start)
