@@ -779,8 +779,9 @@ def _solve_chunk_lm(body, keypoint_set, x, c, y, valid, ok, pose0, u, cam, shape
         problem = set_up(None, xin, conf, u, cam, weights, body, keypoint_set,
                          tuple(t for t in ALL_LOSSES if t != "shape"))
         S, s = shape.expand(B, -1), scale.expand(B)
-        result = solve_lm(problem, State(pose0, S.clone(), s.clone(), trans0), iterations, optimise_shape=False)
-        pose = result.state.pose
+        with torch.inference_mode():  # (as kama.refine.refine's solver: no autograd, less per-operation work)
+            result = solve_lm(problem, State(pose0, S.clone(), s.clone(), trans0), iterations, optimise_shape=False)
+        pose = result.state.pose.clone()
         # LM moves each frame's scale too: the clip's is restored and the translation follows it
         trans = _translations(body, keypoint_set, pose, shape, scale, y, c, alignment)
         trans = _bridge_linear(trans, ok) if ok.any() else trans
