@@ -48,7 +48,7 @@ from kama.refine.problem import Problem, State
 from kama.refine.terms import (
     has_gmm,
     keypoint_residuals,
-    prior_residuals,
+    prior_vector_residuals,
     ray_directions,
     ray_weighting,
     residuals,
@@ -365,13 +365,14 @@ class _Objective:
             e = self._add_limits(H, g, pose)  # (b, L, 3)
             pose_term = e.double().square().sum((1, 2))
             if self.gmm:
-                y, c0, k = prior_residuals(p, pose)
                 a0 = self.prior_start
+                x = free.reshape(b, -1)[:, a0:]  # the prior's bones: the last ones, in its order
+                y, c0, k = prior_vector_residuals(p, x)
                 H[:, a0 : 3 * N, a0 : 3 * N] += self.prior_hessian.index_select(0, k)
                 # Sigma_k^-1 (x - mu_k) for every component in one product (C, b, D) @ (C, D, D)
                 # (the matrices are symmetric), then the selected one: far cheaper than b
                 # matrix-vector products
-                d = free.reshape(b, -1)[:, a0:].unsqueeze(0) - self.prior_means.unsqueeze(1)
+                d = x.unsqueeze(0) - self.prior_means.unsqueeze(1)
                 g[:, a0 : 3 * N] += torch.bmm(d, self.prior_hessian)[k, torch.arange(b, device=k.device)]
                 const = c0.double()
                 pose_term = pose_term + y.double().square().sum(1)

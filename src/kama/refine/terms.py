@@ -199,8 +199,12 @@ def limit_residuals(problem: Problem, pose: torch.Tensor) -> torch.Tensor:
 
 def prior_residuals(problem: Problem, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(B, J, 3) pose -> GMM residuals (B, D), constant (B,), selected component (B,)."""
+    return prior_vector_residuals(problem, problem.prior.select(pose, problem.body.joint_names))
+
+
+def prior_vector_residuals(problem: Problem, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """`prior_residuals` of the prior's bones' rotations x (B, D), in its order."""
     prior, w = problem.prior, problem.weights.w_pose
-    x = prior.select(pose, problem.body.joint_names)
     cast = dict(dtype=x.dtype, device=x.device)
     # every component's whitened deviation y_m = U_m^T (x - mu_m), then the best one
     # (as one product per component over the batch: einsum's own set-up costs more than the
@@ -234,6 +238,6 @@ def residuals(problem: Problem, pose: torch.Tensor, xh: torch.Tensor, shape: tor
 
 __all__ = [
     "ROBUST_KERNELS", "Residuals", "has_gmm", "keypoint_residuals", "keypoints_3d", "limit_residuals", "loss_terms",
-    "perspective", "pose_prior", "prior_residuals", "ray_directions", "ray_weighting", "reprojection_2d", "residuals",
+    "perspective", "pose_prior", "prior_residuals", "prior_vector_residuals", "ray_directions", "ray_weighting", "reprojection_2d", "residuals",
     "robust_rho", "robust_weight", "shape_prior", "shape_residuals",
 ]
