@@ -38,6 +38,7 @@ cheaper and converges in a few steps, the shape is what makes the joint problem 
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -58,6 +59,12 @@ from kama.refine.terms import (
 _MIN_DEPTH = 1e-3  # the perspective's clamp (kama.refine.terms.perspective)
 
 
+@functools.lru_cache(maxsize=None)
+def _eye3(dtype, device) -> torch.Tensor:
+    """The 3 x 3 identity (shared: read only), made once per dtype and device."""
+    return torch.eye(3, dtype=dtype, device=device)
+
+
 def left_jacobian(rotvec: torch.Tensor, rotation: bool = False):
     """(..., 3) rotation vectors -> (..., 3, 3) left Jacobians of SO(3):
     exp([r + d]) = exp([J_l(r) d]) exp([r]) to first order in d. With `rotation` also the
@@ -72,7 +79,7 @@ def left_jacobian(rotvec: torch.Tensor, rotation: bool = False):
     b = torch.where(small, 1.0 / 6.0 - t2 / 120.0, (t - sin) / (t2s * t))
     K = _hat(rotvec)
     KK = K @ K
-    eye = torch.eye(3, dtype=rotvec.dtype, device=rotvec.device)
+    eye = _eye3(rotvec.dtype, rotvec.device)
     jac = eye + a * K + b * KK
     if not rotation:
         return jac
@@ -108,7 +115,7 @@ def swing_twist_jacobian(rotvec: torch.Tensor, angles: bool = False):
     w = torch.cos(half)
     kp = torch.where(small, torch.full_like(t2, -1.0 / 24.0), (0.5 * w * t - sin_half) / (t2 * t).clamp_min(1e-36))
     v = k * r
-    eye = torch.eye(3, dtype=r.dtype, device=r.device)
+    eye = _eye3(r.dtype, r.device)
     Dv = k.unsqueeze(-1) * eye + kp.unsqueeze(-1) * r.unsqueeze(-1) * r.unsqueeze(-2)  # (..., 3, 3)
     Dw = -0.5 * k * r  # (..., 3)
     flip = torch.where(w < 0, -1.0, 1.0).to(w)
@@ -208,15 +215,14 @@ class _Objective:
         if self.gmm:
             prior = p.prior
             self.prior_start = 3 * N - prior.dim  # its block: [prior_start, 3 N)
-            U = prior.precision_chol.to(dtype=torch.float64, device=device)
             # (w_pose / 2) Sigma_k^-1 per component: J^T J of the selected component's residuals
-            self.prior_hessian = (0.5 * p.weights.w_pose * (U @ U.transpose(-1, -2))).to(dtype)
+            self.prior_hessian = (0.5 * p.weights.w_pose * prior.precision.to(dtype=torch.float64, device=device)).to(dtype)
             self.prior_means = prior.means.to(dtype=dtype, device=device)
         if self.S:
             std = p.shape_std.to(device=device, dtype=dtype)
             self.shape_diag = p.weights.w_shape / std.square() if self.use_shape else torch.zeros_like(std)
             self.shape_mean = p.shape_mean.to(device=device, dtype=torch.float64)
-        self.eye3 = torch.eye(3, dtype=dtype, device=device)
+        self.eye3 = _eye3(dtype, device)
         self._buffers: dict[str, torch.Tensor] = {}
 
     # ------------------------------------------------------------------ state

@@ -207,6 +207,8 @@ class GMMPosePrior(torch.nn.Module):
         self.register_buffer("covariances", torch.from_numpy(covs))
         self.register_buffer("weights", torch.from_numpy(weights))
         self.register_buffer("precision_chol", torch.from_numpy(prec_chol))
+        # Sigma_k^-1 itself (the least-squares solver's Hessian block), derived: not saved
+        self.register_buffer("precision", torch.from_numpy(prec_chol @ prec_chol.transpose(0, 2, 1)), persistent=False)
         # per-component constant: -log w_k + 0.5 log det Sigma_k + D/2 log 2 pi
         self.register_buffer("log_const", torch.from_numpy(-np.log(weights) + 0.5 * logdet + 0.5 * D * _LOG_2PI))
 
