@@ -73,7 +73,7 @@ def test_lm_model_of_the_ray_weighted_term_matches_finite_differences(anny64):
     obj = lm._Objective(problem, start, optimise_shape=False)
     theta = obj.pack(start).clone()
     model = obj.shape_model(obj.unpack(theta)[1])
-    f, H, g, _, _ = obj.evaluate(theta, None, model)
+    f, H, g, _, _, _ = obj.evaluate(theta, None, model)
 
     P = theta.shape[1]
     cols = [0, 4, 31, 3 * obj.N - 1, P - 4, P - 3, P - 2, P - 1]  # pose samples, log-scale, translation

@@ -99,7 +99,7 @@ def test_gauss_newton_gradient_matches_finite_differences(anny64):
     obj = lm._Objective(problem, start, optimise_shape=True)
     theta = obj.pack(start).clone()
     model = obj.shape_model(obj.unpack(theta)[1])
-    f, H, g, _, _ = obj.evaluate(theta, None, model)
+    f, H, g, _, _, _ = obj.evaluate(theta, None, model)
 
     def F(t):
         return _objective(problem, anny64, obj.state(t))
@@ -330,6 +330,8 @@ def test_held_shape_reuses_change_nothing(anny64):
     # the final fit's keypoints with the stage's alignments are those of a fresh forward
     with_alignment = make_fit(problem, a.state, "held", alignment=a.alignment).keypoints
     assert torch.allclose(with_alignment, make_fit(problem, a.state, "held").keypoints, rtol=0, atol=1e-12)
+    # and so are the keypoints the held-shape solve hands back (its last evaluation's)
+    assert torch.allclose(a.keypoints, with_alignment, rtol=0, atol=1e-12)
     obj = lm._Objective(problem, a.state, optimise_shape=False)
     theta = obj.pack(a.state)
     model = obj.shape_model(obj.unpack(theta)[1], rates=False)

@@ -241,7 +241,7 @@ def _split_frames(problem: Problem, start: State, solve, parts: int) -> tuple[LM
         return None if any(x is None for x in xs) else torch.cat(xs)
 
     result = LMResult(State.cat([r.state for r in results]), *(cat([getattr(r, k) for r in results])
-                      for k in ("iterations", "converged", "objective", "alignment")))
+                      for k in ("iterations", "converged", "objective", "alignment", "keypoints")))
     extras = {k: cat([e[k] for _, e in out]) for k in out[0][1]}
     return result, extras
 
@@ -253,14 +253,14 @@ def _ordinary(result: LMResult) -> LMResult:
 
     st = result.state
     return LMResult(State(copy(st.pose), copy(st.shape), copy(st.scale), copy(st.translation)), copy(result.iterations),
-                    copy(result.converged), copy(result.objective), copy(result.alignment))
+                    copy(result.converged), copy(result.objective), copy(result.alignment), copy(result.keypoints))
 
 
 def _solve(problem, fit, init, iterations, solver, lr, optimise_shape, alignment_refresh, return_history) -> Fit:
     start = initial_state(problem, fit, init)
     history = [] if return_history else None
     extras = {"history": history} if return_history else {}
-    alignment = None
+    alignment = keypoints = None
     if solver == "lm":
         def solve(p, s):
             return solve_staged(p, s, iterations, optimise_shape, history=history)
@@ -282,7 +282,7 @@ def _solve(problem, fit, init, iterations, solver, lr, optimise_shape, alignment
         extras.update(more)
         # a held last stage's alignments are at the final shape, and the re-weighted rounds
         # keep the shape (make_fit recomputes them where none are known)
-        state, alignment = result.state, result.alignment
+        state, alignment, keypoints = result.state, result.alignment, result.keypoints
         extras.update(iterations=result.iterations, converged=result.converged)
         label = f"LM, at most {iterations} it"
         if optimise_shape and iterations:
@@ -298,18 +298,20 @@ def _solve(problem, fit, init, iterations, solver, lr, optimise_shape, alignment
     if problem.robust is not None:
         label += f", robust {problem.robust}"
     return make_fit(problem, state, method=f"refined ({'+'.join(problem.losses)}, init {init}, {label})",
-                    extras=extras, template=fit, alignment=alignment)
+                    extras=extras, template=fit, alignment=alignment, keypoints=keypoints)
 
 
 def make_fit(problem: Problem, state: State, method: str, extras: dict | None = None, template: Fit | None = None,
-             alignment: torch.Tensor | None = None) -> Fit:
-    """A Fit of the final state: exact keypoints (fresh bone alignments, or `alignment` when
-    they are known at the state's shape), residuals (NaN where the input was missing); the
-    start's per-frame status, camera, frame ids and twist variant carried over."""
+             alignment: torch.Tensor | None = None, keypoints: torch.Tensor | None = None) -> Fit:
+    """A Fit of the final state: exact keypoints (`keypoints` when they are known at the state,
+    else from the body with fresh bone alignments, or `alignment` when they are known at the
+    state's shape), residuals (NaN where the input was missing); the start's per-frame status,
+    camera, frame ids and twist variant carried over."""
     body, x, valid = problem.body, problem.x, problem.valid
     with torch.no_grad():
-        fitted = body(pose=state.pose, shape=state.shape, scale=state.scale, translation=state.translation,
-                      vertices=False, keypoint_set=problem.keypoint_set, alignment=alignment).keypoints
+        fitted = keypoints if keypoints is not None else body(
+            pose=state.pose, shape=state.shape, scale=state.scale, translation=state.translation, vertices=False,
+            keypoint_set=problem.keypoint_set, alignment=alignment).keypoints
         nan = torch.full_like(x[..., 0], float("nan"))
         residuals = torch.where(valid, (fitted - x).norm(dim=-1), nan)
     return Fit(

@@ -154,6 +154,9 @@ class LMResult:
     objective: torch.Tensor
     #: with the shape held: the bone alignments at that shape (B, J, 3, 3), or None
     alignment: torch.Tensor | None = None
+    #: with the shape held: the body's keypoints at the state (B, K, 3), camera space, from the
+    #: solver's last evaluation (exact: the alignments are the shape's), or None
+    keypoints: torch.Tensor | None = None
 
 
 class _Objective:
@@ -298,7 +301,8 @@ class _Objective:
         `rows` (None: all), with their held shape model (`shape_model`).
 
         Returns: objective (b,), J^T J (b, P, P) and J^T r (b, P) in float64, the terms
-        {name: (b,)} and the sum of squares (b,) (the objective less the GMM constant).
+        {name: (b,)}, the sum of squares (b,) (the objective less the GMM constant) and the
+        body's keypoints (b, K, 3) at theta.
         """
         p, body, N, P = self.problem, self.body, self.N, self.P
         sub = p if rows is None else _SubProblem(p, rows)
@@ -393,7 +397,7 @@ class _Objective:
             H.diagonal(dim1=1, dim2=2)[:, i0 : i0 + self.S] += self.shape_diag
             if self.use_shape:
                 g[:, i0 : i0 + self.S] += self.shape_diag.sqrt() * z.to(g.dtype)
-        return sq + const, H, g, terms, sq
+        return sq + const, H, g, terms, sq, xh
 
     def cost(self, theta: torch.Tensor, rows: torch.Tensor | None, model: ShapeTangents) -> torch.Tensor:
         """(b,) the objective alone at parameters theta of the frames `rows` (no Jacobian)."""
@@ -520,7 +524,7 @@ def solve_lm(
     refresh = S > 0 and (model.alignment is not None or type(problem.body).blend_coefficients is not SkinnedBody.blend_coefficients)
     ref_shape = shape_of(theta).clone() if refresh else None
     exact = torch.zeros(B, dtype=torch.bool, device=device) if refresh else None  # model with the rates
-    f, H, g, terms, sq = obj.evaluate(theta, None, model)
+    f, H, g, terms, sq, xk = obj.evaluate(theta, None, model)
     lam = torch.full((B,), damping, dtype=torch.float64, device=device)
     scale = torch.zeros(B, P, dtype=torch.float64, device=device)
     nu = torch.full((B,), 2.0, dtype=torch.float64, device=device)
@@ -590,7 +594,7 @@ def solve_lm(
                 m_try.put(fi, new)
                 base = fa.clone()
                 base[fi] = obj.cost(ta[fi], act[fi], new)
-        ft, Ht, gt, tt, sqt = obj.evaluate(trial, rows, m_try)
+        ft, Ht, gt, tt, sqt, xt = obj.evaluate(trial, rows, m_try)
         used[act] += 1
         gain = base - ft
         accept = ok & torch.isfinite(ft) & (gain > 0)
@@ -602,7 +606,7 @@ def solve_lm(
         met = (accept & (gain <= tolerance * sqa.clamp_min(1.0))) | (~accept & small)
         finished = met | (lam[act] > 1e12)
         if full and bool(accept.all()):
-            theta, f, sq, H, g, terms = trial, ft, sqt, Ht, gt, tt
+            theta, f, sq, H, g, terms, xk = trial, ft, sqt, Ht, gt, tt, xt
             if far is not None and bool(far.any()):
                 model = m_try
                 ref_shape[far] = shape_of(trial[far])
@@ -610,6 +614,7 @@ def solve_lm(
         elif accept.any():
             ai = act[accept]
             theta[ai], f[ai], sq[ai], H[ai], g[ai] = trial[accept], ft[accept], sqt[accept], Ht[accept], gt[accept]
+            xk[ai] = xt[accept]
             for k in terms:
                 terms[k][ai] = tt[k][accept]
             if far is not None and (accept & far).any():
@@ -630,8 +635,8 @@ def solve_lm(
                 model.put(si, new)
                 ref_shape[si] = shapes
                 exact[si] = True
-                fr, Hr, gr, trr, sqr = obj.evaluate(theta[si], si, new)
-                f[si], H[si], g[si], sq[si] = fr, Hr, gr, sqr
+                fr, Hr, gr, trr, sqr, xr = obj.evaluate(theta[si], si, new)
+                f[si], H[si], g[si], sq[si], xk[si] = fr, Hr, gr, sqr, xr
                 for k in terms:
                     terms[k][si] = trr[k]
                 finished[torch.nonzero(finished).squeeze(1)[stale]] = False
@@ -640,7 +645,7 @@ def solve_lm(
         done[fin] = True
         if history is not None:
             history.append({k: float(v.mean()) for k, v in terms.items()})
-    return LMResult(obj.state(theta), used, converged, f, None if S else model.alignment)
+    return LMResult(obj.state(theta), used, converged, f, None if S else model.alignment, None if S else xk)
 
 
 
@@ -706,7 +711,7 @@ def solve_staged(
         # alignments carry over (a joint stage's shape has moved)
         alignment = result.alignment
         used = result.iterations if used is None else used + result.iterations
-    return LMResult(state, used, result.converged, result.objective, result.alignment)
+    return LMResult(state, used, result.converged, result.objective, result.alignment, result.keypoints)
 
 
 __all__ = ["LMResult", "POSE_STAGES", "held_shape_solver", "left_jacobian", "prior_mean_start", "solve_lm", "solve_staged", "swing_twist_jacobian"]

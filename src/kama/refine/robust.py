@@ -157,6 +157,9 @@ def solve_irls(problem: Problem, start: State, solve, rounds: int = IRLS_ROUNDS,
     # stay exact and every body evaluation below skips recomputing them; a given `resolve` may
     # move the shape
     alignment = result.alignment if held_shape else None
+    # the body's keypoints at each frame's current state: the held-shape solves' own (their
+    # last evaluation's), else a forward pass
+    keypoints = result.keypoints if held_shape and result.keypoints is not None else body_keypoints(plain, result.state, alignment)
     state, used = result.state, result.iterations.clone()
     converged, obj = result.converged.clone(), result.objective.clone()
     B = problem.c.shape[0]
@@ -166,7 +169,7 @@ def solve_irls(problem: Problem, start: State, solve, rounds: int = IRLS_ROUNDS,
     had = torch.zeros(B, dtype=torch.long, device=problem.c.device)
     rows = torch.arange(B, device=problem.c.device)
     for _ in range(rounds):
-        n3, n2 = keypoint_weights(frames(problem, rows), body_keypoints(problem, state.rows(rows), _rows(alignment, rows)))
+        n3, n2 = keypoint_weights(frames(problem, rows), keypoints[rows])
         n3 = ones[rows] if n3 is None else n3
         moved = (n3 - w3[rows]).abs().amax(-1)
         if n2 is not None:
@@ -184,16 +187,18 @@ def solve_irls(problem: Problem, start: State, solve, rounds: int = IRLS_ROUNDS,
         sub = frames(problem, rows, **fields)
         part = resolve(sub, state.rows(rows), _rows(alignment, rows)) if held_shape else resolve(sub, state.rows(rows))
         state = _put(state, rows, part.state)
+        keypoints = keypoints.clone()
+        keypoints[rows] = part.keypoints if part.keypoints is not None else body_keypoints(sub, part.state, _rows(alignment, rows))
         used[rows] += part.iterations.to(used)
         converged[rows] = part.converged.to(converged)
         obj[rows] = part.objective.to(obj)
         had[rows] += 1
     # the weights at the end (what the last solve would have been given next)
-    w3, w2 = keypoint_weights(problem, body_keypoints(problem, state, alignment))
+    w3, w2 = keypoint_weights(problem, keypoints)
     extras = {"robust_weights": ones if w3 is None else w3, "robust_rounds": had}
     if w2 is not None:
         extras["robust_weights_2d"] = w2
-    return LMResult(state, used, converged, obj, alignment), extras
+    return LMResult(state, used, converged, obj, alignment, keypoints if held_shape else None), extras
 
 
 __all__ = [
