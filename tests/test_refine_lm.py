@@ -13,8 +13,8 @@ from kama.bodies.smpl import SMPLBody
 from kama.errors import InputError
 from kama.geometry import swing_twist_angles
 from kama.refine import (
-    FRAMES_PER_WORKER, POSE_STAGES, default_weights, initial_state, make_fit, perspective, refine, set_up, solver_threads,
-    worker_threads,
+    FRAMES_PER_PART, FRAMES_PER_WORKER, POSE_STAGES, default_weights, frame_parts, initial_state, make_fit, perspective,
+    refine, set_up, solver_threads,
 )
 from kama.runtime import torch_threads
 from kama.refine.terms import loss_terms, residuals
@@ -280,20 +280,23 @@ def test_small_batches_run_on_one_thread():
 
 
 def test_large_batches_split_over_threads_match_one_call(anny64):
-    """A CPU batch of at least FRAMES_PER_WORKER frames per thread is solved in parts, one per
-    torch thread: per frame the same result as one solve of the whole batch (float64), the
-    robust weights and per-frame counts in frame order."""
-    assert worker_threads(10 * FRAMES_PER_WORKER, "cuda") == 1
+    """A CPU batch is solved in parts of at most FRAMES_PER_PART frames, at least one per torch
+    thread while each has FRAMES_PER_WORKER: per frame the same result as one solve of the
+    whole batch (float64), the robust weights and per-frame counts in frame order."""
+    assert frame_parts(10 * FRAMES_PER_PART, "cuda") == (1, 1)
+    with torch_threads(1):
+        assert frame_parts(FRAMES_PER_PART, "cpu") == (1, 1) and frame_parts(FRAMES_PER_PART + 1, "cpu") == (2, 1)
+        assert frame_parts(4 * FRAMES_PER_PART, "cpu") == (4, 1)
     with torch_threads(3):
-        assert worker_threads(2 * FRAMES_PER_WORKER - 1, "cpu") == 1
-        assert worker_threads(2 * FRAMES_PER_WORKER, "cpu") == 2 and worker_threads(10 * FRAMES_PER_WORKER, "cpu") == 3
+        assert frame_parts(FRAMES_PER_WORKER, "cpu")[1] == 1 and frame_parts(2 * FRAMES_PER_WORKER, "cpu")[1] == 2
+        assert frame_parts(10 * FRAMES_PER_PART, "cpu") == (10, 3)
     B = 2 * FRAMES_PER_WORKER
     fit, X, uv, cam, gt, g = noisy_scene(anny64, B, 7, 0.02, 3.0)
     X[5, 3] += 0.4  # a wild keypoint: the robust rounds run on some frames only
-    with torch_threads(1):
-        one = refine(fit, X, keypoints2d=uv, camera=cam, iterations=1)
+    with torch_threads(1):  # (a recorded history keeps the batch in one piece)
+        one = refine(fit, X, keypoints2d=uv, camera=cam, iterations=1, return_history=True)
     with torch_threads(2):
-        assert worker_threads(B, "cpu") == 2
+        assert frame_parts(B, "cpu") == (2, 2)
         split = refine(fit, X, keypoints2d=uv, camera=cam, iterations=1)
     assert torch.allclose(split.pose, one.pose, atol=1e-8) and torch.allclose(split.keypoints, one.keypoints, atol=1e-9)
     for k in ("iterations", "converged", "robust_weights", "robust_rounds"):

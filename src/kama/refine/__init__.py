@@ -212,28 +212,33 @@ def solver_threads(batch: int, device) -> int | None:
     return 1 if torch.device(device).type == "cpu" and batch < SMALL_BATCH else None
 
 
-#: a CPU refinement with several torch threads and at least this many frames per thread splits
-#: its frames into one part per thread, each solved on one thread: the frames are independent,
-#: and the solver's small per-frame products use one core each far better than torch's
-#: intra-op threads share one product (BENCHMARKS.md, "Refinement solver")
+#: a CPU refinement splits its frames into parts of at most FRAMES_PER_PART (a part's working
+#: set then stays in the CPU caches: at B = 1024 in one piece a frame cost 35% more than in
+#: parts of 64; parts of 32 pay more per-operation overhead than they save), and with
+#: several torch threads into at least one part per thread while each keeps FRAMES_PER_WORKER
+#: frames; the parts run on the threads, each on one: the frames are independent, and the
+#: solver's small per-frame products use one core each better than torch's intra-op threads
+#: share one product (BENCHMARKS.md, "Refinement solver")
+FRAMES_PER_PART = 64
 FRAMES_PER_WORKER = 64
 
 
-def worker_threads(batch: int, device) -> int:
-    """How many parts a refinement of `batch` frames on `device` is split into (1: none), at the
-    process's current torch thread count."""
+def frame_parts(batch: int, device) -> tuple[int, int]:
+    """(parts, threads): how many parts a refinement of `batch` frames on `device` is split
+    into (1: none) and how many threads solve them, at the process's torch thread count."""
     if torch.device(device).type != "cpu":
-        return 1
-    return max(1, min(torch.get_num_threads(), batch // FRAMES_PER_WORKER))
+        return 1, 1
+    threads = max(1, min(torch.get_num_threads(), batch // FRAMES_PER_WORKER))
+    return max(threads, -(-batch // FRAMES_PER_PART)), threads
 
 
-def _split_frames(problem: Problem, start: State, solve, parts: int) -> tuple[LMResult, dict]:
-    """solve(problem, start) -> (LMResult, extras) run on `parts` contiguous parts of the frames
-    at once, one thread each; the results put back in frame order. Per frame the same as one
-    call (LM's damping, acceptance and stopping are per frame)."""
+def _split_frames(problem: Problem, start: State, solve, parts: int, threads: int) -> tuple[LMResult, dict]:
+    """solve(problem, start) -> (LMResult, extras) run on `parts` contiguous parts of the frames,
+    `threads` at once, each on one torch thread; the results put back in frame order. Per frame
+    the same as one call (LM's damping, acceptance and stopping are per frame)."""
     cuts = [round(i * problem.batch / parts) for i in range(parts + 1)]
     rows = [torch.arange(a, b, device=problem.x.device) for a, b in zip(cuts, cuts[1:])]
-    with torch_threads(1), ThreadPoolExecutor(parts) as pool:
+    with torch_threads(1), ThreadPoolExecutor(threads) as pool:
         out = list(pool.map(lambda r: solve(frames(problem, r), start.rows(r)), rows))
     results = [r for r, _ in out]
 
@@ -277,8 +282,9 @@ def _solve(problem, fit, init, iterations, solver, lr, optimise_shape, alignment
                     result, more = solve_irls(p, s, solve)
             return _ordinary(result), {k: v.clone() for k, v in more.items()}
 
-        parts = 1 if history is not None else worker_threads(problem.batch, problem.body.device)
-        result, more = solve_robust(problem, start) if parts == 1 else _split_frames(problem, start, solve_robust, parts)
+        parts, threads = (1, 1) if history is not None else frame_parts(problem.batch, problem.body.device)
+        result, more = (solve_robust(problem, start) if parts == 1
+                        else _split_frames(problem, start, solve_robust, parts, threads))
         extras.update(more)
         # a held last stage's alignments are at the final shape, and the re-weighted rounds
         # keep the shape (make_fit recomputes them where none are known)
@@ -337,5 +343,5 @@ def make_fit(problem: Problem, state: State, method: str, extras: dict | None = 
 __all__ = [
     "ALL_LOSSES", "ANNY_PRIOR_BONES", "TWO_STARTS", "DEFAULT_ITERATIONS", "DEFAULT_SOLVER", "FAR_START_ITERATIONS", "LM_BODIES", "INITS", "LMResult", "POSE_STAGES", "Residuals", "SOLVERS", "SOLVER_WEIGHTS", "SMPL_BODY_JOINTS", "GMMPosePrior", "Problem", "RefineWeights",
     "ROBUST_KERNELS", "SOLVER_ROBUST", "State", "camera_tensor", "default_robust", "default_solver", "default_weights", "initial_state", "load_pose_prior", "loss_terms", "make_fit", "perspective",
-    "prior_mean_pose", "procrustes_init", "refine", "residuals", "set_up", "solve_adam", "solve_lm", "solve_staged", "solver_threads", "worker_threads", "FRAMES_PER_WORKER",
+    "prior_mean_pose", "procrustes_init", "refine", "residuals", "set_up", "solve_adam", "solve_lm", "solve_staged", "solver_threads", "frame_parts", "FRAMES_PER_PART", "FRAMES_PER_WORKER",
 ]
