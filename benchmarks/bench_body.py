@@ -26,7 +26,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).parent))
 from common import machine, timeit  # noqa: E402
 
 import kama  # noqa: E402
-from kama.bodies.anny_body import _polar_rotation, load_anny_model  # noqa: E402
+from kama.bodies.anny_body import load_anny_model  # noqa: E402
 
 
 def peak_alloc_mb(fn) -> float:
@@ -88,10 +88,10 @@ def forward_table() -> None:
 def alignment_solvers() -> None:
     """The shape's bone alignments: nearest rotation of one 3x3 matrix per bone, per body."""
     body = kama.load_body("anny", dtype=torch.float32)
-    body.bone_alignment(body.blend_coefficients(body.mean_shape(1)))  # splits the bones once
-    polar, procrustes = body._polar_bones, body._procrustes_bones
+    plan = body._alignment_plan()  # splits the bones once
+    polar, procrustes = plan["polar"], plan["procrustes"]
     print(f"\n### Bone alignments ({body.num_joints} bones: {len(polar)} by Newton polar iteration, "
-          f"{len(procrustes)} by roma.special_procrustes)\n")
+          f"{0 if procrustes is None else len(procrustes)} by roma.special_procrustes)\n")
     print("| B | kama (polar + roma) ms | roma for all bones ms | speed-up | max difference |")
     print("|---|---|---|---|---|")
     g = torch.Generator().manual_seed(3)
@@ -101,14 +101,11 @@ def alignment_solvers() -> None:
 
         def ours():
             with torch.no_grad():
-                R = torch.empty_like(M)
-                R[:, polar] = _polar_rotation(M[:, polar])
-                R[:, procrustes] = roma.special_procrustes(M[:, procrustes])
-            return R
+                return body.bone_alignment(coeffs)
 
         def roma_all():
             with torch.no_grad():
-                return roma.special_procrustes(M)
+                return body._U @ roma.special_procrustes(M).transpose(-1, -2)
 
         t_ours, t_roma = timeit(ours, min_time=1.5), timeit(roma_all, min_time=1.5)
         diff = (ours() - roma_all()).abs().max().item()

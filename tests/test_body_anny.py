@@ -136,3 +136,71 @@ def test_bone_alignment_is_the_nearest_rotation(anny64):
     M = anny64._orient0 + torch.einsum("bc,cjkl->bjkl", coeffs, anny64._orient_dirs)
     reference = anny64._U @ roma.special_procrustes(M).transpose(-1, -2)
     assert (anny64.bone_alignment(coeffs) - reference).abs().max() < 1e-9
+
+
+def test_phenotype_coefficient_gradients_match_annys(anny64):
+    """The vectorised coefficients differentiate like anny's own (between the hats' kinks)."""
+    g = torch.Generator().manual_seed(12)
+    shape = (0.05 + 0.9 * torch.rand(8, 6, generator=g, dtype=torch.float64)).requires_grad_(True)
+    weights = torch.randn(8, anny64._pheno_projection.shape[1], generator=g, dtype=torch.float64)
+    (ours,) = torch.autograd.grad((anny64.blend_coefficients(shape) * weights).sum(), shape)
+    (ref,) = torch.autograd.grad((anny64.reference_blend_coefficients(shape) * weights).sum(), shape)
+    assert ours.abs().max() > 1e-3
+    assert (ours - ref).abs().max() < 1e-10
+
+
+def _nearest_rotation(M):
+    return roma.special_procrustes(M, gradient_eps=1e-12)  # roma's derivative undamped
+
+
+def test_polar_rotation_is_the_nearest_rotation():
+    from kama.bodies.anny_body import _polar_rotation
+
+    g = torch.Generator().manual_seed(13)
+    M = roma.random_rotmat(64, generator=g, dtype=torch.float64) @ torch.diag_embed(
+        0.2 + 2.0 * torch.rand(64, 3, generator=g, dtype=torch.float64))  # det > 0, condition <= 11
+    R = _polar_rotation(M, iterations=8)
+    assert (R - _nearest_rotation(M)).abs().max() < 1e-12
+    assert (torch.linalg.det(R) - 1).abs().max() < 1e-12
+
+
+def test_horn_rotation_for_either_sign_of_det():
+    """Horn's quaternion by repeated squaring: the nearest rotation also where det M < 0."""
+    from kama.bodies.anny_body import _nearest_rotation_horn
+
+    g = torch.Generator().manual_seed(14)
+    Q = roma.random_rotmat(64, generator=g, dtype=torch.float64)
+    s = 0.5 + torch.rand(64, 3, generator=g, dtype=torch.float64)
+    s[::2, 2] *= -0.3  # half of them reflections: det < 0, gap s2 + s3 stays clear of 0
+    M = Q @ torch.diag_embed(s) @ roma.random_rotmat(64, generator=g, dtype=torch.float64)
+    q0 = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64).expand(64, 4)
+    R = _nearest_rotation_horn(M, q0, squarings=12)
+    assert (torch.linalg.det(M[::2]) < 0).all()
+    assert (R - _nearest_rotation(M)).abs().max() < 1e-9
+    assert (R.transpose(-1, -2) @ R - torch.eye(3, dtype=torch.float64)).abs().max() < 1e-12
+
+
+def test_bone_alignment_gradients_match_roma(anny64):
+    """Autograd through the Newton and Horn steps gives roma's derivative of the nearest rotation."""
+    g = torch.Generator().manual_seed(15)
+    coeffs = anny64.blend_coefficients(torch.rand(3, 6, generator=g, dtype=torch.float64)).requires_grad_(True)
+    weights = torch.randn(3, anny64.num_joints, 3, 3, generator=g, dtype=torch.float64)
+    M = anny64._orient0 + torch.einsum("bc,cjkl->bjkl", coeffs, anny64._orient_dirs)
+    reference = anny64._U @ _nearest_rotation(M).transpose(-1, -2)
+    (ref,) = torch.autograd.grad((reference * weights).sum(), coeffs)
+    (ours,) = torch.autograd.grad((anny64.bone_alignment(coeffs) * weights).sum(), coeffs)
+    assert (ours - ref).abs().max() < 1e-10 * ref.abs().max()
+
+
+def test_bone_alignment_float32_and_after_a_dtype_change(anny64):
+    """The tables follow .to(): float32 alignments agree with float64 ones to rounding."""
+    import kama
+
+    body = kama.load_body("anny", dtype=torch.float64)
+    shape = torch.rand(5, 6, generator=torch.Generator().manual_seed(16), dtype=torch.float64)
+    A64 = body.bone_alignment(body.blend_coefficients(shape))
+    body.to(torch.float32)
+    A32 = body.bone_alignment(body.blend_coefficients(shape.float()))
+    assert A32.dtype == torch.float32
+    assert (A32.double() - A64).abs().max() < 5e-6
+    body.to(torch.float64)

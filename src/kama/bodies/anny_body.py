@@ -158,18 +158,7 @@ class AnnyBody(SkinnedBody):
         for label, variations in PHENOTYPE_VARIATIONS.items():
             anchors = None if label == "race" else m.anchors[label].double()
             self._pheno_groups.append((label, len(variations), anchors))
-        mask = m.stacked_phenotype_blend_shapes_mask.bool()
-        width = int(mask.sum(1).max())
-        factors = torch.full((mask.shape[0], width), mask.shape[1], dtype=torch.long)  # pad: a 1 column
-        for row in range(mask.shape[0]):
-            cols = torch.nonzero(mask[row]).squeeze(1)
-            factors[row, : len(cols)] = cols
-        # one-hot selection matrices (width, 27, 624): gathering factors by matrix products keeps
-        # the backward a product too (a gather's backward is a slow scatter-add here)
-        select = torch.zeros(width, mask.shape[1] + 1, mask.shape[0], dtype=torch.float64)
-        for i in range(width):
-            select[i, factors[:, i], torch.arange(mask.shape[0])] = 1.0
-        self.register_buffer("_pheno_select", select, persistent=False)
+        self._build_coefficient_tables(m.stacked_phenotype_blend_shapes_mask.bool())
         self.register_buffer("_pheno_projection", m.phenotype_blendshape_projection.double(), persistent=False)
         self._anchors = {k: v for k, _, v in self._pheno_groups if v is not None}
         self._reference_coefficients = phenotype_blendshape_weights  # anny's own, for tests
@@ -183,32 +172,62 @@ class AnnyBody(SkinnedBody):
 
     def _apply(self, fn, recurse=True):
         super()._apply(fn, recurse)
-        self.__dict__.pop("_polar_bones", None)  # recomputed on the new device / dtype
+        self.__dict__.pop("_alignment_tables", None)  # rebuilt for the new device / dtype
         if getattr(self, "_anchors", None) is not None:
             self._anchors = {k: fn(v) for k, v in self._anchors.items()}
             self._pheno_groups = [(k, n, self._anchors.get(k)) for k, n, _ in self._pheno_groups]
         return self
 
-    def blend_coefficients(self, shape: torch.Tensor) -> torch.Tensor:
-        B = shape.shape[0]
-        cols = []
-        for label, n, _ in self._pheno_groups:
-            anchors = self._anchors.get(label)
+    def _build_coefficient_tables(self, mask: torch.Tensor) -> None:
+        """The tables of `blend_coefficients`, from anny's (624, 26) mask of the variations each
+        phenotype blendshape multiplies (columns in PHENOTYPE_VARIATIONS order).
+
+        Of the 26 variation weights only the hats of the six free phenotypes (17 columns) vary;
+        the others are constants (race: equal thirds; cupsize, firmness: their hats at anny's
+        default 0.5). Factor i of blendshape r is then affine in the 17 hats,
+        f_ir = const_ir + sum_h hats_h dirs_hir (one 1 in dirs or none), so all factors of all
+        blendshapes come out of one matrix product, whose backward is a product too (a
+        gather's backward is a slow scatter-add here)."""
+        columns = []  # (phenotype index, anchor, lowest anchor, highest anchor, spacing, column)
+        constants = torch.zeros(mask.shape[1] + 1, dtype=torch.float64)  # + a column of 1: the pad
+        constants[-1] = 1.0
+        start = 0
+        for label, n, anchors in self._pheno_groups:
             if anchors is None:  # the three race weights at anny's default (equal)
-                cols.append(shape.new_full((B, n), 1.0 / n))
-                continue
-            if label in PHENOTYPES:
-                v = shape[:, PHENOTYPES.index(label)]
+                constants[start : start + n] = 1.0 / n
+            elif label in PHENOTYPES:
+                spacing = float(anchors[1] - anchors[0])
+                columns += [(PHENOTYPES.index(label), float(a), float(anchors[0]), float(anchors[-1]), spacing, start + i)
+                            for i, a in enumerate(anchors)]
             else:  # cupsize, firmness: fixed at anny's default 0.5
-                v = shape.new_full((B,), 0.5)
-            v = v.clamp(anchors[0], anchors[-1]).unsqueeze(1)
-            spacing = anchors[1] - anchors[0]
-            cols.append(torch.relu(1.0 - (v - anchors).abs() / spacing))
-        cols.append(shape.new_ones(B, 1))
-        phens = torch.cat(cols, 1)  # (B, 27)
-        w = phens @ self._pheno_select[0]
-        for i in range(1, self._pheno_select.shape[0]):
-            w = w * (phens @ self._pheno_select[i])
+                constants[start : start + n] = torch.relu(1.0 - (0.5 - anchors).abs() / (anchors[1] - anchors[0]))
+            start += n
+        width = int(mask.sum(1).max())
+        factors = torch.full((mask.shape[0], width), mask.shape[1], dtype=torch.long)  # pad: the 1 column
+        for row in range(mask.shape[0]):
+            cols = torch.nonzero(mask[row]).squeeze(1)
+            factors[row, : len(cols)] = cols
+        hat_cols = torch.tensor([c[5] for c in columns])
+        # dirs[h, i, r] = 1 where factor i of blendshape r is hat h
+        dirs = (factors.T.unsqueeze(0) == hat_cols[:, None, None]).double()  # (H, width, 624)
+        table = torch.tensor([c[1:5] for c in columns], dtype=torch.float64)
+        self.register_buffer("_hat_phenotype", torch.tensor([c[0] for c in columns]), persistent=False)
+        for i, name in enumerate(("_hat_anchor", "_hat_low", "_hat_high", "_hat_spacing")):
+            self.register_buffer(name, table[:, i].contiguous(), persistent=False)
+        self.register_buffer("_factor_dirs", dirs.reshape(len(columns), -1), persistent=False)
+        self.register_buffer("_factor_constants", constants[factors.T].reshape(-1), persistent=False)
+
+    def blend_coefficients(self, shape: torch.Tensor) -> torch.Tensor:
+        # the 17 hat weights at once (anny clamps each phenotype to its anchors' range), every
+        # blendshape's factors by one product, then their products (a few ops in all: this runs
+        # at every refinement step, where a loop over the phenotype groups cost ~125 ops)
+        v = shape.index_select(1, self._hat_phenotype).clamp(self._hat_low, self._hat_high)
+        hats = torch.relu(1.0 - (v - self._hat_anchor).abs() / self._hat_spacing)
+        factors = torch.addmm(self._factor_constants, hats, self._factor_dirs).view(shape.shape[0], -1, self._pheno_projection.shape[0])
+        # a chain of products, not prod(1): its backward, with the many zero hats, is 2x slower
+        w, *rest = factors.unbind(1)
+        for f in rest:
+            w = w * f
         return w @ self._pheno_projection
 
     def reference_blend_coefficients(self, shape: torch.Tensor) -> torch.Tensor:
@@ -221,48 +240,167 @@ class AnnyBody(SkinnedBody):
     root_offsets_unaligned = True
 
     def bone_alignment(self, coeffs: torch.Tensor) -> torch.Tensor:
-        # anny's "cached" rest orientations: the rotation nearest to an affine function of the
+        # anny's "cached" rest orientations: the rotation nearest to an affine function M of the
         # blend coefficients (kept pre-rotated into the kama frame: the nearest rotation commutes
         # with the frame change); A_c = U_c R_c^T takes rest bones to reference bones.
-        M = self._orient0 + torch.einsum("bc,cjkl->bjkl", coeffs, self._orient_dirs)
-        if not hasattr(self, "_polar_bones"):
-            self._split_polar_bones()
-        R = torch.empty_like(M)
-        R[:, self._polar_bones] = _polar_rotation(M[:, self._polar_bones])
-        if len(self._procrustes_bones):
-            R[:, self._procrustes_bones] = roma.special_procrustes(M[:, self._procrustes_bones])
-        return self._U @ R.transpose(-1, -2)
+        plan = self._alignment_plan()
+        B = coeffs.shape[0]
+        # the Newton bones' M with the 9 entries outermost, (B, 9, n): one product forms it,
+        # every step of the iteration then runs on rows of n bones (batched 3 x 3 products or
+        # cross products of (B, n, 3) rows cost several times more on the CPU)
+        M = torch.addmm(plan["M0"], coeffs, plan["Mdirs"]).view(B, 9, -1)
+        R = _polar_rows(M, plan["iterations"]).unflatten(1, (1, 3, 3))  # (B, 1, k, j, n)
+        A = (plan["U"] * R).sum(-2).permute(0, 3, 1, 2)  # A_ik = sum_j U_ij R_kj: (B, n, 3, 3)
+        if plan["other"] is None:
+            return A.contiguous()
+        M = torch.addmm(plan["P0"], coeffs, plan["Pdirs"]).view(B, -1, 3, 3)
+        R = _nearest_rotation_horn(M, plan["q0"], plan["squarings"])
+        return torch.cat([A, plan["Uother"] @ R.transpose(-1, -2)], 1).index_select(1, plan["inverse"])
 
-    def _split_polar_bones(self, samples: int = 4096) -> None:
-        """Bones whose matrix M keeps a clearly positive determinant over the whole shape space
-        get the polar decomposition by Newton's iteration (its orthogonal factor is then the
-        nearest rotation, and it is ~5x cheaper than roma's eigen-solver); the others (anny's
-        neck03, whose M changes sign) keep roma.special_procrustes."""
+    def _alignment_plan(self) -> dict:
+        """Tables of `bone_alignment` for the model's dtype and device (built once).
+
+        Bones whose matrix M keeps a positive determinant over the whole shape space (sampled,
+        every corner included, with a margin: det M / |M|^3 > 1e-5, where anny's are above
+        2e-4) get the polar decomposition by Newton's iteration (its orthogonal factor is then
+        the nearest rotation); the others (anny's neck03, whose M changes sign) Horn's
+        quaternion by repeated squaring (`_nearest_rotation_horn`, from the rotation nearest
+        to the sampled mean M). Both are several times cheaper than roma.special_procrustes
+        (whose eigen-solver alone costs ~0.4 ms a call at B = 1). The numbers of steps are the
+        fewest that reach the dtype's rounding on those shapes (both converge quadratically:
+        once a step moves the result by less than sqrt(eps), the next leaves it at round-off):
+        for anny 5 Newton steps in float32, 6 in float64 (condition numbers up to ~80), and
+        6 or 7 squarings."""
+        plan = self.__dict__.get("_alignment_tables")
+        if plan is not None:
+            return plan
+        samples = 4096
         g = torch.Generator().manual_seed(0)
         shapes = torch.rand(samples, self.num_shape, generator=g, dtype=torch.float64)
         corners = torch.cartesian_prod(*[torch.tensor([0.0, 1.0], dtype=torch.float64)] * self.num_shape)
+        orient0, dirs = self._orient0.double().cpu(), self._orient_dirs.double().cpu()
         with torch.no_grad():
-            c = self.blend_coefficients(torch.cat([shapes, corners]).to(self.dtype))
-            M = self._orient0 + torch.einsum("bc,cjkl->bjkl", c, self._orient_dirs)
-            d = torch.linalg.det(M.double())
-            scale = M.double().flatten(-2).norm(dim=-1) ** 3
-            ok = ((d / scale).amin(0) > 1e-3).cpu()
-        self._polar_bones = torch.nonzero(ok).squeeze(1).to(self.device)
-        self._procrustes_bones = torch.nonzero(~ok).squeeze(1).to(self.device)
+            c = self.blend_coefficients(torch.cat([shapes, corners]).to(self.dtype)).double().cpu()
+            M = orient0 + torch.einsum("bc,cjkl->bjkl", c, dirs)
+            d = torch.linalg.det(M)
+            scale = M.flatten(-2).norm(dim=-1) ** 3
+            ok = (d / scale).amin(0) > 1e-5
+            polar = torch.nonzero(ok).squeeze(1)
+            other = torch.nonzero(~ok).squeeze(1)
+            tol = torch.finfo(self.dtype).eps ** 0.5
+            X = M[:, polar].flatten(-2).transpose(1, 2)  # (b, 9, n)
+            iterations = _fewest_steps(lambda k: _polar_rows(X, k), tol)
+            q0 = roma.rotmat_to_unitquat(roma.special_procrustes(M[:, other].mean(0)))[:, [3, 0, 1, 2]]  # (w, x, y, z)
+            squarings = _fewest_steps(lambda k: _nearest_rotation_horn(M[:, other], q0, k), tol) if len(other) else 0
+        cast = dict(dtype=self.dtype, device=self.device)
+        C, n = dirs.shape[0], len(polar)
+        U = self._U.double().cpu()
+        plan = {
+            "iterations": iterations,
+            "M0": orient0[polar].flatten(-2).T.reshape(-1).to(**cast),
+            "Mdirs": dirs[:, polar].flatten(-2).transpose(1, 2).reshape(C, 9 * n).to(**cast),
+            "U": U[polar].permute(1, 2, 0).reshape(3, 1, 3, n).to(**cast),  # [i, -, j, bone]
+            "polar": polar.to(self.device),
+            "other": None,
+        }
+        if len(other):
+            plan.update(
+                other=other.to(self.device),
+                P0=orient0[other].reshape(-1).to(**cast),
+                Pdirs=dirs[:, other].reshape(C, -1).to(**cast),
+                Uother=U[other].to(**cast),
+                q0=q0.to(**cast),
+                squarings=squarings,
+                inverse=torch.argsort(torch.cat([polar, other])).to(self.device),
+            )
+        self.__dict__["_alignment_tables"] = plan
+        return plan
 
 
-def _polar_rotation(M: torch.Tensor, iterations: int = 7) -> torch.Tensor:
-    """(..., 3, 3) orthogonal polar factor of M (det M > 0: the nearest rotation) by Newton's
-    iteration X <- (g X + X^-T / g) / 2, scaled by g = |det X|^(-1/3); converges quadratically
-    (to round-off in 6-8 steps for anny's bones) and is differentiable by autograd."""
-    X = M
+def _fewest_steps(result, tol: float, limit: int = 16) -> int:
+    """The fewest steps k of a quadratically converging iteration (result(k): its value after k
+    steps) whose last step moved it by less than tol (at most `limit`)."""
+    previous = result(1)
+    for k in range(2, limit + 1):
+        current = result(k)
+        if float((current - previous).abs().max()) < tol:
+            return k
+        previous = current
+    return limit
+
+
+def _quaternion_table() -> torch.Tensor:
+    """(9, 16) T with R(q)_ij = sum_ab T[3 i + j, 4 a + b] q_a q_b for a unit quaternion
+    q = (w, x, y, z): the rotation matrix as a quadratic form of q."""
+    T = torch.zeros(3, 3, 4, 4, dtype=torch.float64)
+    w, x, y, z = range(4)
+    squares = {0: (1, 1, -1, -1), 1: (1, -1, 1, -1), 2: (1, -1, -1, 1)}  # R_ii: +-w^2 +-x^2 ...
+    for i, signs in squares.items():
+        for a, sign in enumerate(signs):
+            T[i, i, a, a] = sign
+    products = {(0, 1): ((x, y, 2), (w, z, -2)), (1, 0): ((x, y, 2), (w, z, 2)),
+                (0, 2): ((x, z, 2), (w, y, 2)), (2, 0): ((x, z, 2), (w, y, -2)),
+                (1, 2): ((y, z, 2), (w, x, -2)), (2, 1): ((y, z, 2), (w, x, 2))}
+    for (i, j), terms in products.items():
+        for a, b, v in terms:
+            T[i, j, a, b] = T[i, j, b, a] = v / 2
+    return T.reshape(9, 16)
+
+
+_QUATERNION_TABLE = _quaternion_table()
+
+
+def _nearest_rotation_horn(M: torch.Tensor, q0: torch.Tensor, squarings: int) -> torch.Tensor:
+    """(..., 3, 3) the rotation nearest to M, of either sign of det M (Horn): R(q) for the unit
+    quaternion q maximising tr(R(q)^T M) = q^T N q, N (4, 4) symmetric and linear in M (the
+    table of `_quaternion_table` read the other way), i.e. N's top eigenvector.
+
+    N's eigenvalues are sums +-s1 +-s2 +-s3 of M's singular values, so N + sqrt(3) |M|_F I is
+    positive semi-definite with the same top eigenvector; each squaring squares the ratio of
+    its two largest eigenvalues (anny's neck03: at most 0.66), so a few squarings, normalised,
+    applied to a start q0 (..., 4) (w, x, y, z) not orthogonal to the answer, give q. Plain
+    products all through: cheap at B = 1 and differentiable by autograd (the derivative
+    converges with the value; it is ill-conditioned only where the nearest rotation is)."""
+    T = _QUATERNION_TABLE.to(M)
+    N = (M.flatten(-2) @ T).unflatten(-1, (4, 4))
+    P = N + (3.0 ** 0.5 * M.flatten(-2).norm(dim=-1))[..., None, None] * torch.eye(4, dtype=M.dtype, device=M.device)
+    for _ in range(squarings):
+        P = P @ P
+        P = P / P.flatten(-2).norm(dim=-1)[..., None, None]
+    q = torch.nn.functional.normalize((P @ q0.unsqueeze(-1)).squeeze(-1), dim=-1)
+    return ((q.unsqueeze(-1) * q.unsqueeze(-2)).flatten(-2) @ T.T).unflatten(-1, (3, 3))
+
+
+#: flat indices (row-major 3 x 3) of the four entries whose products form each cofactor:
+#: cof_ij = X[i+1, j+1] X[i+2, j+2] - X[i+1, j+2] X[i+2, j+1] (indices mod 3)
+_COFACTOR_INDEX = torch.tensor(
+    [[3 * ((i + a) % 3) + (j + b) % 3 for i in range(3) for j in range(3)] for a, b in ((1, 1), (2, 2), (1, 2), (2, 1))]
+).reshape(-1)
+
+
+def _polar_rows(X: torch.Tensor, iterations: int) -> torch.Tensor:
+    """The orthogonal polar factor of 3 x 3 matrices held as rows of their entries: X (..., 9, n),
+    entry (i, j) of matrix m at X[..., 3 i + j, m], each with det > 0 (the factor is then the
+    nearest rotation). Newton's iteration X <- (g X + X^-T / g) / 2, scaled by g = det(X)^(-1/3),
+    with X^-T = cof(X) / det(X); converges quadratically and is differentiable by autograd.
+
+    With det3 = 3 det (the sum of X * cof over all nine entries: three row expansions) and
+    q = det3^(-1/3): g = 3^(1/3) q and 1 / (g det) = 3^(2/3) q^2, so a step is
+    X <- (3^(1/3) q / 2) (X + 3^(1/3) q cof): 14 ops in all, whatever the batch."""
+    index = _COFACTOR_INDEX.to(X.device)
+    c = 3.0 ** (1.0 / 3.0)
     for _ in range(iterations):
-        r0, r1, r2 = X[..., 0, :], X[..., 1, :], X[..., 2, :]
-        cof = torch.stack([torch.linalg.cross(r1, r2), torch.linalg.cross(r2, r0), torch.linalg.cross(r0, r1)], -2)
-        det = (r0 * cof[..., 0, :]).sum(-1)[..., None, None]
-        g = det.abs().clamp_min(1e-30).pow(-1.0 / 3.0)
-        X = 0.5 * (g * X + cof / (g * det))
+        a, b, e, f = X.index_select(-2, index).unflatten(-2, (4, 9)).unbind(-3)
+        cof = a * b - e * f
+        q = (X * cof).sum(-2, keepdim=True).clamp_min(1e-30).pow(-1.0 / 3.0)
+        X = (0.5 * c * q) * torch.add(X, q * cof, alpha=c)
     return X
+
+
+def _polar_rotation(M: torch.Tensor, iterations: int = 6) -> torch.Tensor:
+    """(..., 3, 3) orthogonal polar factor of M (det M > 0: the nearest rotation) by Newton's
+    iteration (`_polar_rows`; 6 steps reach float64 round-off for anny's bones)."""
+    return _polar_rows(M.flatten(-2).unsqueeze(-1), iterations).view(M.shape)
 
 
 def _kama26_regressor(coco: dict[str, torch.Tensor], ref_vertices: torch.Tensor, m) -> torch.Tensor:
