@@ -204,3 +204,54 @@ def test_bone_alignment_float32_and_after_a_dtype_change(anny64):
     assert A32.dtype == torch.float32
     assert (A32.double() - A64).abs().max() < 5e-6
     body.to(torch.float64)
+
+
+def test_global_rotations_both_schedules_match_the_chain(anny64):
+    """Pointer doubling (small batches) and the level walk (large ones) give the chain
+    product G_c = G_parent R_c, and the same gradients."""
+    g = torch.Generator().manual_seed(17)
+    for B in (1, 16):  # 104 and 1664 rotations: one schedule each
+        R = roma.random_rotmat(B * anny64.num_joints, generator=g, dtype=torch.float64).view(B, -1, 3, 3)
+        chain = []
+        for j, p in enumerate(anny64.parents):
+            chain.append(R[:, j] if p < 0 else chain[p] @ R[:, j])
+        assert (anny64.global_rotations(R) - torch.stack(chain, 1)).abs().max() < 1e-13
+    R = R.requires_grad_(True)
+    weights = torch.randn(R.shape, generator=g, dtype=torch.float64)
+    grads = []
+    for threshold in (0, 10**9):  # force the level walk, then the doubling
+        anny64._DOUBLING_BELOW = threshold
+        try:
+            grads.append(torch.autograd.grad((anny64.global_rotations(R) * weights).sum(), R)[0])
+        finally:
+            del anny64._DOUBLING_BELOW
+    assert (grads[0] - grads[1]).abs().max() < 1e-12
+
+
+def test_repeated_shape_state_is_recalled_safely(anny64):
+    """Without gradients a repeated shape's coefficients and alignments come back unchanged
+    (copies: editing one in place changes neither the next answer nor an earlier one); with
+    gradients they are computed afresh and differentiable."""
+    g = torch.Generator().manual_seed(18)
+    shape = torch.rand(2, 6, generator=g, dtype=torch.float64)
+    other = shape.clone()
+    other[1, 3] += 1e-12  # a different shape, however close
+    with torch.no_grad():
+        c1 = anny64.blend_coefficients(shape)
+        A1 = anny64.bone_alignment(c1)
+        fresh = anny64._bone_alignment(anny64._blend_coefficients(other))
+        A_other = anny64.bone_alignment(anny64.blend_coefficients(other))
+        assert torch.equal(A_other, fresh) and not torch.equal(A_other, A1)
+        kept = A1.clone()
+        A2 = anny64.bone_alignment(c1.clone())
+        assert torch.equal(A2, kept) and A2 is not A1
+        A2.zero_()  # a caller's in-place edit of its copy
+        A1[0, 0] = 7.0  # and of the first answer (the one recalled)
+        A3 = anny64.bone_alignment(c1)
+        assert torch.equal(A3, kept)
+    shape.requires_grad_(True)
+    c = anny64.blend_coefficients(shape)
+    A = anny64.bone_alignment(c)
+    assert c.grad_fn is not None and A.grad_fn is not None
+    (grad,) = torch.autograd.grad(A.sum(), shape)
+    assert grad.abs().max() > 0

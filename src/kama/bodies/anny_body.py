@@ -19,6 +19,7 @@ import pathlib
 
 import roma
 import torch
+import torch.autograd.forward_ad as fwAD
 
 import numpy as np
 
@@ -102,6 +103,37 @@ def load_anny_model(dtype: torch.dtype = torch.float64):
     return model.to(dtype)
 
 
+class _RecentResults:
+    """The last few (input, output) pairs of a pure function of one tensor, for calls that
+    build no autograd graph: the refinement asks for the same shape's blend coefficients and
+    bone alignments again and again (a held shape's stages, the robust rounds' forward passes,
+    the final fit), each costing dozens to hundreds of ops. An input matches by dtype, device,
+    size and exact values (torch.equal); a repeat gets a copy, so no caller sees another's
+    in-place edits, and an output edited in place since (its version changed) is recomputed."""
+
+    def __init__(self, size: int = 4) -> None:
+        self.size = size
+        self.entries: list[tuple[torch.Tensor, torch.Tensor, int]] = []
+
+    def __call__(self, fn, x: torch.Tensor) -> torch.Tensor:
+        if ((torch.is_grad_enabled() and x.requires_grad) or fwAD._current_level >= 0 or x.is_inference()
+                or torch.is_inference_mode_enabled() or torch._C._functorch.is_functorch_wrapped_tensor(x)):
+            return fn(x)  # a graph, a dual, an inference or a transformed tensor: always computed
+        for i, (key, out, version) in enumerate(self.entries):
+            if (key.shape == x.shape and key.dtype == x.dtype and key.device == x.device
+                    and out._version == version and torch.equal(key, x)):
+                if i:
+                    self.entries.insert(0, self.entries.pop(i))
+                return out.clone()
+        out = fn(x)
+        self.entries.insert(0, (x.detach().clone(), out, out._version))
+        del self.entries[self.size :]
+        return out
+
+    def clear(self) -> None:
+        self.entries.clear()
+
+
 class AnnyBody(SkinnedBody):
     """anny in the kama interface. Shape: the 6 phenotypes (gender, age, muscle, weight,
     height, proportions), each in [0, 1], mean 0.5 (anny's default adult)."""
@@ -126,6 +158,7 @@ class AnnyBody(SkinnedBody):
                                 m.vertex_bone_indices)
         regressors = {"kama26": kama26, "kama26+hands": torch.cat([kama26, hands])}
 
+        self._recent = {"coefficients": _RecentResults(), "alignment": _RecentResults()}
         super().__init__(
             name="anny",
             joint_names=list(m.bone_labels),
@@ -173,6 +206,8 @@ class AnnyBody(SkinnedBody):
     def _apply(self, fn, recurse=True):
         super()._apply(fn, recurse)
         self.__dict__.pop("_alignment_tables", None)  # rebuilt for the new device / dtype
+        for recent in getattr(self, "_recent", {}).values():
+            recent.clear()
         if getattr(self, "_anchors", None) is not None:
             self._anchors = {k: fn(v) for k, v in self._anchors.items()}
             self._pheno_groups = [(k, n, self._anchors.get(k)) for k, n, _ in self._pheno_groups]
@@ -218,6 +253,9 @@ class AnnyBody(SkinnedBody):
         self.register_buffer("_factor_constants", constants[factors.T].reshape(-1), persistent=False)
 
     def blend_coefficients(self, shape: torch.Tensor) -> torch.Tensor:
+        return self._recent["coefficients"](self._blend_coefficients, shape)
+
+    def _blend_coefficients(self, shape: torch.Tensor) -> torch.Tensor:
         # the 17 hat weights at once (anny clamps each phenotype to its anchors' range), every
         # blendshape's factors by one product, then their products (a few ops in all: this runs
         # at every refinement step, where a loop over the phenotype groups cost ~125 ops)
@@ -240,6 +278,9 @@ class AnnyBody(SkinnedBody):
     root_offsets_unaligned = True
 
     def bone_alignment(self, coeffs: torch.Tensor) -> torch.Tensor:
+        return self._recent["alignment"](self._bone_alignment, coeffs)
+
+    def _bone_alignment(self, coeffs: torch.Tensor) -> torch.Tensor:
         # anny's "cached" rest orientations: the rotation nearest to an affine function M of the
         # blend coefficients (kept pre-rotated into the kama frame: the nearest rotation commutes
         # with the frame change); A_c = U_c R_c^T takes rest bones to reference bones.
@@ -280,7 +321,7 @@ class AnnyBody(SkinnedBody):
         corners = torch.cartesian_prod(*[torch.tensor([0.0, 1.0], dtype=torch.float64)] * self.num_shape)
         orient0, dirs = self._orient0.double().cpu(), self._orient_dirs.double().cpu()
         with torch.no_grad():
-            c = self.blend_coefficients(torch.cat([shapes, corners]).to(self.dtype)).double().cpu()
+            c = self._blend_coefficients(torch.cat([shapes, corners]).to(self.dtype)).double().cpu()
             M = orient0 + torch.einsum("bc,cjkl->bjkl", c, dirs)
             d = torch.linalg.det(M)
             scale = M.flatten(-2).norm(dim=-1) ** 3
@@ -362,13 +403,14 @@ def _nearest_rotation_horn(M: torch.Tensor, q0: torch.Tensor, squarings: int) ->
     products all through: cheap at B = 1 and differentiable by autograd (the derivative
     converges with the value; it is ill-conditioned only where the nearest rotation is)."""
     T = _QUATERNION_TABLE.to(M)
-    N = (M.flatten(-2) @ T).unflatten(-1, (4, 4))
-    P = N + (3.0 ** 0.5 * M.flatten(-2).norm(dim=-1))[..., None, None] * torch.eye(4, dtype=M.dtype, device=M.device)
+    m = M.reshape(-1, 9)  # one batch dimension: bmm, no broadcasting matmul's reshapes
+    eye = torch.eye(4, dtype=M.dtype, device=M.device).view(1, 16)
+    P = torch.addcmul(m @ T, m.norm(dim=1, keepdim=True), eye, value=3.0 ** 0.5).view(-1, 4, 4)
     for _ in range(squarings):
-        P = P @ P
-        P = P / P.flatten(-2).norm(dim=-1)[..., None, None]
-    q = torch.nn.functional.normalize((P @ q0.unsqueeze(-1)).squeeze(-1), dim=-1)
-    return ((q.unsqueeze(-1) * q.unsqueeze(-2)).flatten(-2) @ T.T).unflatten(-1, (3, 3))
+        P = torch.bmm(P, P)
+        P = P / torch.linalg.vector_norm(P, dim=(1, 2), keepdim=True)
+    q = torch.nn.functional.normalize(torch.bmm(P, q0.expand(*M.shape[:-2], 4).reshape(-1, 4, 1)), dim=1)
+    return (torch.bmm(q, q.transpose(1, 2)).view(-1, 16) @ T.T).view(M.shape)
 
 
 #: flat indices (row-major 3 x 3) of the four entries whose products form each cofactor:

@@ -286,6 +286,13 @@ class SkinnedBody(torch.nn.Module):
         buf("_parent_index", parents_t, float_=False)
         buf("_chain_order", order, float_=False)
         buf("_chain_inverse", torch.argsort(order), float_=False)
+        # 2^i-th ancestors (the index J: a virtual identity bone above the root), i < log2(depth)
+        jumps = []
+        hop = [self.num_joints if p < 0 else p for p in self.parents] + [self.num_joints]
+        while len(jumps) == 0 or (1 << len(jumps)) < len(self._levels):
+            jumps.append(hop)
+            hop = [hop[a] for a in hop]
+        buf("_jump_ancestors", torch.tensor(jumps), float_=False)
         # ancestor matrix: p = ancestors @ offsets sums each bone's chain of offsets
         anc = torch.zeros(self.num_joints, self.num_joints)
         for j in range(self.num_joints):
@@ -475,17 +482,33 @@ class SkinnedBody(torch.nn.Module):
         return shape
 
     # ---------------------------------------------------------------- forward
-    def global_rotations(self, local_rotations: torch.Tensor) -> torch.Tensor:
-        """(B, J, 3, 3) parent-relative -> (B, J, 3, 3) global rotations, one product per depth.
+    #: below this many (batch x bone) rotations `global_rotations` takes the doubling path
+    _DOUBLING_BELOW = 1024
 
-        Bones are visited level by level (all bones of one depth at once); each level gathers its
-        parents from the level before, so neither pass writes into a tensor in place.
+    def global_rotations(self, local_rotations: torch.Tensor) -> torch.Tensor:
+        """(B, J, 3, 3) parent-relative -> (B, J, 3, 3) global rotations G_c = G_p R_c.
+
+        Two schedules of the same products, whichever is cheaper on the CPU at this size:
+        small batches (the one-body refinement calls this every step) by pointer doubling, the
+        product of each bone's 2^i nearest ancestors' rotations from that of 2^(i-1), log2 of
+        the depth steps of one batched product each (5 for anny's 17 levels, a few dozen ops
+        instead of ~130: each op costs microseconds there); large ones level by level with the
+        entries outermost, (3, 3, bones, B), where a level's 3 x 3 products are elementwise
+        over long rows (batched 3 x 3 products through matmul cost ~2x more).
         """
-        R = local_rotations[:, self._chain_order]
-        levels = [R[:, :1]]
+        B, J = local_rotations.shape[:2]
+        if B * J < self._DOUBLING_BELOW:
+            eye = torch.eye(3, dtype=local_rotations.dtype, device=local_rotations.device).expand(B, 1, 3, 3)
+            X = torch.cat([local_rotations, eye], 1)  # the virtual bone J above the root: I
+            for ancestors in self._jump_ancestors:
+                X = X.index_select(1, ancestors) @ X
+            return X[:, :J]
+        R = local_rotations.index_select(1, self._chain_order).permute(2, 3, 1, 0).contiguous()
+        levels = [R[:, :, :1]]
         for (first, last), parent_pos in zip(self._chain_slices[1:], self._chain_parent_pos[1:]):
-            levels.append(levels[-1][:, parent_pos] @ R[:, first:last])
-        return torch.cat(levels, 1)[:, self._chain_inverse]
+            parent = levels[-1].index_select(2, parent_pos)  # (3, 3, n, B)
+            levels.append((parent.unsqueeze(2) * R[:, :, first:last].unsqueeze(0)).sum(1))
+        return torch.cat(levels, 2).index_select(2, self._chain_inverse).permute(3, 2, 0, 1).contiguous()
 
     def forward(
         self,
