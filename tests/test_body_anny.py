@@ -128,9 +128,10 @@ def test_fast_phenotype_coefficients_match_annys(anny64):
 
 
 def test_bone_alignment_is_the_nearest_rotation(anny64):
-    """The polar (Newton) solve agrees with roma's nearest rotation over the shape space."""
+    """The polar (Newton) solve agrees with roma's nearest rotation over the shape space
+    (300 shapes: solved in two blocks of rows)."""
     g = torch.Generator().manual_seed(11)
-    shape = torch.rand(256, 6, generator=g, dtype=torch.float64)
+    shape = torch.rand(300, 6, generator=g, dtype=torch.float64)
     shape[:2] = torch.tensor([0.0, 1.0], dtype=torch.float64).unsqueeze(1)  # shape-space corners
     coeffs = anny64.blend_coefficients(shape)
     M = anny64._orient0 + torch.einsum("bc,cjkl->bjkl", coeffs, anny64._orient_dirs)

@@ -280,18 +280,26 @@ class AnnyBody(SkinnedBody):
     def bone_alignment(self, coeffs: torch.Tensor) -> torch.Tensor:
         return self._recent["alignment"](self._bone_alignment, coeffs)
 
+    #: rows of `bone_alignment` solved at once: the iteration's working set then stays in the
+    #: CPU caches (1792 rows, the shape tangents of 256 bodies, in one go cost ~1.5x more)
+    _ALIGNMENT_ROWS = 256
+
     def _bone_alignment(self, coeffs: torch.Tensor) -> torch.Tensor:
+        if coeffs.shape[0] > self._ALIGNMENT_ROWS:
+            return torch.cat([self._bone_alignment(c) for c in coeffs.split(self._ALIGNMENT_ROWS)])
         # anny's "cached" rest orientations: the rotation nearest to an affine function M of the
         # blend coefficients (kept pre-rotated into the kama frame: the nearest rotation commutes
         # with the frame change); A_c = U_c R_c^T takes rest bones to reference bones.
         plan = self._alignment_plan()
         B = coeffs.shape[0]
-        # the Newton bones' M with the 9 entries outermost, (B, 9, n): one product forms it,
-        # every step of the iteration then runs on rows of n bones (batched 3 x 3 products or
-        # cross products of (B, n, 3) rows cost several times more on the CPU)
-        M = torch.addmm(plan["M0"], coeffs, plan["Mdirs"]).view(B, 9, -1)
-        R = _polar_rows(M, plan["iterations"]).unflatten(1, (1, 3, 3))  # (B, 1, k, j, n)
-        A = (plan["U"] * R).sum(-2).permute(0, 3, 1, 2)  # A_ik = sum_j U_ij R_kj: (B, n, 3, 3)
+        # the Newton bones' M with the 9 entries outermost and the batch innermost, (9, n, B):
+        # one product forms it, every step of the iteration then runs on 9 rows of n B values
+        # (batched 3 x 3 products or cross products of (B, n, 3) rows cost several times more
+        # on the CPU)
+        M = torch.addmm(plan["M0"], plan["Mdirs"], coeffs.T)  # (9 n, B)
+        n = M.shape[0] // 9
+        R = _polar_rows(M.view(9, n * B), plan["iterations"]).view(1, 3, 3, n, B)  # [-, k, j, bone, b]
+        A = (plan["U"] * R).sum(2).permute(3, 2, 0, 1)  # A_ik = sum_j U_ij R_kj: (B, n, 3, 3)
         if plan["other"] is None:
             return A.contiguous()
         M = torch.addmm(plan["P0"], coeffs, plan["Pdirs"]).view(B, -1, 3, 3)
@@ -338,9 +346,9 @@ class AnnyBody(SkinnedBody):
         U = self._U.double().cpu()
         plan = {
             "iterations": iterations,
-            "M0": orient0[polar].flatten(-2).T.reshape(-1).to(**cast),
-            "Mdirs": dirs[:, polar].flatten(-2).transpose(1, 2).reshape(C, 9 * n).to(**cast),
-            "U": U[polar].permute(1, 2, 0).reshape(3, 1, 3, n).to(**cast),  # [i, -, j, bone]
+            "M0": orient0[polar].flatten(-2).T.reshape(-1, 1).to(**cast),  # (9 n, 1) [entry, bone]
+            "Mdirs": dirs[:, polar].flatten(-2).permute(2, 1, 0).reshape(9 * n, C).to(**cast),
+            "U": U[polar].permute(1, 2, 0).reshape(3, 1, 3, n, 1).to(**cast),  # [i, -, j, bone, -]
             "polar": polar.to(self.device),
             "other": None,
         }

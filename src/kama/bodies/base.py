@@ -1013,7 +1013,11 @@ class SkinnedBody(torch.nn.Module):
         carried = torch.bmm(plan["carry"], padded.permute(1, 2, 0, 3).reshape(K, Pmax, B * 3)).view(K, N, B, 3).permute(2, 0, 1, 3)
         # the root carries the whole keypoint
         keypoints = carried[:, :, plan["root_pos"]].contiguous() if plan["root_pos"] is not None else padded.sum(2)
-        lever = carried - plan["alpha"][None, :, :, None] * p.index_select(1, plan["bones"]).unsqueeze(1)
+        # v_kn = carried_kn - alpha_kn p_n, laid out (B, N, 3, K) in memory (the contiguous
+        # operand first sets the result's layout): the solver's products run over the keypoints
+        # innermost, and a batched product on the (K, N, B, 3) order of `carried` is ~3x slower
+        held = plan["minus_alpha"] * p.index_select(1, plan["bones"]).unsqueeze(-1)  # -alpha_kn p_n: (B, N, 3, K)
+        lever = torch.add(held, carried.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
 
         extra = None
         if pose_feat is not None:
@@ -1114,7 +1118,7 @@ class SkinnedBody(torch.nn.Module):
         plan = {
             "k": k, "c": c, "a": a, "slot": slot, "c_pad": c_pad, "moments": moments, "bones": bones_t,
             "a_anc": a_dense @ self._ancestors, "root_pos": bones.index(0) if 0 in bones else None,
-            "carry": carry, "alpha": torch.einsum("knp,kp->kn", carry, a_pad),
+            "carry": carry, "minus_alpha": -torch.einsum("knp,kp->kn", carry, a_pad).T[None, :, None, :].contiguous(),
             "T0": torch.cat(T0), "T": torch.cat(T, 1),
             "bone_parent": torch.tensor([self.parents[b] for b in bones], dtype=torch.long, device=self.device),
         }
