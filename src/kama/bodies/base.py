@@ -179,6 +179,23 @@ def _vec3(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return M[..., 0] * v[..., 0:1] + M[..., 1] * v[..., 1:2] + M[..., 2] * v[..., 2:3]
 
 
+_NEXT = (1, 2, 0)
+_AFTER_NEXT = (2, 0, 1)
+
+
+def _cross_columns(w: torch.Tensor, v: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, R, 3, S) x (B, P, 3) -> (B, P, 3, S): w_s x v for every column s of w[:, rows]
+    (rows: (P,) indices into w's R rows, None: all), as (w x v)_i = w_{i+1} v_{i+2} -
+    w_{i+2} v_{i+1}. torch.linalg.cross along a middle dimension, v expanded, runs ~2.5x slower
+    on the CPU; the entries are permuted before the rows are gathered (w has fewer rows)."""
+    i1, i2 = (torch.tensor(i, device=w.device) for i in (_NEXT, _AFTER_NEXT))
+    w1, w2 = w.index_select(-2, i1), w.index_select(-2, i2)
+    if rows is not None:
+        w1, w2 = w1.index_select(1, rows), w2.index_select(1, rows)
+    v = v.unsqueeze(-1)
+    return w1 * v.index_select(-2, i2) - w2 * v.index_select(-2, i1)
+
+
 def _depth_levels(parents: Sequence[int]) -> list[torch.Tensor]:
     """Bones grouped by depth: level 0 is the root, each level's parents lie in earlier levels."""
     depth = [0] * len(parents)
@@ -1035,7 +1052,7 @@ class SkinnedBody(torch.nn.Module):
                 # A_c(shape + e) ~ A_c exp([a_c e]x) turns what bone c aligns by w_c = G_c A_c a_c
                 w = GA @ tan.alignment_rate  # (B, J, 3, S)
                 w_off = torch.cat([torch.zeros_like(w[:, :1]), w[:, 1:]], 1) if self.root_offsets_unaligned else w
-                turned = torch.linalg.cross(w_off.index_select(1, self._parent_index), off.unsqueeze(-1).expand_as(w), dim=-2)
+                turned = _cross_columns(w_off, off, self._parent_index)
                 d = d + torch.cat([torch.zeros_like(turned[:, :1]), turned[:, 1:]], 1)
             dshape = (plan["a_anc"] @ d.reshape(B, J, 3 * S)).view(B, K, 3, S)
             if plan["moments"]:
@@ -1043,8 +1060,7 @@ class SkinnedBody(torch.nn.Module):
                 GAp = GAp.permute(0, 1, 3, 2, 4).reshape(B * K, 3, Pmax * 3)
                 dshape = dshape + (GAp @ dm.reshape(B * K, Pmax * 3, S)).view(B, K, 3, S)
                 if tan.alignment_rate is not None and A is not None:
-                    wc = w.index_select(1, c)  # (B, P, 3, S)
-                    dsk = torch.linalg.cross(wc, skin.unsqueeze(-1).expand_as(wc), dim=-2)
+                    dsk = _cross_columns(w, skin, c)  # (B, P, 3, S): w_c x skin per moment pair
                     dshape = dshape + dsk.new_zeros(B, K, 3, S).index_add(1, k, dsk)
         return KeypointJacobian(keypoints, lever, extra, dshape, G)
 
