@@ -7,7 +7,7 @@ recomputed every call), and the same with the shape left at the mean (computed o
         [--skip-backward] [--skip-warp]
 
 Sections: the forward table; the shape's bone alignments (anny: Newton polar iteration for the
-bones whose matrix keeps det > 0, roma.special_procrustes for the rest, against roma for all);
+bones whose matrix keeps det > 0, Horn's quaternion for the rest, against roma for all);
 one forward + backward at B = 256 as inside the refinement (keypoints-only path against
 skinning the full mesh and regressing the keypoints from it); anny's own forward with its two
 skinning back-ends against kama's.
@@ -89,19 +89,20 @@ def alignment_solvers() -> None:
     """The shape's bone alignments: nearest rotation of one 3x3 matrix per bone, per body."""
     body = kama.load_body("anny", dtype=torch.float32)
     plan = body._alignment_plan()  # splits the bones once
-    polar, procrustes = plan["polar"], plan["procrustes"]
+    polar, other = plan["polar"], plan["other"]
     print(f"\n### Bone alignments ({body.num_joints} bones: {len(polar)} by Newton polar iteration, "
-          f"{0 if procrustes is None else len(procrustes)} by roma.special_procrustes)\n")
-    print("| B | kama (polar + roma) ms | roma for all bones ms | speed-up | max difference |")
+          f"{0 if other is None else len(other)} by Horn's quaternion; float32, "
+          f"{plan['iterations']} Newton steps, {plan.get('squarings', 0)} squarings)\n")
+    print("| B | kama (Newton + Horn) ms | roma for all bones ms | speed-up | max difference |")
     print("|---|---|---|---|---|")
     g = torch.Generator().manual_seed(3)
-    for B in (64, 1024):
+    for B in (1, 64, 1024):
         coeffs = body.blend_coefficients(torch.rand(B, body.num_shape, generator=g))
         M = body._orient0 + torch.einsum("bc,cjkl->bjkl", coeffs, body._orient_dirs)
 
-        def ours():
+        def ours():  # (not the recall of a repeated shape: the solve itself)
             with torch.no_grad():
-                return body.bone_alignment(coeffs)
+                return body._bone_alignment(coeffs)
 
         def roma_all():
             with torch.no_grad():

@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import os
 import pathlib
+import threading
 
 import roma
 import torch
@@ -114,24 +115,33 @@ class _RecentResults:
     def __init__(self, size: int = 4) -> None:
         self.size = size
         self.entries: list[tuple[torch.Tensor, torch.Tensor, int]] = []
+        self.lock = threading.Lock()  # one body may serve several threads
 
     def __call__(self, fn, x: torch.Tensor) -> torch.Tensor:
         if ((torch.is_grad_enabled() and x.requires_grad) or fwAD._current_level >= 0 or x.is_inference()
                 or torch.is_inference_mode_enabled() or torch._C._functorch.is_functorch_wrapped_tensor(x)):
             return fn(x)  # a graph, a dual, an inference or a transformed tensor: always computed
-        for i, (key, out, version) in enumerate(self.entries):
-            if (key.shape == x.shape and key.dtype == x.dtype and key.device == x.device
-                    and out._version == version and torch.equal(key, x)):
-                if i:
+        with self.lock:
+            for i, (key, out, version) in enumerate(self.entries):
+                if (key.shape == x.shape and key.dtype == x.dtype and key.device == x.device
+                        and out._version == version and torch.equal(key, x)):
                     self.entries.insert(0, self.entries.pop(i))
-                return out.clone()
+                    return out.clone()
         out = fn(x)
-        self.entries.insert(0, (x.detach().clone(), out, out._version))
-        del self.entries[self.size :]
+        with self.lock:
+            self.entries.insert(0, (x.detach().clone(), out, out._version))
+            del self.entries[self.size :]
         return out
 
     def clear(self) -> None:
-        self.entries.clear()
+        with self.lock:
+            self.entries.clear()
+
+    def __getstate__(self) -> dict:  # a copied or pickled body starts with no recalled results
+        return {"size": self.size}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["size"])
 
 
 class AnnyBody(SkinnedBody):
