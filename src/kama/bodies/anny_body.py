@@ -339,7 +339,7 @@ class AnnyBody(SkinnedBody):
         corners = torch.cartesian_prod(*[torch.tensor([0.0, 1.0], dtype=torch.float64)] * self.num_shape)
         orient0, dirs = self._orient0.double().cpu(), self._orient_dirs.double().cpu()
         with torch.no_grad():
-            c = self._blend_coefficients(torch.cat([shapes, corners]).to(self.dtype)).double().cpu()
+            c = self._blend_coefficients(torch.cat([shapes, corners]).to(device=self.device, dtype=self.dtype)).double().cpu()
             M = orient0 + torch.einsum("bc,cjkl->bjkl", c, dirs)
             d = torch.linalg.det(M)
             scale = M.flatten(-2).norm(dim=-1) ** 3
