@@ -256,3 +256,19 @@ def test_repeated_shape_state_is_recalled_safely(anny64):
     assert c.grad_fn is not None and A.grad_fn is not None
     (grad,) = torch.autograd.grad(A.sum(), shape)
     assert grad.abs().max() > 0
+
+
+def test_empty_batch_and_copies(anny64):
+    """No bodies in, none out; a copied body answers alike and recalls nothing of the original."""
+    import copy
+
+    none = torch.zeros(0, 6, dtype=torch.float64)
+    assert anny64.blend_coefficients(none).shape == (0, anny64._pheno_projection.shape[1])
+    assert anny64.bone_alignment(anny64.blend_coefficients(none)).shape == (0, anny64.num_joints, 3, 3)
+    assert anny64.global_rotations(torch.zeros(0, anny64.num_joints, 3, 3, dtype=torch.float64)).shape[0] == 0
+    shape = torch.full((1, 6), 0.3, dtype=torch.float64)
+    with torch.no_grad():
+        A = anny64.bone_alignment(anny64.blend_coefficients(shape))
+        twin = copy.deepcopy(anny64)
+        assert not twin._recent["alignment"].entries
+        assert torch.equal(twin.bone_alignment(twin.blend_coefficients(shape)), A)

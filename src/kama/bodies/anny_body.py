@@ -271,7 +271,9 @@ class AnnyBody(SkinnedBody):
         # at every refinement step, where a loop over the phenotype groups cost ~125 ops)
         v = shape.index_select(1, self._hat_phenotype).clamp(self._hat_low, self._hat_high)
         hats = torch.relu(1.0 - (v - self._hat_anchor).abs() / self._hat_spacing)
-        factors = torch.addmm(self._factor_constants, hats, self._factor_dirs).view(shape.shape[0], -1, self._pheno_projection.shape[0])
+        R = self._pheno_projection.shape[0]  # blendshapes, each a product of `width` factors
+        width = self._factor_constants.shape[0] // R
+        factors = torch.addmm(self._factor_constants, hats, self._factor_dirs).view(shape.shape[0], width, R)
         # a chain of products, not prod(1): its backward, with the many zero hats, is 2x slower
         w, *rest = factors.unbind(1)
         for f in rest:
@@ -312,7 +314,7 @@ class AnnyBody(SkinnedBody):
         A = (plan["U"] * R).sum(2).permute(3, 2, 0, 1)  # A_ik = sum_j U_ij R_kj: (B, n, 3, 3)
         if plan["other"] is None:
             return A.contiguous()
-        M = torch.addmm(plan["P0"], coeffs, plan["Pdirs"]).view(B, -1, 3, 3)
+        M = torch.addmm(plan["P0"], coeffs, plan["Pdirs"]).view(B, len(plan["other"]), 3, 3)
         R = _nearest_rotation_horn(M, plan["q0"], plan["squarings"])
         return torch.cat([A, plan["Uother"] @ R.transpose(-1, -2)], 1).index_select(1, plan["inverse"])
 
@@ -421,14 +423,15 @@ def _nearest_rotation_horn(M: torch.Tensor, q0: torch.Tensor, squarings: int) ->
     products all through: cheap at B = 1 and differentiable by autograd (the derivative
     converges with the value; it is ill-conditioned only where the nearest rotation is)."""
     T = _QUATERNION_TABLE.to(M)
-    m = M.reshape(-1, 9)  # one batch dimension: bmm, no broadcasting matmul's reshapes
+    m = M.reshape(M.numel() // 9, 9)  # one batch dimension: bmm, no broadcasting matmul's reshapes
+    b = m.shape[0]
     eye = torch.eye(4, dtype=M.dtype, device=M.device).view(1, 16)
-    P = torch.addcmul(m @ T, m.norm(dim=1, keepdim=True), eye, value=3.0 ** 0.5).view(-1, 4, 4)
+    P = torch.addcmul(m @ T, m.norm(dim=1, keepdim=True), eye, value=3.0 ** 0.5).view(b, 4, 4)
     for _ in range(squarings):
         P = torch.bmm(P, P)
         P = P / torch.linalg.vector_norm(P, dim=(1, 2), keepdim=True)
-    q = torch.nn.functional.normalize(torch.bmm(P, q0.expand(*M.shape[:-2], 4).reshape(-1, 4, 1)), dim=1)
-    return (torch.bmm(q, q.transpose(1, 2)).view(-1, 16) @ T.T).view(M.shape)
+    q = torch.nn.functional.normalize(torch.bmm(P, q0.expand(*M.shape[:-2], 4).reshape(b, 4, 1)), dim=1)
+    return (torch.bmm(q, q.transpose(1, 2)).view(b, 16) @ T.T).view(M.shape)
 
 
 #: flat indices (row-major 3 x 3) of the four entries whose products form each cofactor:
