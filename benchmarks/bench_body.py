@@ -7,7 +7,7 @@ recomputed every call), and the same with the shape left at the mean (computed o
         [--skip-backward] [--skip-warp]
 
 Sections: the forward table; the shape's bone alignments (anny: Newton polar iteration for the
-bones whose matrix keeps det > 0, roma.special_procrustes for the rest, against roma for all);
+bones whose matrix keeps det > 0, Horn's quaternion for the rest, against roma for all);
 one forward + backward at B = 256 as inside the refinement (keypoints-only path against
 skinning the full mesh and regressing the keypoints from it); anny's own forward with its two
 skinning back-ends against kama's.
@@ -26,7 +26,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).parent))
 from common import machine, timeit  # noqa: E402
 
 import kama  # noqa: E402
-from kama.bodies.anny_body import _polar_rotation, load_anny_model  # noqa: E402
+from kama.bodies.anny_body import load_anny_model  # noqa: E402
 
 
 def peak_alloc_mb(fn) -> float:
@@ -88,27 +88,25 @@ def forward_table() -> None:
 def alignment_solvers() -> None:
     """The shape's bone alignments: nearest rotation of one 3x3 matrix per bone, per body."""
     body = kama.load_body("anny", dtype=torch.float32)
-    body.bone_alignment(body.blend_coefficients(body.mean_shape(1)))  # splits the bones once
-    polar, procrustes = body._polar_bones, body._procrustes_bones
+    plan = body._alignment_plan()  # splits the bones once
+    polar, other = plan["polar"], plan["other"]
     print(f"\n### Bone alignments ({body.num_joints} bones: {len(polar)} by Newton polar iteration, "
-          f"{len(procrustes)} by roma.special_procrustes)\n")
-    print("| B | kama (polar + roma) ms | roma for all bones ms | speed-up | max difference |")
+          f"{0 if other is None else len(other)} by Horn's quaternion; float32, "
+          f"{plan['iterations']} Newton steps, {plan.get('squarings', 0)} squarings)\n")
+    print("| B | kama (Newton + Horn) ms | roma for all bones ms | speed-up | max difference |")
     print("|---|---|---|---|---|")
     g = torch.Generator().manual_seed(3)
-    for B in (64, 1024):
+    for B in (1, 64, 1024):
         coeffs = body.blend_coefficients(torch.rand(B, body.num_shape, generator=g))
         M = body._orient0 + torch.einsum("bc,cjkl->bjkl", coeffs, body._orient_dirs)
 
-        def ours():
+        def ours():  # (not the recall of a repeated shape: the solve itself)
             with torch.no_grad():
-                R = torch.empty_like(M)
-                R[:, polar] = _polar_rotation(M[:, polar])
-                R[:, procrustes] = roma.special_procrustes(M[:, procrustes])
-            return R
+                return body._bone_alignment(coeffs)
 
         def roma_all():
             with torch.no_grad():
-                return roma.special_procrustes(M)
+                return body._U @ roma.special_procrustes(M).transpose(-1, -2)
 
         t_ours, t_roma = timeit(ours, min_time=1.5), timeit(roma_all, min_time=1.5)
         diff = (ours() - roma_all()).abs().max().item()

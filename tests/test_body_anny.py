@@ -128,11 +128,147 @@ def test_fast_phenotype_coefficients_match_annys(anny64):
 
 
 def test_bone_alignment_is_the_nearest_rotation(anny64):
-    """The polar (Newton) solve agrees with roma's nearest rotation over the shape space."""
+    """The polar (Newton) solve agrees with roma's nearest rotation over the shape space
+    (300 shapes: solved in two blocks of rows)."""
     g = torch.Generator().manual_seed(11)
-    shape = torch.rand(256, 6, generator=g, dtype=torch.float64)
+    shape = torch.rand(300, 6, generator=g, dtype=torch.float64)
     shape[:2] = torch.tensor([0.0, 1.0], dtype=torch.float64).unsqueeze(1)  # shape-space corners
     coeffs = anny64.blend_coefficients(shape)
     M = anny64._orient0 + torch.einsum("bc,cjkl->bjkl", coeffs, anny64._orient_dirs)
     reference = anny64._U @ roma.special_procrustes(M).transpose(-1, -2)
     assert (anny64.bone_alignment(coeffs) - reference).abs().max() < 1e-9
+
+
+def test_phenotype_coefficient_gradients_match_annys(anny64):
+    """The vectorised coefficients differentiate like anny's own (between the hats' kinks)."""
+    g = torch.Generator().manual_seed(12)
+    shape = (0.05 + 0.9 * torch.rand(8, 6, generator=g, dtype=torch.float64)).requires_grad_(True)
+    weights = torch.randn(8, anny64._pheno_projection.shape[1], generator=g, dtype=torch.float64)
+    (ours,) = torch.autograd.grad((anny64.blend_coefficients(shape) * weights).sum(), shape)
+    (ref,) = torch.autograd.grad((anny64.reference_blend_coefficients(shape) * weights).sum(), shape)
+    assert ours.abs().max() > 1e-3
+    assert (ours - ref).abs().max() < 1e-10
+
+
+def _nearest_rotation(M):
+    return roma.special_procrustes(M, gradient_eps=1e-12)  # roma's derivative undamped
+
+
+def test_polar_rotation_is_the_nearest_rotation():
+    from kama.bodies.anny_body import _polar_rotation
+
+    g = torch.Generator().manual_seed(13)
+    M = roma.random_rotmat(64, generator=g, dtype=torch.float64) @ torch.diag_embed(
+        0.2 + 2.0 * torch.rand(64, 3, generator=g, dtype=torch.float64))  # det > 0, condition <= 11
+    R = _polar_rotation(M, iterations=8)
+    assert (R - _nearest_rotation(M)).abs().max() < 1e-12
+    assert (torch.linalg.det(R) - 1).abs().max() < 1e-12
+
+
+def test_horn_rotation_for_either_sign_of_det():
+    """Horn's quaternion by repeated squaring: the nearest rotation also where det M < 0."""
+    from kama.bodies.anny_body import _nearest_rotation_horn
+
+    g = torch.Generator().manual_seed(14)
+    Q = roma.random_rotmat(64, generator=g, dtype=torch.float64)
+    s = 0.5 + torch.rand(64, 3, generator=g, dtype=torch.float64)
+    s[::2, 2] *= -0.3  # half of them reflections: det < 0, gap s2 + s3 stays clear of 0
+    M = Q @ torch.diag_embed(s) @ roma.random_rotmat(64, generator=g, dtype=torch.float64)
+    q0 = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64).expand(64, 4)
+    R = _nearest_rotation_horn(M, q0, squarings=12)
+    assert (torch.linalg.det(M[::2]) < 0).all()
+    assert (R - _nearest_rotation(M)).abs().max() < 1e-9
+    assert (R.transpose(-1, -2) @ R - torch.eye(3, dtype=torch.float64)).abs().max() < 1e-12
+
+
+def test_bone_alignment_gradients_match_roma(anny64):
+    """Autograd through the Newton and Horn steps gives roma's derivative of the nearest rotation."""
+    g = torch.Generator().manual_seed(15)
+    coeffs = anny64.blend_coefficients(torch.rand(3, 6, generator=g, dtype=torch.float64)).requires_grad_(True)
+    weights = torch.randn(3, anny64.num_joints, 3, 3, generator=g, dtype=torch.float64)
+    M = anny64._orient0 + torch.einsum("bc,cjkl->bjkl", coeffs, anny64._orient_dirs)
+    reference = anny64._U @ _nearest_rotation(M).transpose(-1, -2)
+    (ref,) = torch.autograd.grad((reference * weights).sum(), coeffs)
+    (ours,) = torch.autograd.grad((anny64.bone_alignment(coeffs) * weights).sum(), coeffs)
+    assert (ours - ref).abs().max() < 1e-10 * ref.abs().max()
+
+
+def test_bone_alignment_float32_and_after_a_dtype_change(anny64):
+    """The tables follow .to(): float32 alignments agree with float64 ones to rounding."""
+    import kama
+
+    body = kama.load_body("anny", dtype=torch.float64)
+    shape = torch.rand(5, 6, generator=torch.Generator().manual_seed(16), dtype=torch.float64)
+    A64 = body.bone_alignment(body.blend_coefficients(shape))
+    body.to(torch.float32)
+    A32 = body.bone_alignment(body.blend_coefficients(shape.float()))
+    assert A32.dtype == torch.float32
+    assert (A32.double() - A64).abs().max() < 5e-6
+    body.to(torch.float64)
+
+
+def test_global_rotations_both_schedules_match_the_chain(anny64):
+    """Pointer doubling (small batches) and the level walk (large ones) give the chain
+    product G_c = G_parent R_c, and the same gradients."""
+    g = torch.Generator().manual_seed(17)
+    for B in (1, 16):  # 104 and 1664 rotations: one schedule each
+        R = roma.random_rotmat(B * anny64.num_joints, generator=g, dtype=torch.float64).view(B, -1, 3, 3)
+        chain = []
+        for j, p in enumerate(anny64.parents):
+            chain.append(R[:, j] if p < 0 else chain[p] @ R[:, j])
+        assert (anny64.global_rotations(R) - torch.stack(chain, 1)).abs().max() < 1e-13
+    R = R.requires_grad_(True)
+    weights = torch.randn(R.shape, generator=g, dtype=torch.float64)
+    grads = []
+    for threshold in (0, 10**9):  # force the level walk, then the doubling
+        anny64._DOUBLING_BELOW = threshold
+        try:
+            grads.append(torch.autograd.grad((anny64.global_rotations(R) * weights).sum(), R)[0])
+        finally:
+            del anny64._DOUBLING_BELOW
+    assert (grads[0] - grads[1]).abs().max() < 1e-12
+
+
+def test_repeated_shape_state_is_recalled_safely(anny64):
+    """Without gradients a repeated shape's coefficients and alignments come back unchanged
+    (copies: editing one in place changes neither the next answer nor an earlier one); with
+    gradients they are computed afresh and differentiable."""
+    g = torch.Generator().manual_seed(18)
+    shape = torch.rand(2, 6, generator=g, dtype=torch.float64)
+    other = shape.clone()
+    other[1, 3] += 1e-12  # a different shape, however close
+    with torch.no_grad():
+        c1 = anny64.blend_coefficients(shape)
+        A1 = anny64.bone_alignment(c1)
+        fresh = anny64._bone_alignment(anny64._blend_coefficients(other))
+        A_other = anny64.bone_alignment(anny64.blend_coefficients(other))
+        assert torch.equal(A_other, fresh) and not torch.equal(A_other, A1)
+        kept = A1.clone()
+        A2 = anny64.bone_alignment(c1.clone())
+        assert torch.equal(A2, kept) and A2 is not A1
+        A2.zero_()  # a caller's in-place edit of its copy
+        A1[0, 0] = 7.0  # and of the first answer (the one recalled)
+        A3 = anny64.bone_alignment(c1)
+        assert torch.equal(A3, kept)
+    shape.requires_grad_(True)
+    c = anny64.blend_coefficients(shape)
+    A = anny64.bone_alignment(c)
+    assert c.grad_fn is not None and A.grad_fn is not None
+    (grad,) = torch.autograd.grad(A.sum(), shape)
+    assert grad.abs().max() > 0
+
+
+def test_empty_batch_and_copies(anny64):
+    """No bodies in, none out; a copied body answers alike and recalls nothing of the original."""
+    import copy
+
+    none = torch.zeros(0, 6, dtype=torch.float64)
+    assert anny64.blend_coefficients(none).shape == (0, anny64._pheno_projection.shape[1])
+    assert anny64.bone_alignment(anny64.blend_coefficients(none)).shape == (0, anny64.num_joints, 3, 3)
+    assert anny64.global_rotations(torch.zeros(0, anny64.num_joints, 3, 3, dtype=torch.float64)).shape[0] == 0
+    shape = torch.full((1, 6), 0.3, dtype=torch.float64)
+    with torch.no_grad():
+        A = anny64.bone_alignment(anny64.blend_coefficients(shape))
+        twin = copy.deepcopy(anny64)
+        assert not twin._recent["alignment"].entries
+        assert torch.equal(twin.bone_alignment(twin.blend_coefficients(shape)), A)

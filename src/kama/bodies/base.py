@@ -179,6 +179,23 @@ def _vec3(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return M[..., 0] * v[..., 0:1] + M[..., 1] * v[..., 1:2] + M[..., 2] * v[..., 2:3]
 
 
+_NEXT = (1, 2, 0)
+_AFTER_NEXT = (2, 0, 1)
+
+
+def _cross_columns(w: torch.Tensor, v: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, R, 3, S) x (B, P, 3) -> (B, P, 3, S): w_s x v for every column s of w[:, rows]
+    (rows: (P,) indices into w's R rows, None: all), as (w x v)_i = w_{i+1} v_{i+2} -
+    w_{i+2} v_{i+1}. torch.linalg.cross along a middle dimension, v expanded, runs ~2.5x slower
+    on the CPU; the entries are permuted before the rows are gathered (w has fewer rows)."""
+    i1, i2 = (torch.tensor(i, device=w.device) for i in (_NEXT, _AFTER_NEXT))
+    w1, w2 = w.index_select(-2, i1), w.index_select(-2, i2)
+    if rows is not None:
+        w1, w2 = w1.index_select(1, rows), w2.index_select(1, rows)
+    v = v.unsqueeze(-1)
+    return w1 * v.index_select(-2, i2) - w2 * v.index_select(-2, i1)
+
+
 def _depth_levels(parents: Sequence[int]) -> list[torch.Tensor]:
     """Bones grouped by depth: level 0 is the root, each level's parents lie in earlier levels."""
     depth = [0] * len(parents)
@@ -286,6 +303,13 @@ class SkinnedBody(torch.nn.Module):
         buf("_parent_index", parents_t, float_=False)
         buf("_chain_order", order, float_=False)
         buf("_chain_inverse", torch.argsort(order), float_=False)
+        # 2^i-th ancestors (the index J: a virtual identity bone above the root), i < log2(depth)
+        jumps = []
+        hop = [self.num_joints if p < 0 else p for p in self.parents] + [self.num_joints]
+        while len(jumps) == 0 or (1 << len(jumps)) < len(self._levels):
+            jumps.append(hop)
+            hop = [hop[a] for a in hop]
+        buf("_jump_ancestors", torch.tensor(jumps), float_=False)
         # ancestor matrix: p = ancestors @ offsets sums each bone's chain of offsets
         anc = torch.zeros(self.num_joints, self.num_joints)
         for j in range(self.num_joints):
@@ -475,17 +499,33 @@ class SkinnedBody(torch.nn.Module):
         return shape
 
     # ---------------------------------------------------------------- forward
-    def global_rotations(self, local_rotations: torch.Tensor) -> torch.Tensor:
-        """(B, J, 3, 3) parent-relative -> (B, J, 3, 3) global rotations, one product per depth.
+    #: below this many (batch x bone) rotations `global_rotations` takes the doubling path
+    _DOUBLING_BELOW = 1024
 
-        Bones are visited level by level (all bones of one depth at once); each level gathers its
-        parents from the level before, so neither pass writes into a tensor in place.
+    def global_rotations(self, local_rotations: torch.Tensor) -> torch.Tensor:
+        """(B, J, 3, 3) parent-relative -> (B, J, 3, 3) global rotations G_c = G_p R_c.
+
+        Two schedules of the same products, whichever is cheaper on the CPU at this size:
+        small batches (the one-body refinement calls this every step) by pointer doubling, the
+        product of each bone's 2^i nearest ancestors' rotations from that of 2^(i-1), log2 of
+        the depth steps of one batched product each (5 for anny's 17 levels, a few dozen ops
+        instead of ~130: each op costs microseconds there); large ones level by level with the
+        entries outermost, (3, 3, bones, B), where a level's 3 x 3 products are elementwise
+        over long rows (batched 3 x 3 products through matmul cost ~2x more).
         """
-        R = local_rotations[:, self._chain_order]
-        levels = [R[:, :1]]
+        B, J = local_rotations.shape[:2]
+        if B * J < self._DOUBLING_BELOW:
+            eye = torch.eye(3, dtype=local_rotations.dtype, device=local_rotations.device).expand(B, 1, 3, 3)
+            X = torch.cat([local_rotations, eye], 1)  # the virtual bone J above the root: I
+            for ancestors in self._jump_ancestors:
+                X = X.index_select(1, ancestors) @ X
+            return X[:, :J]
+        R = local_rotations.index_select(1, self._chain_order).permute(2, 3, 1, 0).contiguous()
+        levels = [R[:, :, :1]]
         for (first, last), parent_pos in zip(self._chain_slices[1:], self._chain_parent_pos[1:]):
-            levels.append(levels[-1][:, parent_pos] @ R[:, first:last])
-        return torch.cat(levels, 1)[:, self._chain_inverse]
+            parent = levels[-1].index_select(2, parent_pos)  # (3, 3, n, B)
+            levels.append((parent.unsqueeze(2) * R[:, :, first:last].unsqueeze(0)).sum(1))
+        return torch.cat(levels, 2).index_select(2, self._chain_inverse).permute(3, 2, 0, 1).contiguous()
 
     def forward(
         self,
@@ -990,7 +1030,11 @@ class SkinnedBody(torch.nn.Module):
         carried = torch.bmm(plan["carry"], padded.permute(1, 2, 0, 3).reshape(K, Pmax, B * 3)).view(K, N, B, 3).permute(2, 0, 1, 3)
         # the root carries the whole keypoint
         keypoints = carried[:, :, plan["root_pos"]].contiguous() if plan["root_pos"] is not None else padded.sum(2)
-        lever = carried - plan["alpha"][None, :, :, None] * p.index_select(1, plan["bones"]).unsqueeze(1)
+        # v_kn = carried_kn - alpha_kn p_n, laid out (B, N, 3, K) in memory (the contiguous
+        # operand first sets the result's layout): the solver's products run over the keypoints
+        # innermost, and a batched product on the (K, N, B, 3) order of `carried` is ~3x slower
+        held = plan["minus_alpha"] * p.index_select(1, plan["bones"]).unsqueeze(-1)  # -alpha_kn p_n: (B, N, 3, K)
+        lever = torch.add(held, carried.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
 
         extra = None
         if pose_feat is not None:
@@ -1008,7 +1052,7 @@ class SkinnedBody(torch.nn.Module):
                 # A_c(shape + e) ~ A_c exp([a_c e]x) turns what bone c aligns by w_c = G_c A_c a_c
                 w = GA @ tan.alignment_rate  # (B, J, 3, S)
                 w_off = torch.cat([torch.zeros_like(w[:, :1]), w[:, 1:]], 1) if self.root_offsets_unaligned else w
-                turned = torch.linalg.cross(w_off.index_select(1, self._parent_index), off.unsqueeze(-1).expand_as(w), dim=-2)
+                turned = _cross_columns(w_off, off, self._parent_index)
                 d = d + torch.cat([torch.zeros_like(turned[:, :1]), turned[:, 1:]], 1)
             dshape = (plan["a_anc"] @ d.reshape(B, J, 3 * S)).view(B, K, 3, S)
             if plan["moments"]:
@@ -1016,8 +1060,7 @@ class SkinnedBody(torch.nn.Module):
                 GAp = GAp.permute(0, 1, 3, 2, 4).reshape(B * K, 3, Pmax * 3)
                 dshape = dshape + (GAp @ dm.reshape(B * K, Pmax * 3, S)).view(B, K, 3, S)
                 if tan.alignment_rate is not None and A is not None:
-                    wc = w.index_select(1, c)  # (B, P, 3, S)
-                    dsk = torch.linalg.cross(wc, skin.unsqueeze(-1).expand_as(wc), dim=-2)
+                    dsk = _cross_columns(w, skin, c)  # (B, P, 3, S): w_c x skin per moment pair
                     dshape = dshape + dsk.new_zeros(B, K, 3, S).index_add(1, k, dsk)
         return KeypointJacobian(keypoints, lever, extra, dshape, G)
 
@@ -1091,7 +1134,7 @@ class SkinnedBody(torch.nn.Module):
         plan = {
             "k": k, "c": c, "a": a, "slot": slot, "c_pad": c_pad, "moments": moments, "bones": bones_t,
             "a_anc": a_dense @ self._ancestors, "root_pos": bones.index(0) if 0 in bones else None,
-            "carry": carry, "alpha": torch.einsum("knp,kp->kn", carry, a_pad),
+            "carry": carry, "minus_alpha": -torch.einsum("knp,kp->kn", carry, a_pad).T[None, :, None, :].contiguous(),
             "T0": torch.cat(T0), "T": torch.cat(T, 1),
             "bone_parent": torch.tensor([self.parents[b] for b in bones], dtype=torch.long, device=self.device),
         }
