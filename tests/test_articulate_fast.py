@@ -129,8 +129,9 @@ def test_torso_chain_correction_closed_form_equals_stepwise():
     target = roma.random_rotmat(n, generator=g, dtype=torch.float64)  # any turn, up to half a turn
     for idx in ([0, 1, 2, 3, 4], [1, 3, 4]):
         ref = _spread(R, idx, target)
-        got = R.clone()
-        art._spread_fast(got, idx, target)
+        got = R.permute(2, 3, 1, 0).contiguous()  # components first: (3, 3, 5, n)
+        art._spread_fast(got, idx, target.permute(1, 2, 0))
+        got = got.permute(3, 2, 0, 1)
         assert (got - ref).abs().max() < 1e-12
         composite = got[:, idx[0]]
         for i in idx[1:]:

@@ -55,7 +55,8 @@ import torch
 from kama.bodies import SkinnedBody, load_body
 from kama.errors import InputError
 from kama.fit import Fit
-from kama.geometry import minimal_rotation, similarity_fit, swing_twist, weighted_kabsch
+from kama.geometry import (matmul_cf, matvec_cf, minimal_rotation, rotmat_to_rotvec_cf, rotvec_to_rotmat_cf, similarity_fit,
+                           swing_twist, weighted_kabsch)
 from kama.keypoints import get_keypoint_set, set_lineage
 from kama.rigmaps import HAND_NEIGHBOUR_WEIGHTS, HINGES, rig_map
 from kama.runtime import torch_threads
@@ -613,57 +614,63 @@ def _torso_delta_plan(body, keypoint_set, active, moved, device):
         if anc not in kept:
             return None
         Alpha[:, moved.index(anc)] += alpha[:, i]
-    return {"steps": steps, "Alpha": Alpha, "beta": beta[:, [pos[b] for b in moved]].contiguous(),
-            "e": e[[pos[b] for b in moved]], "h0": h0, "cols": torch.tensor([pos[b] for b in moved], dtype=torch.long, device=device)}
+    # in `_torso_keypoints`' component-first layout: e (3, 19, 1), beta (K, 3 * 19) over (y, m), h0 (3, 1)
+    cols = [pos[b] for b in moved]
+    return {"steps": steps, "Alpha": Alpha, "beta": beta[:, cols].permute(0, 2, 1).reshape(beta.shape[0], -1).contiguous(),
+            "e": e[cols].T.unsqueeze(-1).contiguous(), "h0": h0.view(3, 1),
+            "cols": torch.tensor(cols, dtype=torch.long, device=device)}
 
 
 def _torso_keypoints(dp, R0, R_all, B, terms):
-    """Keypoints (M B, K, 3) of the candidates from the articulation's, in closed form: with
-    the moved bones' frames (G, P) of the base pose and of each candidate, keypoint k moves by
-    sum over moved bones m of Alpha_km dP_m + dG_m beta_km. R0 (B, 3, 3) the root rotations,
-    R_all ((M + 1) B, 19, 3, 3) the moved bones' rotations, the base's first."""
-    N = R_all.shape[0]
+    """Keypoints of the candidates from the articulation's, in closed form, as (3, K, M B)
+    (components first, then keypoints, then (map, frame)): with the moved bones' frames (G, P)
+    of the base pose and of each candidate, keypoint k moves by sum over moved bones m of
+    Alpha_km dP_m + dG_m beta_km. R0 (3, 3, B) the root rotations, R_all (3, 3, 19, (M + 1) B)
+    the moved bones' rotations, the base's first. The layout (kama.geometry's component-first
+    one) makes the chain's products whole-batch multiply-adds and both sums over the moved
+    bones single matrix products, (K, 19) and (K, 3 * 19) against the frames."""
+    N = R_all.shape[-1]
     n = N // B
-    rep = lambda t: t.repeat(n, *([1] * (t.dim() - 1)))  # noqa: E731
+    rep = lambda t: t.repeat(*([1] * (t.dim() - 1)), n)  # noqa: E731
     if terms is not None and terms[0].shape[0] == 1:  # one shape for every frame
-        terms, one = None, (terms[0].index_select(1, dp["cols"]), terms[1][0].index_select(1, dp["cols"]), terms[2].expand(N, 3))
+        e = terms[0][0].index_select(0, dp["cols"]).T.unsqueeze(-1)  # (3, 19, 1)
+        beta = terms[1][0].index_select(1, dp["cols"]).permute(0, 2, 1).reshape(terms[1].shape[1], -1)
+        terms, h0 = None, terms[2].T  # (3, 1)
+    elif terms is None:
+        e, beta, h0 = dp["e"], dp["beta"], dp["h0"]
     else:
-        one = (dp["e"].unsqueeze(0), dp["beta"], dp["h0"].expand(N, 3))
-    if terms is None:
-        e, beta, h0 = one
-    else:
-        e = rep(terms[0].index_select(1, dp["cols"]))
-        beta = terms[1].index_select(2, dp["cols"])
-        h0 = rep(terms[2])
+        e = rep(terms[0].index_select(1, dp["cols"]).permute(2, 1, 0))  # (3, 19, N)
+        beta = terms[1].index_select(2, dp["cols"])  # (B, K, 19, 3)
+        h0 = rep(terms[2].T)
     G0 = rep(R0)
-    G = [None] * R_all.shape[1]
-    P = [None] * R_all.shape[1]
+    S = R_all.shape[2]
+    G = R_all.new_empty(3, 3, S, N)
+    P = R_all.new_empty(3, S, N)
     for i, _, q in dp["steps"]:
-        Gq, Pq = (G0, h0) if q < 0 else (G[q], P[q])
-        G[i] = Gq @ R_all[:, i]
-        P[i] = Pq + (Gq @ e[:, i].unsqueeze(-1)).squeeze(-1)
-    G = torch.stack(G, 1).view(n, B, -1, 3, 3)
-    P = torch.stack(P, 1).view(n, B, -1, 3)
-    dG = (G[1:] - G[:1]).flatten(0, 1)  # ((n - 1) B, 19, 3, 3)
-    dP = (P[1:] - P[:1]).flatten(0, 1)
-    delta = dp["Alpha"] @ dP
+        Gq, Pq = (G0, h0) if q < 0 else (G[:, :, q], P[:, q])
+        G[:, :, i] = matmul_cf(Gq, R_all[:, :, i])
+        P[:, i] = Pq + matvec_cf(Gq, e[:, i])
+    G = G.view(3, 3, S, n, B)
+    P = P.view(3, S, n, B)
+    dG = (G[:, :, :, 1:] - G[:, :, :, :1]).reshape(3, 3 * S, -1)  # (3, (y, m), (n - 1) B)
+    dP = (P[:, :, 1:] - P[:, :, :1]).reshape(3, S, -1)
+    delta = dp["Alpha"] @ dP  # (3, K, (n - 1) B)
     if terms is None:
-        S = dG.shape[1]
-        delta = delta + (dG.permute(0, 2, 1, 3).reshape(-1, 3, S * 3) @ beta.permute(1, 2, 0).reshape(S * 3, -1)).transpose(1, 2)
-    else:
-        delta = delta + torch.einsum("bsxy,bksy->bkx", dG, beta.repeat(n - 1, 1, 1, 1))
-    return delta
+        return delta + beta @ dG
+    return delta + torch.einsum("xyn,nky->xkn", dG, beta.repeat(n - 1, 1, 1, 1).transpose(2, 3).flatten(2))
 
 
-def _chain_fast(R: torch.Tensor, idx: list[int]) -> torch.Tensor:
-    out = R[:, idx[0]]
+def _chain_cf(R: torch.Tensor, idx: list[int]) -> torch.Tensor:
+    """The composite R[idx[0]] @ R[idx[1]] @ ... of bones of (3, 3, J, N) rotations: (3, 3, N)."""
+    out = R[:, :, idx[0]]
     for i in idx[1:]:
-        out = out @ R[:, i]
+        out = matmul_cf(out, R[:, :, i])
     return out
 
 
 def _spread_fast(R: torch.Tensor, idx: list[int], target: torch.Tensor) -> None:
-    """kama.torso._spread in place, in closed form. There bone i takes 1 / (n - i) of D_i, the
+    """kama.torso._spread in place, in closed form, on (3, 3, J, N) rotations and (3, 3, N)
+    targets (components first). There bone i takes 1 / (n - i) of D_i, the
     rotation the chain from it on still misses (applied before it). Taking m_i = D_i^(1/(n-i))
     leaves D_(i+1) = R_i^T D_i^((n-i-1)/(n-i)) R_i: a conjugate, so its rotation vector is R_i^T
     that of D_i^((n-i-1)/(n-i)), and u_i = log(D_i) / (n - i) follows u_(i+1) = R_i^T u_i from
@@ -671,40 +678,40 @@ def _spread_fast(R: torch.Tensor, idx: list[int], target: torch.Tensor) -> None:
     half turn). So one rotation log, n - 1 rotated vectors and one batched exponential replace
     a log and an exponential per bone; the corrected chain composes to `target` to rounding."""
     n = len(idx)
-    full = R[:, idx[-1]]
+    full = R[:, :, idx[-1]]
     for b in reversed(idx[:-1]):
-        full = R[:, b] @ full
-    u = [_rotmat_to_rotvec(target @ full.transpose(-1, -2)) / n]
+        full = matmul_cf(R[:, :, b], full)
+    u = [rotmat_to_rotvec_cf(matmul_cf(target, full.transpose(0, 1))) / n]
     for b in idx[:-1]:
-        u.append((R[:, b].transpose(-1, -2) @ u[-1].unsqueeze(-1)).squeeze(-1))
+        u.append(matvec_cf(R[:, :, b].transpose(0, 1), u[-1]))
     sel = torch.tensor(idx, dtype=torch.long, device=R.device)
-    R.index_copy_(1, sel, _rotvec_to_rotmat(torch.stack(u, 1)) @ R.index_select(1, sel))
+    R.index_copy_(2, sel, matmul_cf(rotvec_to_rotmat_cf(torch.stack(u, 1)), R.index_select(2, sel)))
 
 
 def _torso_candidates_fast(pose, tp, c):
-    """kama.torso.torso_candidates for every map at once, the maps stacked along the batch:
-    (M * B, 19, 3, 3), map-major (limbs whose keypoints were missing stay at rest), and the
-    moved bones' rotations in `pose` (B, 19, 3, 3)."""
+    """kama.torso.torso_candidates for every map at once, the maps stacked along the batch and
+    components first (kama.geometry's layout): (3, 3, 19, M * B), map-major (limbs whose
+    keypoints were missing stay at rest), and the moved bones' rotations in `pose`, (3, 3, 19, B)."""
     B = pose.shape[0]
     M, nb = tp["M"], tp["n_bones"]
-    R = _rotvec_to_rotmat(pose.index_select(1, tp["moved"]))  # (B, 19, 3, 3)
-    spine, neck = _chain_fast(R, tp["spine"]), _chain_fast(R, tp["neck"])
-    collars = [_chain_fast(R, idx) for idx in tp["collars"]]
-    feats = _rotmat_to_rotvec(torch.stack([spine, neck, *collars], 1)).reshape(B, -1)
-    f = torch.cat([feats, feats.new_ones(B, 1)], -1)
-    y = (f @ tp["W"]).reshape(B, M, nb, 3).transpose(0, 1).reshape(M * B, nb, 3)
-    rep = lambda t: t.repeat(M, *([1] * (t.dim() - 1)))  # noqa: E731
-    out = torch.cat([_rotvec_to_rotmat(y), rep(R[:, nb:])], 1)
+    R = rotvec_to_rotmat_cf(pose.index_select(1, tp["moved"]).permute(2, 1, 0))  # (3, 3, 19, B)
+    spine, neck = _chain_cf(R, tp["spine"]), _chain_cf(R, tp["neck"])
+    collars = [_chain_cf(R, idx) for idx in tp["collars"]]
+    feats = rotmat_to_rotvec_cf(torch.stack([spine, neck, *collars], 2))  # (3, 4, B)
+    f = torch.cat([feats.permute(2, 1, 0).reshape(B, -1), feats.new_ones(B, 1)], -1)
+    y = (f @ tp["W"]).view(B, M, nb, 3).permute(3, 2, 1, 0).reshape(3, nb, M * B)
+    rep = lambda t: t.repeat(*([1] * (t.dim() - 1)), M)  # noqa: E731
+    out = torch.cat([rotvec_to_rotmat_cf(y), rep(R[:, :, nb:])], 2)
     _spread_fast(out, tp["spine"], rep(spine))
     _spread_fast(out, tp["neck"], rep(neck))
     for (collar, kept_idx) in zip(tp["collars"], tp["arm_kept"]):
-        out[:, kept_idx[-1]] = _chain_fast(out, collar).transpose(-1, -2) @ rep(_chain_fast(R, kept_idx))
+        out[:, :, kept_idx[-1]] = matmul_cf(_chain_cf(out, collar).transpose(0, 1), rep(_chain_cf(R, kept_idx)))
     for p, ch in tp["hips"]:
-        out[:, ch] = out[:, p].transpose(-1, -2) @ rep(R[:, p] @ R[:, ch])
-    eye = torch.eye(3, dtype=out.dtype, device=out.device)
+        out[:, :, ch] = matmul_cf(out[:, :, p].transpose(0, 1), rep(matmul_cf(R[:, :, p], R[:, :, ch])))
+    eye = torch.eye(3, dtype=out.dtype, device=out.device).view(3, 3, 1)
     for i, k, ch in tp["rest_limbs"]:
         undetermined = rep(~((c[:, k] > 0) & (c[:, ch] > 0)))
-        out[:, i] = torch.where(undetermined[:, None, None], eye, out[:, i])
+        out[:, :, i] = torch.where(undetermined, eye, out[:, :, i])
     return out, R
 
 
@@ -721,14 +728,15 @@ def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, par
         uniq, inverse = torch.unique(shape, dim=0, return_inverse=True)
         terms_b = tuple(t[inverse] for t in body.reduced_shape_terms(active, uniq, keypoint_set))
     terms = None if terms_b is None else terms_b if terms_b[0].shape[0] == 1 else tuple(rep(t) for t in terms_b)
-    R_m, R_moved = _torso_candidates_fast(pose, tp, c)  # (M B, 19, 3, 3), (B, 19, 3, 3)
+    R_m, R_moved = _torso_candidates_fast(pose, tp, c)  # (3, 3, 19, M B), (3, 3, 19, B)
+    as_batch_first = lambda R: R.permute(3, 2, 0, 1)  # noqa: E731  (N, 19, 3, 3) for the body model
     dp = tp["delta"]
     if dp is None or model_kp is None:
-        R = rep(_rotvec_to_rotmat(pose[:, active])).index_copy(1, tp["pos"], R_m)
+        R = rep(_rotvec_to_rotmat(pose[:, active])).index_copy(1, tp["pos"], as_batch_first(R_m))
         model_kp = body.reduced_keypoints(active, R, keypoint_set, terms=terms)
     else:
-        R0 = _rotvec_to_rotmat(pose[:, 0])
-        model_kp = rep(model_kp) + _torso_keypoints(dp, R0, torch.cat([R_moved, R_m]), B, terms_b)
+        R0 = rotvec_to_rotmat_cf(pose[:, 0].T)
+        model_kp = rep(model_kp) + _torso_keypoints(dp, R0, torch.cat([R_moved, R_m], -1), B, terms_b).permute(2, 1, 0)
         # a limb whose keypoints were missing stays at rest: its global rotation then changes
         # with the re-split, and so do those of the bones below it: the whole model there
         odd = torch.zeros(B, dtype=torch.bool, device=pose.device)
@@ -737,7 +745,7 @@ def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, par
         rows = torch.nonzero(odd).squeeze(1)
         if len(rows):
             rows_m = (rows.unsqueeze(0) + B * torch.arange(M, device=pose.device).unsqueeze(1)).reshape(-1)
-            R = rep(_rotvec_to_rotmat(pose[rows][:, active])).index_copy(1, tp["pos"], R_m[rows_m])
+            R = rep(_rotvec_to_rotmat(pose[rows][:, active])).index_copy(1, tp["pos"], as_batch_first(R_m[..., rows_m]))
             sub_terms = terms_b if terms_b is None or terms_b[0].shape[0] == 1 else tuple(t[rows_m] for t in terms)
             model_kp[rows_m] = body.reduced_keypoints(active, R, keypoint_set, terms=sub_terms)
     xs, cs = rep(x), rep(c)
@@ -756,8 +764,8 @@ def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, par
     if len(rows) == 0:
         return [pose, scale, trans, fitted]
     new_pose = pose.clone()
-    chosen = R_m.view(M, B, *R_m.shape[1:])[best[rows] - 1, rows]
-    new_pose[rows[:, None], tp["moved"]] = _rotmat_to_rotvec(chosen)
+    chosen = R_m[..., (best[rows] - 1) * B + rows]  # (3, 3, 19, n)
+    new_pose[rows[:, None], tp["moved"]] = rotmat_to_rotvec_cf(chosen).permute(2, 1, 0)
     return [new_pose, scale, trans, fitted]
 
 

@@ -182,3 +182,81 @@ def swing_twist_angles(rotvec: torch.Tensor) -> torch.Tensor:
     n = torch.sqrt(torch.clamp(sx * sx + sy * sy, min=1e-24))
     factor = 2.0 * torch.atan2(n, s) / n
     return torch.stack([factor * sx, factor * sy, twist], dim=-1)
+
+
+# ---------------------------------------------------------------- component-first rotations
+# Many tiny 3x3 products (thousands of frames times a few bones) are slow through torch.bmm,
+# which pays a per-matrix cost, and through elementwise forms on (..., 3, 3) tensors, whose
+# innermost axes have length 3. With the components first, a batch of rotations shaped
+# (3, 3, *batch) (R[i, j] the (i, j) entry of every rotation, the batch contiguous), a product
+# is three broadcast multiply-adds over whole batch vectors (several times faster on a CPU
+# core), a transpose is a free view (R.transpose(0, 1)) and a bone of a (3, 3, J, N) stack is
+# a (3, 3, N) view. Vectors are (3, *batch) alike. The functions below keep that layout.
+
+
+def matmul_cf(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(3, 3, *batch) @ (3, 3, *batch) -> (3, 3, *batch), the batches broadcast."""
+    out = a[:, 0:1] * b[0:1]
+    out = torch.addcmul(out, a[:, 1:2], b[1:2])
+    return torch.addcmul(out, a[:, 2:3], b[2:3])
+
+
+def matvec_cf(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """(3, 3, *batch) @ (3, *batch) -> (3, *batch), the batches broadcast."""
+    out = a[:, 0] * v[0:1]
+    out = torch.addcmul(out, a[:, 1], v[1:2])
+    return torch.addcmul(out, a[:, 2], v[2:3])
+
+
+_CF_CONSTS: dict = {}
+
+
+def _cf_consts(dtype, device):
+    """(hat (9, 3): [w]x flattened = hat @ w, vee (3, 9): the axial vector of (R - R^T) / 2 =
+    vee @ R flattened, eye (9, 1))."""
+    key = (dtype, str(device))
+    if key not in _CF_CONSTS:
+        hat = torch.zeros(9, 3, dtype=torch.float64)
+        for (r, c, k, s) in ((2, 1, 0, 1.0), (1, 2, 0, -1.0), (0, 2, 1, 1.0), (2, 0, 1, -1.0), (1, 0, 2, 1.0), (0, 1, 2, -1.0)):
+            hat[3 * r + c, k] = s
+        cast = dict(dtype=dtype, device=device)
+        _CF_CONSTS[key] = (hat.to(**cast), (0.5 * hat.T).to(**cast), torch.eye(3, **cast).reshape(9, 1))
+    return _CF_CONSTS[key]
+
+
+def rotvec_to_rotmat_cf(w: torch.Tensor) -> torch.Tensor:
+    """(3, *batch) rotation vectors -> (3, 3, *batch) rotations (Rodrigues):
+    R = (1 - b |w|^2) I + a [w]x + b w w^T, a = sin t / t, b = (1 - cos t) / t^2 (t = |w|), by
+    their series near zero."""
+    hat, _, eye = _cf_consts(w.dtype, w.device)
+    batch = w.shape[1:]
+    w = w.reshape(3, -1)
+    t2 = (w * w).sum(0)
+    small = t2 < 1e-6
+    t = t2.clamp_min(1e-12).sqrt()
+    a = torch.where(small, 1.0 - t2 / 6.0, torch.sin(t) / t)
+    b = torch.where(small, 0.5 - t2 / 24.0, (1.0 - torch.cos(t)) / t2.clamp_min(1e-12))
+    R = ((b * w).unsqueeze(1) * w.unsqueeze(0)).reshape(9, -1)
+    R = torch.addmm(R, hat, a * w)
+    R = torch.addcmul(R, eye, 1.0 - b * t2)
+    return R.view(3, 3, *batch)
+
+
+def rotmat_to_rotvec_cf(R: torch.Tensor) -> torch.Tensor:
+    """(3, 3, *batch) rotations -> (3, *batch) rotation vectors, angle in [0, pi]: the angle is
+    atan2(|axial part|, (trace - 1) / 2); near a half turn, where the axial part vanishes,
+    those rotations take roma's quaternion route (rare)."""
+    _, vee, _ = _cf_consts(R.dtype, R.device)
+    batch = R.shape[2:]
+    flat = R.reshape(9, -1)
+    s = vee @ flat  # sin(angle) * axis
+    c = (flat[0] + flat[4] + flat[8] - 1.0) * 0.5
+    n = (s * s).sum(0).sqrt()
+    angle = torch.atan2(n, c)
+    factor = torch.where(n > 1e-7, angle / n.clamp_min(1e-30), 1.0 + n * n / 6.0)
+    rv = s * factor
+    near_pi = c < -0.9
+    if near_pi.any():
+        cols = near_pi.nonzero().squeeze(1)
+        rv[:, cols] = roma.rotmat_to_rotvec(flat[:, cols].T.reshape(-1, 3, 3)).T
+    return rv.view(3, *batch)
