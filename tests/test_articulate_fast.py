@@ -7,7 +7,7 @@ import roma
 import torch
 
 import kama
-from kama.geometry import minimal_rotation, weighted_kabsch
+from kama.geometry import minimal_rotation, minimal_rotation_cf, unitquat_to_rotmat_cf, weighted_kabsch
 from kama.synth import random_global, random_pose, random_shape
 
 art = importlib.import_module("kama.articulate")
@@ -72,10 +72,21 @@ def test_horn_kabsch_equals_svd_kabsch(dtype, tol):
     w[60:80, 2:] = 0.0  # two weighted points: no rotation
     src[80:100] = src[80:100, :1] * torch.arange(6, dtype=dtype).view(1, 6, 1)  # collinear
     R1, ok1 = weighted_kabsch(src, tgt, w)
-    R2, ok2 = art._kabsch(src, tgt, w)
+    # components first, one point set per frame: (3, 1, 6, n) and weights (1, 6, n)
+    R2, ok2 = art._kabsch(src.permute(2, 1, 0).unsqueeze(1), tgt.permute(2, 1, 0).unsqueeze(1), w.T.unsqueeze(0))
+    R2, ok2 = R2[:, :, 0].permute(2, 0, 1), ok2[0]
     assert torch.equal(ok1, ok2) and not ok1[60:100].any() and ok1[:60].all()
     assert (R1 - R2)[ok1].abs().max() < tol
     assert torch.allclose(torch.linalg.det(R2), torch.ones(n, dtype=dtype), atol=10 * tol)
+    # one source for every frame (the walk's rest neighbourhoods), two sets per frame
+    src1 = src[100:102]  # (2, 6, 3)
+    tgt2 = tgt[100:400].reshape(150, 2, 6, 3)
+    w2 = w[100:400].reshape(150, 2, 6)
+    R3, ok3 = weighted_kabsch(src1.expand(150, 2, 6, 3), tgt2, w2)
+    R4, ok4 = art._kabsch(src1.permute(2, 0, 1).unsqueeze(-1), tgt2.permute(3, 1, 2, 0), w2.permute(1, 2, 0))
+    R4, ok4 = R4.permute(3, 2, 0, 1), ok4.T
+    assert torch.equal(ok3, ok4) and ok3.all()
+    assert (R3 - R4).abs().max() < tol
 
 
 @pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-12), (torch.float32, 2e-6)])
@@ -91,7 +102,12 @@ def test_rotation_maps_equal_roma(dtype, tol):
     a, b = torch.randn(500, 3, generator=g, dtype=dtype), torch.randn(500, 3, generator=g, dtype=dtype)
     b[:5] = -a[:5]  # anti-parallel
     a[5] = 0.0  # zero length
-    assert (art._minimal_rotation(a, b) - minimal_rotation(a, b)).abs().max() < tol
+    # near a half turn the rotation is ill-conditioned: rounding grows as 1 / (1 + cos)
+    cos = (a * b).sum(-1) / (a.norm(dim=-1) * b.norm(dim=-1)).clamp_min(1e-12)
+    err = (minimal_rotation_cf(a.T, b.T).permute(2, 0, 1) - minimal_rotation(a, b)).abs().amax((1, 2))
+    assert (err <= tol / (1.0 + cos).clamp_min(1e-3)).all()
+    q = roma.random_unitquat(100, generator=g, dtype=dtype)
+    assert (unitquat_to_rotmat_cf(q.T).permute(2, 0, 1) - roma.unitquat_to_rotmat(q)).abs().max() < tol
 
 
 def both_torsos(monkeypatch, *args, **kwargs):

@@ -49,14 +49,13 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-import roma
 import torch
 
 from kama.bodies import SkinnedBody, load_body
 from kama.errors import InputError
 from kama.fit import Fit
-from kama.geometry import (matmul_cf, matvec_cf, minimal_rotation, rotmat_to_rotvec_cf, rotvec_to_rotmat_cf, similarity_fit,
-                           swing_twist, weighted_kabsch)
+from kama.geometry import (matmul_cf, matvec_cf, minimal_rotation, minimal_rotation_cf, norm_cf, rotmat_to_rotvec_cf,
+                           rotvec_to_rotmat_cf, similarity_fit, swing_twist, unitquat_to_rotmat_cf, weighted_kabsch)
 from kama.keypoints import get_keypoint_set, set_lineage
 from kama.rigmaps import HAND_NEIGHBOUR_WEIGHTS, HINGES, rig_map
 from kama.runtime import torch_threads
@@ -864,16 +863,16 @@ def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode, rest, 
     variants, take the general one (`_walk`), which the fused walk reproduces."""
     src = plan.drive_index(x.device, x.dtype)[0]
     if _FAST_WALK and mode in ("hinge", "top-down"):
-        L_src, L_clav, redo = _walk_fast(plan, x, c, valid, mode, rest, bend)
+        L_src, L_clav, redo = _walk_fast(plan, x, c, valid, mode, rest, bend)  # components first
         if redo is not None:
             sub = rest if rest.shape[0] == 1 else rest[redo]
             L_sub, clav_sub = _walk(plan, x[redo], c[redo], valid[redo], mode, sub, bend)
-            L_src[redo] = L_sub[:, src]
+            L_src[..., redo] = _cf(L_sub[:, src])
             if bend:
-                L_clav[redo] = clav_sub
+                L_clav[..., redo] = _cf(clav_sub)
     else:
         L, L_clav = _walk(plan, x, c, valid, mode, rest, bend)
-        L_src = L[:, src]
+        L_src, L_clav = _cf(L[:, src]), None if L_clav is None else _cf(L_clav)
     return _finish(body, plan, keypoint_set, x, c, valid, L_src, rest, terms, L_clav, active)
 
 
@@ -894,6 +893,7 @@ def _walk(plan: _Plan, x, c, valid, mode, rest, bend=False):
     G_raw = G_final.clone()  # raw estimates (twist="local")
     L = eye.repeat(B, K + 1, 1, 1)  # local rotations
     L_clav = eye.repeat(B, len(plan.clavicles), 1, 1) if bend else None
+    xp_cf, vp_cf, rest_cf = _cf(xp), _cf(vp), _cf(rest)  # for the helpers shared with `_walk_fast`
 
     for lev in _levels(plan, K):
         if len(lev.one_k):
@@ -903,11 +903,12 @@ def _walk(plan: _Plan, x, c, valid, mode, rest, bend=False):
             one_mode = "top-down" if mode == "hinge" else mode
             Gp = G_final[:, p]
             if bend and len(lev.clav_pos):
-                Gp, R_c = _collar_turn(lev, Gp, rest, xp, vp, k, p)
+                Gp, R_c = (_bf(r) for r in _collar_turn(lev, _cf(Gp), rest_cf, xp_cf, vp_cf, k, p))
                 L_clav[:, lev.clav_slot.to(device)] = R_c
             R_loc, G, G_r = _one_child(one_mode, v_rest, xp[:, ch] - xp[:, k], ok, Gp, G_raw[:, p])
             if mode == "hinge" and len(lev.hinge_pos):
-                R_loc, G = _hinge_twist(lev, R_loc, G, Gp, v_rest, xp, vp, k, ch, device, dtype, rest)
+                R_loc, G = (_bf(r) for r in _hinge_twist(lev, _cf(R_loc), _cf(G), _cf(Gp), _cf(v_rest), xp_cf, vp_cf, k, ch,
+                                                         device, dtype, rest_cf))
                 G_r = G
             G_final[:, k], G_raw[:, k], L[:, k] = G, G_r, R_loc
         if len(lev.multi_k):
@@ -919,7 +920,7 @@ def _walk(plan: _Plan, x, c, valid, mode, rest, bend=False):
             if bend and plan.pelvis is not None and PELVIS_TILT_SHARE != 1.0 and plan.pelvis[0] in lev.multi_k.tolist():
                 i = lev.multi_k.tolist().index(plan.pelvis[0])
                 theta = theta.clone()
-                theta[:, i] = _pelvis_tilt(theta[:, i], rest, plan.pelvis)
+                theta[:, i] = _pelvis_tilt(theta[:, i].permute(1, 2, 0), rest_cf, plan.pelvis).permute(2, 0, 1)
             G, G_r = theta, theta
             if not rank_ok.all():
                 # where the neighbourhood does not fix a rotation: one-child rule on the mean child
@@ -950,39 +951,42 @@ def _neighbour_scale(plan: _Plan, nbr, k, K, device, dtype, bend: bool = True):
 
 
 def _pelvis_tilt(G, rest, pelvis):
-    """The pelvis rotation G (B, 3, 3) with only PELVIS_TILT_SHARE of its twist about the rest
-    hip axis a (its forward/backward tilt); the spine, whose rotation is the thorax's relative
-    to the pelvis, takes up the rest. The twist angle is 2 atan2(2 s.a, 1 + tr G), s the axial
-    vector of (G - G^T) / 2 (from the quaternion: q_v.a / q_w = 2 s.a / (1 + tr))."""
+    """The pelvis rotations G (3, 3, B) with only PELVIS_TILT_SHARE of their twist about the
+    rest hip axis a (their forward/backward tilt); the spine, whose rotation is the thorax's
+    relative to the pelvis, takes up the rest. The twist angle is 2 atan2(2 s.a, 1 + tr G), s
+    the axial vector of (G - G^T) / 2 (from the quaternion: q_v.a / q_w = 2 s.a / (1 + tr)).
+    rest (3, K + 1, Bs), components first as G."""
     _, r, l = pelvis
     a = rest[:, l] - rest[:, r]
-    a = (a / a.norm(dim=-1, keepdim=True)).expand(G.shape[0], 3)
-    _, vee, tr, _ = _consts(G.dtype, G.device)
-    flat = G.flatten(-2)
-    phi = 2.0 * torch.atan2(2.0 * ((flat @ vee) * a).sum(-1), 1.0 + (flat @ tr).squeeze(-1))
-    return G @ _rotvec_to_rotmat(((PELVIS_TILT_SHARE - 1.0) * phi).unsqueeze(-1) * a)
+    a = a / norm_cf(a, keepdim=True)
+    s = 0.5 * torch.stack([G[2, 1] - G[1, 2], G[0, 2] - G[2, 0], G[1, 0] - G[0, 1]])
+    phi = 2.0 * torch.atan2(2.0 * (s * a).sum(0), 1.0 + G[0, 0] + G[1, 1] + G[2, 2])
+    return matmul_cf(G, rotvec_to_rotmat_cf((PELVIS_TILT_SHARE - 1.0) * phi * a))
+
 
 
 def _collar_turn(lev, Gp, rest, xp, vp, k, p):
     """The shoulders' parent frames turned by their collar bones (torso="bend"): the collar
     takes CLAVICLE_SHARE of the minimal rotation, in the thorax frame (the neck keypoint's), of
     the rest neck-to-shoulder direction onto the observed one, so the upper arm then starts
-    where the observed shoulder is. Returns Gp with those frames and the turns (B, nc, 3, 3)."""
-    B = Gp.shape[0]
+    where the observed shoulder is. Components first (`_walk_fast`'s layout): Gp (3, 3, n, B),
+    rest (3, K + 1, Bs), xp (3, K + 1, B), vp (K + 1, B). Returns Gp with those frames and the
+    turns (3, 3, nc, B)."""
     pos = lev.clav_pos.to(Gp.device)
     ks, ns = k[pos], p[pos]
     Gn = _take(Gp, pos)
-    v_rest = (_take(rest, ks) - _take(rest, ns)).expand(B, -1, 3)
-    v_obs = (Gn.transpose(-1, -2) @ (_take(xp, ks) - _take(xp, ns)).unsqueeze(-1)).squeeze(-1)
-    R = _minimal_rotation(v_rest, v_obs)
+    v_rest = _take(rest, ks) - _take(rest, ns)
+    v_obs = matvec_cf(Gn.transpose(0, 1), _take(xp, ks) - _take(xp, ns))
+    R = minimal_rotation_cf(v_rest, v_obs)
     if CLAVICLE_SHARE != 1.0:
-        R = _rotvec_to_rotmat(CLAVICLE_SHARE * _rotmat_to_rotvec(R))
-    ok = (_take(vp, ks) & _take(vp, ns))[..., None, None]
-    R = torch.where(ok, R, torch.eye(3, dtype=R.dtype, device=R.device))
-    G_h = Gn @ R
-    if len(pos) == Gp.shape[1]:
+        R = rotvec_to_rotmat_cf(CLAVICLE_SHARE * rotmat_to_rotvec_cf(R))
+    ok = _take(vp, ks) & _take(vp, ns)
+    R = torch.where(ok, R, _eye_cf(R))
+    G_h = matmul_cf(Gn, R)
+    if len(pos) == Gp.shape[2]:
         return G_h, R
-    return Gp.index_copy(1, pos, G_h), R
+    return Gp.index_copy(2, pos, G_h), R
+
 
 
 def _walk_fast(plan: _Plan, x, c, valid, mode, rest, bend=False):
@@ -990,59 +994,64 @@ def _walk_fast(plan: _Plan, x, c, valid, mode, rest, bend=False):
     Kabsch fit of its own neighbourhood and depends on no other estimate, so all of them are
     computed in one batched call up front; only the one-child keypoints (the limbs) follow the
     tree, one batched step per depth. Returns the local rotations of the driving keypoints
-    (B, n, 3, 3), the collar bones' with `bend` (else None) and the frames (index tensor, or None) where a neighbourhood did not fix a
-    rotation, which `_walk` redoes with its fallback."""
+    (3, 3, n, B), the collar bones' (3, 3, nc, B) with `bend` (else None) and the frames (index
+    tensor, or None) where a neighbourhood did not fix a rotation, which `_walk` redoes with
+    its fallback.
+
+    Everything here is components first, frames last (kama.geometry's layout: points
+    (3, K + 1, B), rotations (3, 3, K + 1, B), slot K the padding): the walk is a chain of
+    3x3 products and rotation maps over all frames at once, which that layout turns into
+    multiply-adds over whole frame vectors, and a keypoint's rows are a contiguous slice."""
     B, K = c.shape
     dtype, device = x.dtype, x.device
     fp = _fast_plan(plan, K, device)
-    xp = torch.cat([x, x.new_zeros(B, 1, 3)], 1)
-    cp = torch.cat([c, c.new_zeros(B, 1)], 1)
-    vp = torch.cat([valid, valid.new_zeros(B, 1)], 1)
+    xp = x.new_zeros(3, K + 1, B)
+    xp[:, :K] = x.permute(2, 1, 0)
+    cp = torch.cat([c.T, c.new_zeros(1, B)])
+    vp = torch.cat([valid.T, valid.new_zeros(1, B)])
     rest = rest.to(device=device, dtype=dtype)
-    rest = torch.cat([rest, rest.new_zeros(rest.shape[0], 1, 3)], 1)
+    rest = torch.cat([rest, rest.new_zeros(rest.shape[0], 1, 3)], 1).permute(2, 1, 0)  # (3, K + 1, Bs)
     nbr = fp["multi_nbr"]
-    kabsch = _kabsch if B * nbr.shape[0] >= _KABSCH_MIN_BATCH else weighted_kabsch
     source = _take(rest, nbr)
     source = source - source.mean(-2, keepdim=True)  # near its centroid: float32 sums keep their digits
-    w_nbr = _take(cp, nbr)
     key = ("neighbour_scale", dtype, bend)
     if key not in fp:
-        fp[key] = _neighbour_scale(plan, nbr, fp["multi_k"], K, device, dtype, bend)
-    w_nbr = w_nbr * fp[key]
-    theta, rank_ok = kabsch(source, _take(xp, nbr), w_nbr)  # source broadcasts over frames
-    G = torch.eye(3, dtype=dtype, device=device).repeat(B, K + 1, 1, 1)
+        fp[key] = _neighbour_scale(plan, nbr, fp["multi_k"], K, device, dtype, bend).unsqueeze(-1)
+    w_nbr = _take(cp, nbr) * fp[key]
+    theta, rank_ok = _kabsch(source, _take(xp, nbr), w_nbr)  # (3, 3, n, B); source broadcasts over frames
+    G = _eye_cf(theta).repeat(1, 1, K + 1, B)
     if bend and plan.pelvis is not None and PELVIS_TILT_SHARE != 1.0:
         i = fp["multi_k"].tolist().index(plan.pelvis[0])
         theta = theta.clone()
-        theta[:, i] = _pelvis_tilt(theta[:, i], rest, plan.pelvis)
-    G.index_copy_(1, fp["multi_k"], theta)
-    L_clav = torch.eye(3, dtype=dtype, device=device).repeat(B, len(plan.clavicles), 1, 1) if bend else None
+        theta[:, :, i] = _pelvis_tilt(theta[:, :, i], rest, plan.pelvis)
+    G.index_copy_(2, fp["multi_k"], theta)
+    L_clav = _eye_cf(G).repeat(1, 1, len(plan.clavicles), B) if bend else None
     L_shoulder = L_clav.clone() if bend else None  # the shoulders' rotations relative to their collars
     for lev, (k, ch, p) in zip(fp["levels"], fp["one"]):
         Gp = _take(G, p)
         if bend and len(lev.clav_pos):
             Gp, R_c = _collar_turn(lev, Gp, rest, xp, vp, k, p)
-            L_clav.index_copy_(1, lev.clav_slot.to(device), R_c)
-        v_rest = (_take(rest, ch) - _take(rest, k)).expand(B, -1, 3)
-        v_obs = (Gp.transpose(-1, -2) @ (_take(xp, ch) - _take(xp, k)).unsqueeze(-1)).squeeze(-1)
-        R_loc = _minimal_rotation(v_rest, v_obs)
-        ok = (_take(vp, k) & _take(vp, ch))[..., None, None]
-        R_loc = torch.where(ok, R_loc, torch.eye(3, dtype=dtype, device=device))
+            L_clav.index_copy_(2, lev.clav_slot.to(device), R_c)
+        v_rest = _take(rest, ch) - _take(rest, k)
+        v_obs = matvec_cf(Gp.transpose(0, 1), _take(xp, ch) - _take(xp, k))
+        R_loc = minimal_rotation_cf(v_rest, v_obs)
+        R_loc = torch.where(_take(vp, k) & _take(vp, ch), R_loc, _eye_cf(R_loc))
         if mode == "hinge" and len(lev.hinge_pos):
-            R_loc, Gk = _hinge_twist(lev, R_loc, Gp @ R_loc, Gp, v_rest, xp, vp, k, ch, device, dtype, rest)
+            R_loc, Gk = _hinge_twist(lev, R_loc, matmul_cf(Gp, R_loc), Gp, v_rest, xp, vp, k, ch, device, dtype, rest)
         else:
-            Gk = Gp @ R_loc
+            Gk = matmul_cf(Gp, R_loc)
         if bend and len(lev.clav_pos):
-            L_shoulder.index_copy_(1, lev.clav_slot.to(device), _take(R_loc, lev.clav_pos.to(device)))
-        G.index_copy_(1, k, Gk)
-    L_src = _take(G, fp["src_parent"]).transpose(-1, -2) @ _take(G, fp["src"])
+            L_shoulder.index_copy_(2, lev.clav_slot.to(device), _take(R_loc, lev.clav_pos.to(device)))
+        G.index_copy_(2, k, Gk)
+    L_src = matmul_cf(_take(G, fp["src_parent"]).transpose(0, 1), _take(G, fp["src"]))
     if bend:  # a shoulder's parent frame is the thorax turned by its collar bone
-        L_src = L_src.index_copy(1, fp["clav_src"], L_shoulder)
+        L_src = L_src.index_copy(2, fp["clav_src"], L_shoulder)
     if fp["src_leaf"] is not None:  # keypoints without children keep no rotation of their own
-        L_src = torch.where(fp["src_leaf"], torch.eye(3, dtype=dtype, device=device), L_src)
+        L_src = torch.where(fp["src_leaf"], _eye_cf(L_src), L_src)
     L_src = _take(L_src, fp["src_row"])
-    redo = None if bool(rank_ok.all()) else torch.nonzero(~rank_ok.all(1)).squeeze(1)
+    redo = None if bool(rank_ok.all()) else torch.nonzero(~rank_ok.all(0)).squeeze(1)
     return L_src, L_clav, redo
+
 
 
 def _fast_plan(plan: _Plan, K: int, device) -> dict:
@@ -1064,15 +1073,17 @@ def _fast_plan(plan: _Plan, K: int, device) -> dict:
             "src_row": src_row,
             "clav_src": torch.tensor([src.tolist().index(k) for k in plan.clavicles], dtype=torch.long, device=device),
             "src_parent": parent.to(device)[src],
-            "src_leaf": leaf[:, None, None].to(device) if leaf.any() else None,
+            "src_leaf": leaf[:, None].to(device) if leaf.any() else None,
         }
     return cache[key]
 
 
 def _take(t: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """t[:, index] for an index tensor of any shape (index_select: several times cheaper than
-    advanced indexing for the small index lists of the walk)."""
-    return t.index_select(1, index.reshape(-1)).view(t.shape[0], *index.shape, *t.shape[2:])
+    """t at an index tensor of any shape along its keypoint (or bone) axis, the second to last
+    in the component-first layout ((3, K, B) points, (3, 3, K, B) rotations, (K, B) weights and
+    masks): index_select, several times cheaper than advanced indexing for the small index
+    lists of the walk."""
+    return t.index_select(-2, index.reshape(-1)).view(*t.shape[:-2], *index.shape, t.shape[-1])
 
 
 def _finish_plan(plan: _Plan, device, dtype, bend: bool = False, active: tuple | None = None) -> dict:
@@ -1120,30 +1131,31 @@ def _pad_columns(index: torch.Tensor, fill: int, width: int) -> torch.Tensor:
 
 
 def _finish(body, plan: _Plan, keypoint_set, x, c, valid, L_src, rest, terms, L_clav=None, active=None):
-    """Local rotations of the driving keypoints (B, n, 3, 3) -> pose, scale, translation,
-    fitted keypoints and the refused frames."""
+    """Local rotations of the driving keypoints (3, 3, n, B), components first as `_walk_fast`
+    leaves them (and the collar bones' (3, 3, nc, B)) -> pose, scale, translation, fitted
+    keypoints and the refused frames."""
     B, K = c.shape
     dtype, device = x.dtype, x.device
     # local rotations -> body bones; only the driven bones rotate, so the body's keypoints come
     # from its reduced model over those bones (exact, see SkinnedBody.reduced_keypoints)
     bend = L_clav is not None
     _, bones, frac = plan.drive_index(device, dtype, bend)
-    rv = _rotmat_to_rotvec(L_src)  # (B, n, 3)
+    rv = rotmat_to_rotvec_cf(L_src)  # (3, n, B)
     pose = torch.zeros(B, body.num_joints, 3, dtype=dtype, device=device)
-    pose[:, bones] = frac.unsqueeze(-1) * rv
+    pose[:, bones] = (frac.unsqueeze(-1) * rv).permute(2, 1, 0)
     if bend:
-        pose[:, list(plan.clavicles.values())] = _rotmat_to_rotvec(L_clav)
+        pose[:, list(plan.clavicles.values())] = rotmat_to_rotvec_cf(L_clav).permute(2, 1, 0)
     # the active bones' rotations: a bone given its keypoint's whole rotation takes the matrix
     # itself, a fraction of one (spine, neck) the exponential of that fraction (one per keypoint
     # and fraction, shared by the bones that split it)
     if active is None:  # the bones of the reduced model (`terms` are over them); extra ones stay at rest
         active = plan.active_bend if bend else plan.active
     fin = _finish_plan(plan, device, dtype, bend, tuple(active))
-    parts = [L_src, torch.eye(3, dtype=dtype, device=device).expand(B, 1, 3, 3)] + ([L_clav] if bend else [])
+    parts = [L_src, _eye_cf(L_src).expand(3, 3, 1, B)] + ([L_clav] if bend else [])
     if len(fin["part_rows"]):
-        parts.append(_rotvec_to_rotmat(fin["part_frac"] * _take(rv, fin["part_rows"])))
-    R_act = _take(torch.cat(parts, 1), fin["active_slot"])
-    model_kp = body.reduced_keypoints(active, R_act, keypoint_set, terms=terms)
+        parts.append(rotvec_to_rotmat_cf(fin["part_frac"] * _take(rv, fin["part_rows"])))
+    R_act = _take(torch.cat(parts, 2), fin["active_slot"])
+    model_kp = body.reduced_keypoints(active, _bf(R_act), keypoint_set, terms=terms)
     scale, trans = similarity_fit(model_kp, x, c)
     problems = _frame_problems(x, valid, scale)
     if problems:
@@ -1161,10 +1173,7 @@ def _finish(body, plan: _Plan, keypoint_set, x, c, valid, L_src, rest, terms, L_
     return pose, scale, trans, fitted, model_kp, problems
 
 
-#: the fused walk uses its Kabsch (`_kabsch`) from this many neighbourhoods per call, below it
-#: roma's SVD; 0: always, since at a handful of matrices the SVD route's LAPACK determinant
-#: measured 20-40 ms per call with 2 torch threads on a loaded machine (0.3 ms for `_kabsch`)
-_KABSCH_MIN_BATCH = 0
+
 #: below this many frames a CPU articulation runs on one torch thread (kama.refine does the
 #: same): its tensors are too small for intra-op threads, which then only wait on each other
 SMALL_BATCH = 64
@@ -1177,108 +1186,76 @@ _FAST_TORSO = True
 # ---------------------------------------------------------------- fused rotation math
 # The batched paths below replace generic library calls whose cost at thousands of frames is
 # dominated by many small kernels (roma's rotation-vector maps, the 3x3 SVD); each is exact
-# (the same rotation to float rounding) and tested against the generic form.
-
-_HAT = torch.zeros(3, 9, dtype=torch.float64)  # w @ _HAT = [w]x, flattened row-major
-for _i, (_r, _c, _s) in enumerate(((2, 1, 1.0), (1, 2, -1.0), (0, 2, 1.0), (2, 0, -1.0), (1, 0, 1.0), (0, 1, -1.0))):
-    _HAT[_i // 2, 3 * _r + _c] = _s
-_VEE = 0.5 * _HAT.T  # R.flatten @ _VEE = the axial vector of (R - R^T) / 2
-_TRACE = torch.eye(3, dtype=torch.float64).reshape(9, 1)
-_CONSTS: dict = {}
+# (the same rotation to float rounding) and tested against the generic form. The fused walk
+# and the torso maps run components first (kama.geometry's `*_cf` layout, see there); the
+# helpers below convert at the edges.
 
 
-def _consts(dtype, device):
-    key = (dtype, str(device))
-    if key not in _CONSTS:
-        cast = dict(dtype=dtype, device=device)
-        _CONSTS[key] = (_HAT.to(**cast), _VEE.to(**cast), _TRACE.to(**cast), torch.eye(3, **cast).reshape(9))
-    return _CONSTS[key]
+def _cf(t: torch.Tensor) -> torch.Tensor:
+    """(B, n, *components) -> (*components, n, B) (a view)."""
+    return t.permute(*range(2, t.dim()), 1, 0)
+
+
+def _bf(t: torch.Tensor) -> torch.Tensor:
+    """(*components, n, B) -> (B, n, *components) (a view): `_cf`'s inverse."""
+    d = t.dim()
+    return t.permute(d - 1, d - 2, *range(d - 2))
+
+
+def _eye_cf(like: torch.Tensor) -> torch.Tensor:
+    """The identity (3, 3, 1, ..., 1) that broadcasts against the (3, 3, ...) rotations `like`."""
+    return torch.eye(3, dtype=like.dtype, device=like.device).view(3, 3, *[1] * (like.dim() - 2))
 
 
 def _rotvec_to_rotmat(w: torch.Tensor) -> torch.Tensor:
-    """(..., 3) rotation vectors -> (..., 3, 3): R = I + a [w]x + b [w]x^2 (Rodrigues), with
-    [w]x^2 = w w^T - |w|^2 I and a, b by their series near zero."""
-    hat, _, _, eye = _consts(w.dtype, w.device)
-    t2 = (w * w).sum(-1, keepdim=True)
-    small = t2 < 1e-6
-    t = t2.clamp_min(1e-12).sqrt()
-    a = torch.where(small, 1.0 - t2 / 6.0, torch.sin(t) / t)
-    b = torch.where(small, 0.5 - t2 / 24.0, (1.0 - torch.cos(t)) / t2.clamp_min(1e-12))
-    R = (1.0 - b * t2) * eye + a * (w @ hat) + b * (w.unsqueeze(-1) * w.unsqueeze(-2)).flatten(-2)
-    return R.unflatten(-1, (3, 3))
+    """(..., 3) rotation vectors -> (..., 3, 3) (kama.geometry.rotvec_to_rotmat_cf)."""
+    return rotvec_to_rotmat_cf(w.movedim(-1, 0)).movedim((0, 1), (-2, -1))
 
 
 def _rotmat_to_rotvec(R: torch.Tensor) -> torch.Tensor:
-    """(..., 3, 3) rotations -> (..., 3) rotation vectors, angle in [0, pi]. The angle comes from
-    atan2(|axial part|, (trace - 1) / 2); near a half turn, where the axial part vanishes, the
-    rows fall back to roma's quaternion route (rare)."""
-    _, vee, tr, _ = _consts(R.dtype, R.device)
-    flat = R.flatten(-2)
-    s = flat @ vee  # sin(angle) * axis
-    c = ((flat @ tr).squeeze(-1) - 1.0) * 0.5
-    n = s.norm(dim=-1)
-    angle = torch.atan2(n, c)
-    factor = torch.where(n > 1e-7, angle / n.clamp_min(1e-30), 1.0 + n * n / 6.0)
-    rv = s * factor.unsqueeze(-1)
-    near_pi = c < -0.9
-    if near_pi.any():  # roma on those rows only (it costs several times the closed form)
-        rows = near_pi.nonzero(as_tuple=True)
-        rv = rv.index_put(rows, roma.rotmat_to_rotvec(R[rows]))
-    return rv
-
-
-def _minimal_rotation(v_from: torch.Tensor, v_to: torch.Tensor) -> torch.Tensor:
-    """kama.geometry.minimal_rotation in fewer operations (same formula and special cases):
-    R = I + [v]x + [v]x^2 / (1 + c), v = a x b, c = a . b."""
-    hat, _, _, eye = _consts(v_from.dtype, v_from.device)
-    na = v_from.norm(dim=-1, keepdim=True)
-    nb = v_to.norm(dim=-1, keepdim=True)
-    a = v_from / na.clamp_min(1e-9)
-    b = v_to / nb.clamp_min(1e-9)
-    v = torch.linalg.cross(a, b)
-    c = (a * b).sum(-1, keepdim=True)
-    opposite = c < -1.0 + 1e-7
-    k = 1.0 / torch.where(opposite, torch.ones_like(c), 1.0 + c)
-    vv = (v * v).sum(-1, keepdim=True)
-    R = (1.0 - k * vv) * eye + v @ hat + k * (v.unsqueeze(-1) * v.unsqueeze(-2)).flatten(-2)
-    R = R.unflatten(-1, (3, 3))
-    valid = ((na > 1e-9) & (nb > 1e-9)).unsqueeze(-1)
-    if opposite.any():
-        R = torch.where(opposite.unsqueeze(-1), minimal_rotation(v_from, v_to), R)
-    return torch.where(valid, R, eye.view(3, 3))
+    """(..., 3, 3) rotations -> (..., 3) rotation vectors (kama.geometry.rotmat_to_rotvec_cf)."""
+    return rotmat_to_rotvec_cf(R.movedim((-2, -1), (0, 1))).movedim(0, -1)
 
 
 def _kabsch(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor):
-    """kama.geometry.weighted_kabsch without the SVD, for large batches: Horn's quaternion form.
+    """kama.geometry.weighted_kabsch without the SVD, for large batches: Horn's quaternion form,
+    components first (kama.geometry's layout): n point sets of P points per frame, source
+    (3, n, P, Bs) (Bs = 1: the same sets for every frame), target (3, n, P, B), weights (n, P, B).
 
     The rotation is the unit quaternion q maximising q^T N q for Horn's symmetric 4x4 matrix N
     of the cross-covariance M; N's largest eigenvalue is the largest root of its characteristic
     polynomial lambda^4 + c2 lambda^2 + c1 lambda + c0, found by Newton's iteration from an
     upper bound (all roots are real, so Newton from above converges monotonically to it;
     Theobald 2005), and q is the largest row of adj(N - lambda I), by 2x2 minors. Everything
-    runs in float64 on one (n,) vector per matrix entry: a few hundred elementwise operations
-    instead of a batched LAPACK call per 3x3 matrix.
-    Returns R (..., 3, 3) in the input dtype and rank_ok as weighted_kabsch: the second singular
-    value of M against the first, through the sum of its squared 2x2 minors.
+    runs in float64 on one (n, B) array per matrix entry: a few hundred elementwise operations
+    instead of a batched LAPACK call per 3x3 matrix; with one source for all frames the sums
+    against it are matrix products over the frames.
+    Returns R (3, 3, n, B) in the input dtype and rank_ok (n, B) as weighted_kabsch: the second
+    singular value of M against the first, through the sum of its squared 2x2 minors.
     """
     dtype = target.dtype
-    lead = torch.broadcast_shapes(source.shape[:-2], target.shape[:-2], weights.shape[:-1])
     # float64 from here: the rank test below must see the covariance of collinear points as
     # rank one, which float32 sums blur by more than its threshold
     s, t, w = source.double(), target.double(), weights.double().clamp_min(0)
-    wsum = w.sum(-1)
+    wsum = w.sum(-2)
     # centring the target suffices: then sum w (s - s_bar) t^T = sum w s t^T
-    t = t - (w.unsqueeze(-2) @ t) / wsum.clamp_min(1e-9)[..., None, None]
-    ws = w.unsqueeze(-1) * s
-    M = ws.transpose(-1, -2) @ t  # M_ab = sum_i w_i s_ia t_ib
-    sw = ws.sum(-2)
-    ga = (ws * s).sum((-1, -2)) - (sw * sw).sum(-1) / wsum.clamp_min(1e-9)  # sum w |s - s_bar|^2
-    gb = (w * (t * t).sum(-1)).sum(-1)
-    f2 = (M * M).sum((-1, -2)).reshape(-1)
-    MtM = M.transpose(-1, -2) @ M
-    minors2 = 0.5 * (f2 * f2 - (MtM * MtM).sum((-1, -2)).reshape(-1))  # sum of squared 2x2 minors
-    ga, gb = ga.reshape(-1), gb.reshape(-1)
-    xx, xy, xz, yx, yy, yz, zx, zy, zz = M.reshape(-1, 9).T.contiguous()
+    t = t - (w * t).sum(-2, keepdim=True) / wsum.clamp_min(1e-9).unsqueeze(-2)
+    wt = w * t
+    if s.shape[-1] == 1:  # M_ab = sum_i s_ia (w_i t_ib), sw = sum_i w_i s_i, sum_i w_i |s_i|^2
+        s = s[..., 0]
+        M = torch.einsum("anp,bnpf->abnf", s, wt)
+        sw = torch.einsum("anp,npf->anf", s, w)
+        wss = torch.einsum("np,npf->nf", (s * s).sum(0), w)
+    else:
+        M = (s.unsqueeze(1) * wt.unsqueeze(0)).sum(-2)
+        ws = w * s
+        sw, wss = ws.sum(-2), (ws * s).sum((0, -2))
+    ga = wss - (sw * sw).sum(0) / wsum.clamp_min(1e-9)  # sum w |s - s_bar|^2
+    gb = (wt * t).sum((0, -2))
+    f2 = (M * M).sum((0, 1))
+    MtM = matmul_cf(M.transpose(0, 1), M)
+    minors2 = 0.5 * (f2 * f2 - (MtM * MtM).sum((0, 1)))  # sum of squared 2x2 minors
+    (xx, xy, xz), (yx, yy, yz), (zx, zy, zz) = M
     # Horn's N, quaternion order (w, x, y, z); symmetric, entries n_ij
     n00, n01, n02, n03 = xx + yy + zz, yz - zy, zx - xz, xy - yx
     n11, n12, n13 = xx - yy - zz, xy + yx, zx + xz
@@ -1299,10 +1276,11 @@ def _kabsch(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor):
         if i % 2 == 1 and bool((step.abs() <= 1e-13 * lam.abs().clamp_min(1e-300)).all()):
             break
     q = _top_adjugate_row(n00 - lam, n01, n02, n03, n11 - lam, n12, n13, n22 - lam, n23, n33 - lam)
-    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-300)
-    R = roma.unitquat_to_rotmat(torch.cat([q[..., 1:], q[..., :1]], -1))
+    q = q / norm_cf(q, keepdim=True).clamp_min(1e-300)
+    R = unitquat_to_rotmat_cf(torch.stack([q[1], q[2], q[3], q[0]]))
     rank_ok = (minors2 > 1e-12 * f2 * f2) & (f2 > 1e-24)
-    return R.to(dtype).reshape(*lead, 3, 3), rank_ok.reshape(lead)
+    return R.to(dtype), rank_ok
+
 
 
 def _minors2(a0, a1, a2, a3, b0, b1, b2, b3):
@@ -1318,24 +1296,31 @@ def _det4_sym(a00, a01, a02, a03, a11, a12, a13, a22, a23, a33):
 
 
 def _top_adjugate_row(a00, a01, a02, a03, a11, a12, a13, a22, a23, a33):
-    """(n, 4): the row of largest norm of adj(A), A symmetric 4x4 of rank 3 (its rows span A's
-    null space, which is the wanted eigenvector), from the Laplace expansion by 2x2 minors."""
+    """(4, ...): the row of largest norm of adj(A), A symmetric 4x4 of rank 3 given by its
+    entries (each (...)): its rows span A's null space, which is the wanted eigenvector; from
+    the Laplace expansion by 2x2 minors."""
     r0, r1, r2, r3 = (a00, a01, a02, a03), (a01, a11, a12, a13), (a02, a12, a22, a23), (a03, a13, a23, a33)
     s01, s02, s03, s12, s13, s23 = _minors2(*r0, *r1)
     c01, c02, c03, c12, c13, c23 = _minors2(*r2, *r3)
     # adj = transposed cofactors; rows 0, 1 from the minors of rows 2, 3 and rows 2, 3 from rows 0, 1
     adj = torch.stack([
         torch.stack([r1[1] * c23 - r1[2] * c13 + r1[3] * c12, -r0[1] * c23 + r0[2] * c13 - r0[3] * c12,
-                     r3[1] * s23 - r3[2] * s13 + r3[3] * s12, -r2[1] * s23 + r2[2] * s13 - r2[3] * s12], -1),
+                     r3[1] * s23 - r3[2] * s13 + r3[3] * s12, -r2[1] * s23 + r2[2] * s13 - r2[3] * s12]),
         torch.stack([-r1[0] * c23 + r1[2] * c03 - r1[3] * c02, r0[0] * c23 - r0[2] * c03 + r0[3] * c02,
-                     -r3[0] * s23 + r3[2] * s03 - r3[3] * s02, r2[0] * s23 - r2[2] * s03 + r2[3] * s02], -1),
+                     -r3[0] * s23 + r3[2] * s03 - r3[3] * s02, r2[0] * s23 - r2[2] * s03 + r2[3] * s02]),
         torch.stack([r1[0] * c13 - r1[1] * c03 + r1[3] * c01, -r0[0] * c13 + r0[1] * c03 - r0[3] * c01,
-                     r3[0] * s13 - r3[1] * s03 + r3[3] * s01, -r2[0] * s13 + r2[1] * s03 - r2[3] * s01], -1),
+                     r3[0] * s13 - r3[1] * s03 + r3[3] * s01, -r2[0] * s13 + r2[1] * s03 - r2[3] * s01]),
         torch.stack([-r1[0] * c12 + r1[1] * c02 - r1[2] * c01, r0[0] * c12 - r0[1] * c02 + r0[2] * c01,
-                     -r3[0] * s12 + r3[1] * s02 - r3[2] * s01, r2[0] * s12 - r2[1] * s02 + r2[2] * s01], -1),
-    ], -2)  # (n, 4 (column of adj), 4): adj[:, j, i]; A symmetric, so adj is too
-    best = (adj * adj).sum(-1).argmax(-1, keepdim=True)
-    return torch.take_along_dim(adj, best.unsqueeze(-1), -2).squeeze(-2)
+                     -r3[0] * s12 + r3[1] * s02 - r3[2] * s01, r2[0] * s12 - r2[1] * s02 + r2[2] * s01]),
+    ])  # (4 (column of adj), 4, ...): adj[j, i]; A symmetric, so adj is too
+    # the first row of largest norm (argmax over a leading axis of 4 is slow in torch: by hand)
+    sq = (adj * adj).sum(1)
+    best, top = torch.zeros_like(sq[0], dtype=torch.long), sq[0]
+    for j in range(1, 4):
+        better = sq[j] > top
+        best, top = torch.where(better, j, best), torch.maximum(top, sq[j])
+    return adj.gather(0, best.expand(1, 4, *best.shape))[0]
+
 
 
 def _frame_problems(x, valid, scale) -> list[tuple[int, str]]:
@@ -1401,40 +1386,44 @@ def _hinge_twist(lev, R_loc, G, Gp, v_rest, xp, vp, k, ch, device, dtype, rest, 
     cos t a + sin t (b x a); the condition gives tan t = -(a.u) / ((b x a).u), and of the two
     solutions the one that flexes the hinge the way it bends (positive about the axis) is kept.
     Nearly straight limbs do not fix the twist: it fades to zero below `min_bend_deg`, and twists
-    beyond `max_twist_deg` (not anatomical) are dropped.
+    beyond `max_twist_deg` (not anatomical) are dropped. Components first (`_walk_fast`'s
+    layout): R_loc, G, Gp (3, 3, n, B), v_rest (3, n, Bs), xp (3, K + 1, B), vp (K + 1, B),
+    rest (3, K + 1, Bs).
     """
     pos = lev.hinge_pos.to(device)
     kk, cc, gg = k[pos], ch[pos], lev.hinge_grandchild.to(device)
     bone = _take(rest, cc) - _take(rest, kk)  # the hinge axes of the frames' own rest bodies
-    axis_rest = torch.linalg.cross(bone, lev.hinge_bend.to(device=device, dtype=dtype).expand_as(bone))
-    axis_rest = axis_rest / axis_rest.norm(dim=-1, keepdim=True)
+    bend = lev.hinge_bend.to(device=device, dtype=dtype).T.unsqueeze(-1).expand_as(bone)
+    axis_rest = torch.linalg.cross(bone, bend, dim=0)
+    axis_rest = axis_rest / norm_cf(axis_rest, keepdim=True)
     Gh = _take(G, pos)
-    a = (Gh @ axis_rest.unsqueeze(-1)).squeeze(-1)  # hinge axis after the swing (world)
+    a = matvec_cf(Gh, axis_rest)  # hinge axis after the swing (world)
     vr = _take(v_rest, pos)
-    b = (Gh @ vr.unsqueeze(-1)).squeeze(-1)
-    b = b / b.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    b = matvec_cf(Gh, vr)
+    b = b / norm_cf(b, keepdim=True).clamp_min(1e-12)
     u = _take(xp, gg) - _take(xp, cc)
     ok = _take(vp, kk) & _take(vp, cc) & _take(vp, gg)
-    bxa = torch.linalg.cross(b, a)
-    t = torch.atan2(-(a * u).sum(-1), (bxa * u).sum(-1))
-    a_new = torch.cos(t).unsqueeze(-1) * a + torch.sin(t).unsqueeze(-1) * bxa
-    flex = (torch.linalg.cross(b, u) * a_new).sum(-1)
+    bxa = torch.linalg.cross(b, a, dim=0)
+    t = torch.atan2(-(a * u).sum(0), (bxa * u).sum(0))
+    a_new = torch.cos(t) * a + torch.sin(t) * bxa
+    flex = (torch.linalg.cross(b, u, dim=0) * a_new).sum(0)
     t = torch.where(flex < 0, t - torch.sign(t) * math.pi + (t == 0) * math.pi, t)  # the other root
     t = torch.remainder(t + math.pi, 2 * math.pi) - math.pi
-    u_n = u / u.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    sin_bend = torch.linalg.cross(b, u_n).norm(dim=-1)
+    u_n = u / norm_cf(u, keepdim=True).clamp_min(1e-12)
+    sin_bend = norm_cf(torch.linalg.cross(b, u_n, dim=0))
     lo, hi = math.sin(math.radians(min_bend_deg)), math.sin(math.radians(2 * min_bend_deg))
     fade = ((sin_bend - lo) / (hi - lo)).clamp(0, 1)
     keep = ok & (t.abs() <= math.radians(max_twist_deg))
     t = torch.where(keep, t * fade, torch.zeros_like(t))
     # R_loc' = R_loc Rot(v_rest, t): twist about the rest bone axis, then the swing
-    n = vr / vr.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    twist = _rotvec_to_rotmat(t.unsqueeze(-1) * n)
-    R_h = _take(R_loc, pos) @ twist
-    G_h = _take(Gp, pos) @ R_h
-    if len(pos) == R_loc.shape[1]:  # every keypoint of the level heads a hinge limb (pos ascending)
+    n = vr / norm_cf(vr, keepdim=True).clamp_min(1e-12)
+    twist = rotvec_to_rotmat_cf(t * n)
+    R_h = matmul_cf(_take(R_loc, pos), twist)
+    G_h = matmul_cf(_take(Gp, pos), R_h)
+    if len(pos) == R_loc.shape[2]:  # every keypoint of the level heads a hinge limb (pos ascending)
         return R_h, G_h
-    return R_loc.index_copy(1, pos, R_h), G.index_copy(1, pos, G_h)
+    return R_loc.index_copy(2, pos, R_h), G.index_copy(2, pos, G_h)
+
 
 
 def _one_child(mode, v_rest, v_obs, ok, Gp, Gp_raw):

@@ -194,6 +194,12 @@ def swing_twist_angles(rotvec: torch.Tensor) -> torch.Tensor:
 # a (3, 3, N) view. Vectors are (3, *batch) alike. The functions below keep that layout.
 
 
+def norm_cf(v: torch.Tensor, keepdim: bool = False) -> torch.Tensor:
+    """The lengths (*batch) of (C, *batch) vectors ((1, *batch) with `keepdim`): torch's norm
+    reduces over a leading axis many times slower than this sum of squares."""
+    return (v * v).sum(0, keepdim=keepdim).sqrt()
+
+
 def matmul_cf(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """(3, 3, *batch) @ (3, 3, *batch) -> (3, 3, *batch), the batches broadcast."""
     out = a[:, 0:1] * b[0:1]
@@ -224,22 +230,59 @@ def _cf_consts(dtype, device):
     return _CF_CONSTS[key]
 
 
+def _rotation_cf(w: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(3, 3, *batch) R = (1 - b |w|^2) I + a [w]x + b w w^T from (3, *batch) w and (*batch,)
+    a, b: the form of Rodrigues' formula and of the minimal rotation."""
+    hat, _, eye = _cf_consts(w.dtype, w.device)
+    batch = w.shape[1:]
+    w = w.reshape(3, -1)
+    a, b = a.reshape(-1), b.reshape(-1)
+    R = ((b * w).unsqueeze(1) * w.unsqueeze(0)).reshape(9, -1)
+    R = torch.addmm(R, hat, a * w)
+    R = torch.addcmul(R, eye, 1.0 - b * (w * w).sum(0))
+    return R.view(3, 3, *batch)
+
+
 def rotvec_to_rotmat_cf(w: torch.Tensor) -> torch.Tensor:
     """(3, *batch) rotation vectors -> (3, 3, *batch) rotations (Rodrigues):
     R = (1 - b |w|^2) I + a [w]x + b w w^T, a = sin t / t, b = (1 - cos t) / t^2 (t = |w|), by
     their series near zero."""
-    hat, _, eye = _cf_consts(w.dtype, w.device)
-    batch = w.shape[1:]
-    w = w.reshape(3, -1)
     t2 = (w * w).sum(0)
     small = t2 < 1e-6
     t = t2.clamp_min(1e-12).sqrt()
     a = torch.where(small, 1.0 - t2 / 6.0, torch.sin(t) / t)
     b = torch.where(small, 0.5 - t2 / 24.0, (1.0 - torch.cos(t)) / t2.clamp_min(1e-12))
-    R = ((b * w).unsqueeze(1) * w.unsqueeze(0)).reshape(9, -1)
-    R = torch.addmm(R, hat, a * w)
-    R = torch.addcmul(R, eye, 1.0 - b * t2)
-    return R.view(3, 3, *batch)
+    return _rotation_cf(w, a, b)
+
+
+def minimal_rotation_cf(v_from: torch.Tensor, v_to: torch.Tensor) -> torch.Tensor:
+    """`minimal_rotation` of (3, *batch) directions (batches of the same rank broadcast):
+    (3, 3, *batch). With unit a, b, v = a x b and c = a . b, R = I + [v]x + [v]x^2 / (1 + c),
+    that is (1 - |v|^2 / (1 + c)) I + [v]x + v v^T / (1 + c); the same special cases."""
+    na = norm_cf(v_from, keepdim=True)
+    nb = norm_cf(v_to, keepdim=True)
+    a = v_from / na.clamp_min(_EPS)
+    b = v_to / nb.clamp_min(_EPS)
+    a, b = torch.broadcast_tensors(a, b)
+    v = torch.linalg.cross(a, b, dim=0)
+    c = (a * b).sum(0)
+    opposite = c < -1.0 + 1e-7
+    R = _rotation_cf(v, torch.ones_like(c), 1.0 / torch.where(opposite, torch.ones_like(c), 1.0 + c))
+    if opposite.any():  # rare: half turns, by the general form
+        half = minimal_rotation(a.movedim(0, -1), b.movedim(0, -1)).movedim((-2, -1), (0, 1))
+        R = torch.where(opposite, half, R)
+    valid = (na > _EPS) & (nb > _EPS)
+    return torch.where(valid.squeeze(0), R, torch.eye(3, dtype=R.dtype, device=R.device).view(3, 3, *[1] * c.dim()))
+
+
+def unitquat_to_rotmat_cf(q: torch.Tensor) -> torch.Tensor:
+    """(4, *batch) unit quaternions, (x, y, z, w) as roma's -> (3, 3, *batch) rotations."""
+    x, y, z, w = q
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz, wx, wy, wz = x * y, x * z, y * z, w * x, w * y, w * z
+    return torch.stack([1.0 - 2.0 * (yy + zz), 2.0 * (xy - wz), 2.0 * (xz + wy),
+                        2.0 * (xy + wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx),
+                        2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy)]).view(3, 3, *q.shape[1:])
 
 
 def rotmat_to_rotvec_cf(R: torch.Tensor) -> torch.Tensor:
