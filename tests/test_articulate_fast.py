@@ -153,3 +153,36 @@ def test_torso_chain_correction_closed_form_equals_stepwise():
         for i in idx[1:]:
             composite = composite @ got[:, i]
         assert (composite - target).abs().max() < 1e-12
+
+
+@pytest.mark.parametrize("n", [7, 3000])  # both sides of kama.geometry._CF_SMALL
+def test_component_first_rotation_math_equals_batch_first(n):
+    from kama.geometry import _CF_SMALL, matmul_cf, matvec_cf, rotmat_to_rotvec_cf, rotvec_to_rotmat_cf
+
+    assert 7 < _CF_SMALL < 3000
+    g = torch.Generator().manual_seed(6)
+    A = roma.random_rotmat(n, generator=g, dtype=torch.float64)
+    Bm = roma.random_rotmat(n, generator=g, dtype=torch.float64)
+    v = torch.randn(n, 3, generator=g, dtype=torch.float64)
+    cf = lambda R: R.permute(1, 2, 0)  # noqa: E731
+    assert (matmul_cf(cf(A), cf(Bm)) - cf(A @ Bm)).abs().max() < 1e-14
+    assert (matmul_cf(cf(A).transpose(0, 1), cf(Bm)) - cf(A.transpose(1, 2) @ Bm)).abs().max() < 1e-14
+    assert (matvec_cf(cf(A), v.T) - (A @ v.unsqueeze(-1)).squeeze(-1).T).abs().max() < 1e-14
+    w = roma.rotmat_to_rotvec(A)
+    w[:3] = 0.0
+    assert (rotvec_to_rotmat_cf(w.T) - cf(roma.rotvec_to_rotmat(w))).abs().max() < 1e-13
+    assert (rotmat_to_rotvec_cf(cf(A)) - w.T)[:, 3:].abs().max() < 1e-12
+    a, b = torch.randn(n, 3, generator=g, dtype=torch.float64), torch.randn(n, 3, generator=g, dtype=torch.float64)
+    a[0], b[1] = 0.0, -a[1]
+    assert (minimal_rotation_cf(a.T, b.T) - cf(minimal_rotation(a, b))).abs().max() < 1e-10
+
+
+@pytest.mark.parametrize("torso", ["mocap", "bend", "rigid"])
+def test_fitted_keypoints_are_the_bodys_own_float64(anny64, torso):
+    # the articulation's keypoints (its reduced model, components first) against the full body
+    X, conf, shape = random_bodies(anny64, 12, seed=7)
+    for s in (None, shape[2], shape):
+        fit = kama.articulate(X, conf, body=anny64, shape=s, torso=torso)
+        shp = anny64.mean_shape(12) if s is None else s.expand(12, -1)
+        out = anny64(pose=fit.pose, shape=shp, scale=fit.scale, translation=fit.translation, vertices=False)
+        assert (out.keypoints - fit.keypoints).abs().max() < 1e-9

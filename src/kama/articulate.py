@@ -615,7 +615,7 @@ def _torso_delta_plan(body, keypoint_set, active, moved, device):
         Alpha[:, moved.index(anc)] += alpha[:, i]
     # in `_torso_keypoints`' component-first layout: e (3, 19, 1), beta (K, 3 * 19) over (y, m), h0 (3, 1)
     cols = [pos[b] for b in moved]
-    return {"steps": steps, "Alpha": Alpha, "beta": beta[:, cols].permute(0, 2, 1).reshape(beta.shape[0], -1).contiguous(),
+    return {"steps": steps, "Alpha": Alpha, "beta": _flat_beta(beta[:, cols]),
             "e": e[cols].T.unsqueeze(-1).contiguous(), "h0": h0.view(3, 1),
             "cols": torch.tensor(cols, dtype=torch.long, device=device)}
 
@@ -633,7 +633,7 @@ def _torso_keypoints(dp, R0, R_all, B, terms):
     rep = lambda t: t.repeat(*([1] * (t.dim() - 1)), n)  # noqa: E731
     if terms is not None and terms[0].shape[0] == 1:  # one shape for every frame
         e = terms[0][0].index_select(0, dp["cols"]).T.unsqueeze(-1)  # (3, 19, 1)
-        beta = terms[1][0].index_select(1, dp["cols"]).permute(0, 2, 1).reshape(terms[1].shape[1], -1)
+        beta = _flat_beta(terms[1][0].index_select(1, dp["cols"]))
         terms, h0 = None, terms[2].T  # (3, 1)
     elif terms is None:
         e, beta, h0 = dp["e"], dp["beta"], dp["h0"]
@@ -641,22 +641,15 @@ def _torso_keypoints(dp, R0, R_all, B, terms):
         e = rep(terms[0].index_select(1, dp["cols"]).permute(2, 1, 0))  # (3, 19, N)
         beta = terms[1].index_select(2, dp["cols"])  # (B, K, 19, 3)
         h0 = rep(terms[2].T)
-    G0 = rep(R0)
+    G, P = _frames_cf([(i, q) for i, _, q in dp["steps"]], R_all, rep(R0), h0, e)
     S = R_all.shape[2]
-    G = R_all.new_empty(3, 3, S, N)
-    P = R_all.new_empty(3, S, N)
-    for i, _, q in dp["steps"]:
-        Gq, Pq = (G0, h0) if q < 0 else (G[:, :, q], P[:, q])
-        G[:, :, i] = matmul_cf(Gq, R_all[:, :, i])
-        P[:, i] = Pq + matvec_cf(Gq, e[:, i])
     G = G.view(3, 3, S, n, B)
     P = P.view(3, S, n, B)
-    dG = (G[:, :, :, 1:] - G[:, :, :, :1]).reshape(3, 3 * S, -1)  # (3, (y, m), (n - 1) B)
+    dG = (G[:, :, :, 1:] - G[:, :, :, :1]).reshape(3, 3, S, -1)
     dP = (P[:, :, 1:] - P[:, :, :1]).reshape(3, S, -1)
-    delta = dp["Alpha"] @ dP  # (3, K, (n - 1) B)
-    if terms is None:
-        return delta + beta @ dG
-    return delta + torch.einsum("xyn,nky->xkn", dG, beta.repeat(n - 1, 1, 1, 1).transpose(2, 3).flatten(2))
+    if terms is not None:
+        beta = beta.repeat(n - 1, 1, 1, 1)
+    return _moments_cf(dp["Alpha"], beta, dP, dG)
 
 
 def _chain_cf(R: torch.Tensor, idx: list[int]) -> torch.Tensor:
@@ -1086,6 +1079,63 @@ def _take(t: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     return t.index_select(-2, index.reshape(-1)).view(*t.shape[:-2], *index.shape, t.shape[-1])
 
 
+def _frames_cf(steps, R, G0, P0, e):
+    """Forward kinematics components first: for (i, q) in `steps` (parents first), bone i's
+    global rotation G_i = G_q R_i and position P_i = P_q + G_q e_i, the frame of q < 0 being
+    (G0, P0) (G0 None: the identity). R (3, 3, S, N), e (3, S, N or 1), P0 (3, N or 1).
+    Returns G (3, 3, S, N) and P (3, S, N)."""
+    G, P = [None] * R.shape[2], [None] * R.shape[2]
+    for i, q in steps:
+        Gq, Pq = (G0, P0) if q < 0 else (G[q], P[q])
+        if Gq is None:
+            G[i], P[i] = R[:, :, i], Pq + e[:, i]
+        else:
+            G[i], P[i] = matmul_cf(Gq, R[:, :, i]), Pq + matvec_cf(Gq, e[:, i])
+    return torch.stack(G, 2), torch.stack(torch.broadcast_tensors(*P), 1)
+
+
+def _moments_cf(alpha, beta, P, G):
+    """Keypoints (3, K, N) of the reduced model's sum_s alpha_ks P_s + G_s beta_ks over bones s
+    with positions P (3, S, N) and rotations G (3, 3, S, N); beta (K, 3 S) over (y, s), shared
+    by the frames, or (N, K, S, 3) per frame. Components first, both sums are one matrix
+    product against all frames."""
+    out = alpha @ P
+    if beta.dim() == 2:
+        return out + beta @ G.reshape(3, -1, G.shape[-1])
+    return out + torch.einsum("xysn,nksy->xkn", G, beta)
+
+
+def _keypoints_plan(body, active: tuple, keypoint_set: str) -> dict:
+    """`_reduced_keypoints_cf`'s view of the body's reduced model over `active` (computed once)."""
+    cache = body.__dict__.setdefault("_kama_cf_plans", {})
+    if (active, keypoint_set) not in cache:
+        order, qpos, e, alpha, beta, h0, pos_of = body._reduced_plan(active, keypoint_set)
+        cache[(active, keypoint_set)] = {
+            "steps": list(enumerate(qpos)), "pos_of": pos_of, "alpha": alpha,
+            "e": e.T.unsqueeze(-1).contiguous(), "beta": _flat_beta(beta), "h0": h0.view(3, 1)}
+    return cache[(active, keypoint_set)]
+
+
+def _flat_beta(beta):
+    """(K, S, 3) keypoint moments -> (K, 3 S) over (y, s), as `_moments_cf` takes them."""
+    return beta.permute(0, 2, 1).reshape(beta.shape[0], -1).contiguous()
+
+
+def _reduced_keypoints_cf(body, active, R, keypoint_set, terms=None):
+    """SkinnedBody.reduced_keypoints components first: R (3, 3, A, B) the active bones'
+    rotations in `active` order, terms as there (None: the mean shape) -> (3, K, B)."""
+    kp = _keypoints_plan(body, tuple(int(a) for a in active), keypoint_set)
+    e, beta, h0 = kp["e"], kp["beta"], kp["h0"]
+    if terms is not None:
+        e, beta, h0 = terms  # (Bt, A, 3), (Bt, K, A, 3), (Bt, 3), Bt = 1 or B
+        if e.shape[0] == 1:
+            e, beta, h0 = e[0].T.unsqueeze(-1), _flat_beta(beta[0]), h0.T
+        else:
+            e, h0 = e.permute(2, 1, 0), h0.T
+    G, P = _frames_cf(kp["steps"], R.index_select(2, kp["pos_of"]), None, h0, e)
+    return _moments_cf(kp["alpha"], beta, P, G)
+
+
 def _finish_plan(plan: _Plan, device, dtype, bend: bool = False, active: tuple | None = None) -> dict:
     """Where `_finish` finds each active bone's rotation: a row of L_src (whole rotations), the
     identity slot after them, the collar bones' rows (with `bend`), or one of the fractional
@@ -1155,7 +1205,7 @@ def _finish(body, plan: _Plan, keypoint_set, x, c, valid, L_src, rest, terms, L_
     if len(fin["part_rows"]):
         parts.append(rotvec_to_rotmat_cf(fin["part_frac"] * _take(rv, fin["part_rows"])))
     R_act = _take(torch.cat(parts, 2), fin["active_slot"])
-    model_kp = body.reduced_keypoints(active, _bf(R_act), keypoint_set, terms=terms)
+    model_kp = _reduced_keypoints_cf(body, active, R_act, keypoint_set, terms).permute(2, 1, 0)
     scale, trans = similarity_fit(model_kp, x, c)
     problems = _frame_problems(x, valid, scale)
     if problems:

@@ -200,15 +200,25 @@ def norm_cf(v: torch.Tensor, keepdim: bool = False) -> torch.Tensor:
     return (v * v).sum(0, keepdim=keepdim).sqrt()
 
 
+#: below this many matrices a product is one broadcast multiply and a sum (the fewest torch
+#: operations, which is what a few frames cost); from it on, multiply-adds of whole rows (the
+#: fewest passes over memory, up to twice as fast at thousands of frames)
+_CF_SMALL = 2048
+
+
 def matmul_cf(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """(3, 3, *batch) @ (3, 3, *batch) -> (3, 3, *batch), the batches broadcast."""
+    """(3, 3, *batch) @ (3, 3, *batch) -> (3, 3, *batch), batches of the same rank broadcast."""
+    if a[0, 0].numel() < _CF_SMALL and b[0, 0].numel() < _CF_SMALL:
+        return (a.unsqueeze(2) * b.unsqueeze(0)).sum(1)
     out = a[:, 0:1] * b[0:1]
     out = torch.addcmul(out, a[:, 1:2], b[1:2])
     return torch.addcmul(out, a[:, 2:3], b[2:3])
 
 
 def matvec_cf(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """(3, 3, *batch) @ (3, *batch) -> (3, *batch), the batches broadcast."""
+    """(3, 3, *batch) @ (3, *batch) -> (3, *batch), batches of the same rank broadcast."""
+    if a[0, 0].numel() < _CF_SMALL and v[0].numel() < _CF_SMALL:
+        return (a * v.unsqueeze(0)).sum(1)
     out = a[:, 0] * v[0:1]
     out = torch.addcmul(out, a[:, 1], v[1:2])
     return torch.addcmul(out, a[:, 2], v[2:3])
@@ -233,14 +243,22 @@ def _cf_consts(dtype, device):
 def _rotation_cf(w: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """(3, 3, *batch) R = (1 - b |w|^2) I + a [w]x + b w w^T from (3, *batch) w and (*batch,)
     a, b: the form of Rodrigues' formula and of the minimal rotation."""
-    hat, _, eye = _cf_consts(w.dtype, w.device)
-    batch = w.shape[1:]
-    w = w.reshape(3, -1)
-    a, b = a.reshape(-1), b.reshape(-1)
-    R = ((b * w).unsqueeze(1) * w.unsqueeze(0)).reshape(9, -1)
-    R = torch.addmm(R, hat, a * w)
-    R = torch.addcmul(R, eye, 1.0 - b * (w * w).sum(0))
-    return R.view(3, 3, *batch)
+    R = (b * w).unsqueeze(1) * w.unsqueeze(0)
+    aw = a * w
+    d = 1.0 - b * (w * w).sum(0)
+    if w[0].numel() < _CF_SMALL:  # the fewest operations: [w]x as one product
+        hat, _, eye = _cf_consts(w.dtype, w.device)
+        return (R.reshape(9, -1) + hat @ aw.reshape(3, -1) + eye * d.reshape(1, -1)).view(R.shape)
+    R[0, 0] += d
+    R[1, 1] += d
+    R[2, 2] += d
+    R[0, 1] -= aw[2]
+    R[1, 0] += aw[2]
+    R[0, 2] += aw[1]
+    R[2, 0] -= aw[1]
+    R[1, 2] -= aw[0]
+    R[2, 1] += aw[0]
+    return R
 
 
 def rotvec_to_rotmat_cf(w: torch.Tensor) -> torch.Tensor:
