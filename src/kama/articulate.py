@@ -1076,6 +1076,8 @@ def _take(t: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     in the component-first layout ((3, K, B) points, (3, 3, K, B) rotations, (K, B) weights and
     masks): index_select, several times cheaper than advanced indexing for the small index
     lists of the walk."""
+    if index.dim() == 1:
+        return t.index_select(-2, index)
     return t.index_select(-2, index.reshape(-1)).view(*t.shape[:-2], *index.shape, t.shape[-1])
 
 
