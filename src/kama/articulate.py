@@ -55,7 +55,7 @@ from kama.bodies import SkinnedBody, load_body
 from kama.errors import InputError
 from kama.fit import Fit
 from kama.geometry import (matmul_cf, matvec_cf, minimal_rotation, minimal_rotation_cf, norm_cf, rotmat_to_rotvec_cf,
-                           rotvec_to_rotmat_cf, similarity_fit, swing_twist, unitquat_to_rotmat_cf, weighted_kabsch)
+                           rotvec_to_rotmat_cf, similarity_fit, similarity_fit_cf, swing_twist, unitquat_to_rotmat_cf, weighted_kabsch)
 from kama.keypoints import get_keypoint_set, set_lineage
 from kama.rigmaps import HAND_NEIGHBOUR_WEIGHTS, HINGES, rig_map
 from kama.runtime import torch_threads
@@ -456,6 +456,7 @@ def _articulate(body, plan, keypoint_set, x, c, valid, mode, chunk_size, shape, 
             status[i] = f"failed: {reason}"
         log.warning("%d of %d frame(s) could not be fitted (first: frame %d, %s)", len(problems), B,
                     problems[0][0], problems[0][1])
+    fitted = fitted.contiguous()  # the articulation's own paths leave a view of a components-first tensor
     residuals = (fitted - x).norm(dim=-1)
     residuals = torch.where(valid, residuals, torch.full_like(residuals, float("nan")))
     return Fit(
@@ -725,10 +726,10 @@ def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, par
     dp = tp["delta"]
     if dp is None or model_kp is None:
         R = rep(_rotvec_to_rotmat(pose[:, active])).index_copy(1, tp["pos"], as_batch_first(R_m))
-        model_kp = body.reduced_keypoints(active, R, keypoint_set, terms=terms)
+        model_m = body.reduced_keypoints(active, R, keypoint_set, terms=terms).permute(2, 1, 0)  # (3, K, M B)
     else:
         R0 = rotvec_to_rotmat_cf(pose[:, 0].T)
-        model_kp = rep(model_kp) + _torso_keypoints(dp, R0, torch.cat([R_moved, R_m], -1), B, terms_b).permute(2, 1, 0)
+        model_m = model_kp.repeat(1, 1, M) + _torso_keypoints(dp, R0, torch.cat([R_moved, R_m], -1), B, terms_b)
         # a limb whose keypoints were missing stays at rest: its global rotation then changes
         # with the re-split, and so do those of the bones below it: the whole model there
         odd = torch.zeros(B, dtype=torch.bool, device=pose.device)
@@ -739,19 +740,24 @@ def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, par
             rows_m = (rows.unsqueeze(0) + B * torch.arange(M, device=pose.device).unsqueeze(1)).reshape(-1)
             R = rep(_rotvec_to_rotmat(pose[rows][:, active])).index_copy(1, tp["pos"], as_batch_first(R_m[..., rows_m]))
             sub_terms = terms_b if terms_b is None or terms_b[0].shape[0] == 1 else tuple(t[rows_m] for t in terms)
-            model_kp[rows_m] = body.reduced_keypoints(active, R, keypoint_set, terms=sub_terms)
-    xs, cs = rep(x), rep(c)
-    s, t = similarity_fit(model_kp, xs, cs)
-    f = s.view(M * B, 1, 1) * model_kp + t.unsqueeze(1)
-    cost = torch.cat([(c * (fitted - x).square().sum(-1)).sum(-1), (cs * (f - xs).square().sum(-1)).sum(-1)])
-    cost = torch.nan_to_num(cost.view(M + 1, B), nan=math.inf)
+            model_m[..., rows_m] = body.reduced_keypoints(active, R, keypoint_set, terms=sub_terms).permute(2, 1, 0)
+    # the candidates' similarities and costs components first, (map, frame) last: the sums
+    # over the keypoints then run over whole frame vectors
+    K = x.shape[1]
+    model_m = model_m.view(3, K, M, B)
+    x_cf, c_cf = x.permute(2, 1, 0).contiguous(), c.T.contiguous()
+    s, t = similarity_fit_cf(model_m, x_cf.unsqueeze(2), c_cf.unsqueeze(1))  # (M, B), (3, M, B)
+    f = s * model_m + t.unsqueeze(1)  # (3, K, M, B)
+    fitted_cf = fitted.permute(2, 1, 0)
+    cost = torch.cat([(c_cf * (fitted_cf - x_cf).square().sum(0)).sum(0, keepdim=True),
+                      (c_cf.unsqueeze(1) * (f - x_cf.unsqueeze(2)).square().sum(0)).sum(0)])
+    cost = torch.nan_to_num(cost, nan=math.inf)  # (M + 1, B)
     if failed:
         cost[1:, failed] = math.inf
     best = cost.argmin(0)
-    frames = torch.arange(B, device=pose.device)
-    scale = torch.cat([scale, s]).view(M + 1, B)[best, frames]
-    trans = torch.cat([trans, t]).view(M + 1, B, 3)[best, frames]
-    fitted = torch.cat([fitted, f]).view(M + 1, B, *fitted.shape[1:])[best, frames]
+    scale = torch.cat([scale.unsqueeze(0), s]).gather(0, best.unsqueeze(0))[0]
+    trans = torch.cat([trans.T.unsqueeze(1), t], 1).gather(1, best.expand(3, 1, B))[:, 0].T
+    fitted = torch.cat([fitted_cf.unsqueeze(2), f], 2).gather(2, best.expand(3, K, 1, B))[:, :, 0].permute(2, 1, 0)
     rows = torch.nonzero(best > 0).squeeze(1)
     if len(rows) == 0:
         return [pose, scale, trans, fitted]
@@ -1185,7 +1191,8 @@ def _pad_columns(index: torch.Tensor, fill: int, width: int) -> torch.Tensor:
 def _finish(body, plan: _Plan, keypoint_set, x, c, valid, L_src, rest, terms, L_clav=None, active=None):
     """Local rotations of the driving keypoints (3, 3, n, B), components first as `_walk_fast`
     leaves them (and the collar bones' (3, 3, nc, B)) -> pose, scale, translation, fitted
-    keypoints and the refused frames."""
+    keypoints (B, K, 3), the keypoints before scale and translation (3, K, B) and the refused
+    frames."""
     B, K = c.shape
     dtype, device = x.dtype, x.device
     # local rotations -> body bones; only the driven bones rotate, so the body's keypoints come
@@ -1207,8 +1214,9 @@ def _finish(body, plan: _Plan, keypoint_set, x, c, valid, L_src, rest, terms, L_
     if len(fin["part_rows"]):
         parts.append(rotvec_to_rotmat_cf(fin["part_frac"] * _take(rv, fin["part_rows"])))
     R_act = _take(torch.cat(parts, 2), fin["active_slot"])
-    model_kp = _reduced_keypoints_cf(body, active, R_act, keypoint_set, terms).permute(2, 1, 0)
-    scale, trans = similarity_fit(model_kp, x, c)
+    model_kp = _reduced_keypoints_cf(body, active, R_act, keypoint_set, terms)  # (3, K, B)
+    x_cf = x.permute(2, 1, 0).contiguous()
+    scale, trans = similarity_fit_cf(model_kp, x_cf, c.T.contiguous())  # (B,), (3, B)
     problems = _frame_problems(x, valid, scale)
     if problems:
         # refused frames: the rest body at its own size over the observed points' centroid
@@ -1218,10 +1226,11 @@ def _finish(body, plan: _Plan, keypoint_set, x, c, valid, L_src, rest, terms, L_
         w = c / c.sum(1, keepdim=True).clamp_min(MIN_CONFIDENCE)
         t_rest = ((x - rest_kp) * w.unsqueeze(-1)).sum(1)
         pose = torch.where(bad.view(B, 1, 1), torch.zeros_like(pose), pose)
-        model_kp = torch.where(bad.view(B, 1, 1), rest_kp, model_kp)
+        model_kp = torch.where(bad, rest_kp.permute(2, 1, 0), model_kp)
         scale = torch.where(bad, torch.ones_like(scale), scale)
-        trans = torch.where(bad.unsqueeze(-1), t_rest, trans)
-    fitted = scale.view(B, 1, 1) * model_kp + trans.unsqueeze(1)
+        trans = torch.where(bad, t_rest.T, trans)
+    fitted = (scale * model_kp + trans.unsqueeze(1)).permute(2, 1, 0)  # (B, K, 3), a view
+    trans = trans.T
     return pose, scale, trans, fitted, model_kp, problems
 
 

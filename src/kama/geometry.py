@@ -145,17 +145,9 @@ def similarity_fit(
     Returns:
         s (B,), t (B, 3).
     """
-    w = weights.clamp_min(0)
-    wsum = w.sum(-1, keepdim=True).clamp_min(_EPS)
-    m = (w.unsqueeze(-1) * source).sum(-2) / wsum
-    y = (w.unsqueeze(-1) * target).sum(-2) / wsum
-    dm = source - m.unsqueeze(-2)
-    dy = target - y.unsqueeze(-2)
-    num = (w * (dm * dy).sum(-1)).sum(-1)
-    den = (w * (dm * dm).sum(-1)).sum(-1).clamp_min(_EPS)
-    s = num / den
-    t = y - s.unsqueeze(-1) * m
-    return s, t
+    cf = lambda p: p.movedim(-1, 0).movedim(-1, 1)  # noqa: E731  (..., K, 3) -> (3, K, ...)
+    s, t = similarity_fit_cf(cf(source), cf(target), weights.movedim(-1, 0))
+    return s, t.movedim(0, -1)
 
 
 def swing_twist_angles(rotvec: torch.Tensor) -> torch.Tensor:
@@ -321,3 +313,19 @@ def rotmat_to_rotvec_cf(R: torch.Tensor) -> torch.Tensor:
         cols = near_pi.nonzero().squeeze(1)
         rv[:, cols] = roma.rotmat_to_rotvec(flat[:, cols].T.reshape(-1, 3, 3)).T
     return rv.view(3, *batch)
+
+
+def similarity_fit_cf(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """`similarity_fit` components first: source, target (3, K, *batch), weights (K, *batch)
+    (batches of the same rank broadcast) -> s (*batch), t (3, *batch). The sums over the K
+    points then run over whole batch vectors."""
+    w = weights.clamp_min(0)
+    wsum = w.sum(0).clamp_min(_EPS)
+    m = (w * source).sum(1) / wsum
+    y = (w * target).sum(1) / wsum
+    dm = source - m.unsqueeze(1)
+    dy = target - y.unsqueeze(1)
+    num = (w * (dm * dy).sum(0)).sum(0)
+    den = (w * (dm * dm).sum(0)).sum(0).clamp_min(_EPS)
+    s = num / den
+    return s, y - s * m
