@@ -439,9 +439,10 @@ def _articulate(body, plan, keypoint_set, x, c, valid, mode, chunk_size, shape, 
         # the maps move too: its shape terms then serve the maps' candidates as well
         active = _torso_active(body, plan) if table is not None and chunk_shape is not None and _FAST_TORSO else None
         rest, terms = _rest_for(body, plan, keypoint_set, chunk_shape, bend, active)
-        *part, model_kp, why = _articulate_chunk(body, plan, keypoint_set, x[sl], c[sl], valid[sl], mode, rest, terms, bend, active)
+        *part, model_kp, obs, why = _articulate_chunk(body, plan, keypoint_set, x[sl], c[sl], valid[sl], mode, rest, terms, bend,
+                                                      active)
         if table is not None:
-            part = _torso_from_map(body, plan, keypoint_set, table, x[sl], c[sl], chunk_shape, part, [i for i, _ in why], model_kp,
+            part = _torso_from_map(body, plan, keypoint_set, table, x[sl], c[sl], chunk_shape, part, [i for i, _ in why], (model_kp, obs),
                                    terms if active is not None else None)
         parts.append(part)
         problems.extend((start + i, reason) for i, reason in why)
@@ -496,7 +497,8 @@ def _torso_from_map(body, plan: _Plan, keypoint_set, maps, x, c, shape, part, fa
     per frame, the torso split that fits its keypoints best (the least confidence-weighted sum of
     squared residuals): the articulation's own ("bend") or one of the torso maps' (kama.torso),
     with the scale and translation re-solved for it. Refused frames keep their harmless
-    parameters. `model_kp`: the articulation's keypoints before scale and translation; `terms`:
+    parameters. `model_kp`: the articulation's keypoints before scale and translation (3, K, B)
+    and its `_observed_cf` keypoints and confidences, as `_articulate_chunk` returns them; `terms`:
     its reduced-model shape terms where they span `_torso_active`'s bones (else None).
     `_FAST_TORSO`: every map at once (`_torso_from_map_fast`), else map by map through
     kama.torso.torso_candidates (the reference the tests hold the fast one to)."""
@@ -724,6 +726,9 @@ def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, par
     R_m, R_moved = _torso_candidates_fast(pose, tp, c)  # (3, 3, 19, M B), (3, 3, 19, B)
     as_batch_first = lambda R: R.permute(3, 2, 0, 1)  # noqa: E731  (N, 19, 3, 3) for the body model
     dp = tp["delta"]
+    model_kp, (xp, cp, _) = (None, _observed_cf(x, c, c > 0)) if model_kp is None else model_kp
+    K = x.shape[1]
+    x_cf, c_cf = xp[:, :K], cp[:K]
     if dp is None or model_kp is None:
         R = rep(_rotvec_to_rotmat(pose[:, active])).index_copy(1, tp["pos"], as_batch_first(R_m))
         model_m = body.reduced_keypoints(active, R, keypoint_set, terms=terms).permute(2, 1, 0)  # (3, K, M B)
@@ -743,14 +748,12 @@ def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, par
             model_m[..., rows_m] = body.reduced_keypoints(active, R, keypoint_set, terms=sub_terms).permute(2, 1, 0)
     # the candidates' similarities and costs components first, (map, frame) last: the sums
     # over the keypoints then run over whole frame vectors
-    K = x.shape[1]
     model_m = model_m.view(3, K, M, B)
-    x_cf, c_cf = x.permute(2, 1, 0).contiguous(), c.T.contiguous()
     s, t = similarity_fit_cf(model_m, x_cf.unsqueeze(2), c_cf.unsqueeze(1))  # (M, B), (3, M, B)
     f = s * model_m + t.unsqueeze(1)  # (3, K, M, B)
     fitted_cf = fitted.permute(2, 1, 0)
-    cost = torch.cat([(c_cf * (fitted_cf - x_cf).square().sum(0)).sum(0, keepdim=True),
-                      (c_cf.unsqueeze(1) * (f - x_cf.unsqueeze(2)).square().sum(0)).sum(0)])
+    d0, d = fitted_cf - x_cf, f - x_cf.unsqueeze(2)
+    cost = torch.cat([(c_cf * (d0 * d0).sum(0)).sum(0, keepdim=True), (c_cf.unsqueeze(1) * (d * d).sum(0)).sum(0)])
     cost = torch.nan_to_num(cost, nan=math.inf)  # (M + 1, B)
     if failed:
         cost[1:, failed] = math.inf
@@ -861,8 +864,9 @@ def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode, rest, 
     (`_walk_fast`); its frames whose neighbourhoods do not fix a rotation, and the other
     variants, take the general one (`_walk`), which the fused walk reproduces."""
     src = plan.drive_index(x.device, x.dtype)[0]
+    obs = _observed_cf(x, c, valid)
     if _FAST_WALK and mode in ("hinge", "top-down"):
-        L_src, L_clav, redo = _walk_fast(plan, x, c, valid, mode, rest, bend)  # components first
+        L_src, L_clav, redo = _walk_fast(plan, obs, mode, rest, bend)  # components first
         if redo is not None:
             sub = rest if rest.shape[0] == 1 else rest[redo]
             L_sub, clav_sub = _walk(plan, x[redo], c[redo], valid[redo], mode, sub, bend)
@@ -872,7 +876,20 @@ def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode, rest, 
     else:
         L, L_clav = _walk(plan, x, c, valid, mode, rest, bend)
         L_src, L_clav = _cf(L[:, src]), None if L_clav is None else _cf(L_clav)
-    return _finish(body, plan, keypoint_set, x, c, valid, L_src, rest, terms, L_clav, active)
+    *part, model_kp, problems = _finish(body, plan, keypoint_set, x, c, valid, obs, L_src, rest, terms, L_clav, active)
+    return *part, model_kp, obs, problems
+
+
+def _observed_cf(x, c, valid):
+    """The keypoints (3, K + 1, B), confidences (K + 1, B) and validity (K + 1, B) of (B, K, 3),
+    (B, K), (B, K) observations components first, with a weightless point K (the walk's
+    padding slot: roots' parents, padded neighbourhoods)."""
+    B, K = c.shape
+    xp = x.new_zeros(3, K + 1, B)
+    xp[:, :K] = x.permute(2, 1, 0)
+    cp = torch.cat([c.T, c.new_zeros(1, B)])
+    vp = torch.cat([valid.T, valid.new_zeros(1, B)])
+    return xp, cp, vp
 
 
 def _walk(plan: _Plan, x, c, valid, mode, rest, bend=False):
@@ -988,26 +1005,23 @@ def _collar_turn(lev, Gp, rest, xp, vp, k, p):
 
 
 
-def _walk_fast(plan: _Plan, x, c, valid, mode, rest, bend=False):
+def _walk_fast(plan: _Plan, obs, mode, rest, bend=False):
     """`_walk` for "hinge" and "top-down", fused: a multi-child keypoint's rotation is the
     Kabsch fit of its own neighbourhood and depends on no other estimate, so all of them are
     computed in one batched call up front; only the one-child keypoints (the limbs) follow the
     tree, one batched step per depth. Returns the local rotations of the driving keypoints
     (3, 3, n, B), the collar bones' (3, 3, nc, B) with `bend` (else None) and the frames (index
     tensor, or None) where a neighbourhood did not fix a rotation, which `_walk` redoes with
-    its fallback.
+    its fallback. `obs`: the observations as `_observed_cf` gives them.
 
     Everything here is components first, frames last (kama.geometry's layout: points
     (3, K + 1, B), rotations (3, 3, K + 1, B), slot K the padding): the walk is a chain of
     3x3 products and rotation maps over all frames at once, which that layout turns into
     multiply-adds over whole frame vectors, and a keypoint's rows are a contiguous slice."""
-    B, K = c.shape
-    dtype, device = x.dtype, x.device
+    xp, cp, vp = obs
+    K, B = cp.shape[0] - 1, cp.shape[1]
+    dtype, device = xp.dtype, xp.device
     fp = _fast_plan(plan, K, device)
-    xp = x.new_zeros(3, K + 1, B)
-    xp[:, :K] = x.permute(2, 1, 0)
-    cp = torch.cat([c.T, c.new_zeros(1, B)])
-    vp = torch.cat([valid.T, valid.new_zeros(1, B)])
     rest = rest.to(device=device, dtype=dtype)
     rest = torch.cat([rest, rest.new_zeros(rest.shape[0], 1, 3)], 1).permute(2, 1, 0)  # (3, K + 1, Bs)
     nbr = fp["multi_nbr"]
@@ -1188,7 +1202,7 @@ def _pad_columns(index: torch.Tensor, fill: int, width: int) -> torch.Tensor:
     return torch.cat([index, index.new_full((index.shape[0], width - index.shape[1]), fill)], 1)
 
 
-def _finish(body, plan: _Plan, keypoint_set, x, c, valid, L_src, rest, terms, L_clav=None, active=None):
+def _finish(body, plan: _Plan, keypoint_set, x, c, valid, obs, L_src, rest, terms, L_clav=None, active=None):
     """Local rotations of the driving keypoints (3, 3, n, B), components first as `_walk_fast`
     leaves them (and the collar bones' (3, 3, nc, B)) -> pose, scale, translation, fitted
     keypoints (B, K, 3), the keypoints before scale and translation (3, K, B) and the refused
@@ -1215,8 +1229,7 @@ def _finish(body, plan: _Plan, keypoint_set, x, c, valid, L_src, rest, terms, L_
         parts.append(rotvec_to_rotmat_cf(fin["part_frac"] * _take(rv, fin["part_rows"])))
     R_act = _take(torch.cat(parts, 2), fin["active_slot"])
     model_kp = _reduced_keypoints_cf(body, active, R_act, keypoint_set, terms)  # (3, K, B)
-    x_cf = x.permute(2, 1, 0).contiguous()
-    scale, trans = similarity_fit_cf(model_kp, x_cf, c.T.contiguous())  # (B,), (3, B)
+    scale, trans = similarity_fit_cf(model_kp, obs[0][:, :K], obs[1][:K])  # (B,), (3, B)
     problems = _frame_problems(x, valid, scale)
     if problems:
         # refused frames: the rest body at its own size over the observed points' centroid
