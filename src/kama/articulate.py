@@ -618,7 +618,7 @@ def _torso_delta_plan(body, keypoint_set, active, moved, device):
         Alpha[:, moved.index(anc)] += alpha[:, i]
     # in `_torso_keypoints`' component-first layout: e (3, 19, 1), beta (K, 3 * 19) over (y, m), h0 (3, 1)
     cols = [pos[b] for b in moved]
-    return {"steps": steps, "Alpha": Alpha, "beta": _flat_beta(beta[:, cols]),
+    return {"levels": _fk_levels([(i, q) for i, _, q in steps], device), "Alpha": Alpha, "beta": _flat_beta(beta[:, cols]),
             "e": e[cols].T.unsqueeze(-1).contiguous(), "h0": h0.view(3, 1),
             "cols": torch.tensor(cols, dtype=torch.long, device=device)}
 
@@ -644,7 +644,7 @@ def _torso_keypoints(dp, R0, R_all, B, terms):
         e = rep(terms[0].index_select(1, dp["cols"]).permute(2, 1, 0))  # (3, 19, N)
         beta = terms[1].index_select(2, dp["cols"])  # (B, K, 19, 3)
         h0 = rep(terms[2].T)
-    G, P = _frames_cf([(i, q) for i, _, q in dp["steps"]], R_all, rep(R0), h0, e)
+    G, P = _frames_cf(dp["levels"], R_all, rep(R0), h0, e)
     S = R_all.shape[2]
     G = G.view(3, 3, S, n, B)
     P = P.view(3, S, n, B)
@@ -1101,19 +1101,41 @@ def _take(t: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     return t.index_select(-2, index.reshape(-1)).view(*t.shape[:-2], *index.shape, t.shape[-1])
 
 
-def _frames_cf(steps, R, G0, P0, e):
-    """Forward kinematics components first: for (i, q) in `steps` (parents first), bone i's
-    global rotation G_i = G_q R_i and position P_i = P_q + G_q e_i, the frame of q < 0 being
-    (G0, P0) (G0 None: the identity). R (3, 3, S, N), e (3, S, N or 1), P0 (3, N or 1).
-    Returns G (3, 3, S, N) and P (3, S, N)."""
-    G, P = [None] * R.shape[2], [None] * R.shape[2]
-    for i, q in steps:
-        Gq, Pq = (G0, P0) if q < 0 else (G[q], P[q])
-        if Gq is None:
-            G[i], P[i] = R[:, :, i], Pq + e[:, i]
+def _frames_cf(levels, R, G0, P0, e):
+    """Forward kinematics components first: bone i with parent q has the global rotation
+    G_i = G_q R_i and position P_i = P_q + G_q e_i, the parent frame of the first level being
+    (G0, P0) (G0 None: the identity). R (3, 3, S, N), e (3, S, N or 1), P0 (3, N or 1);
+    `levels` (`_fk_levels`) holds the bones depth by depth, so that each depth is one batched
+    step. Returns G (3, 3, S, N) and P (3, S, N)."""
+    S, N = R.shape[2], R.shape[3]
+    G, P = R.new_empty(3, 3, S, N), R.new_empty(3, S, N)
+    for i, q in levels:
+        R_l, e_l = R.index_select(2, i), e.index_select(1, i)
+        if q is not None:
+            Gq = G.index_select(2, q)
+            G_l, P_l = matmul_cf(Gq, R_l), P.index_select(1, q) + matvec_cf(Gq, e_l)
+        elif G0 is None:
+            G_l, P_l = R_l, P0.unsqueeze(1) + e_l
         else:
-            G[i], P[i] = matmul_cf(Gq, R[:, :, i]), Pq + matvec_cf(Gq, e[:, i])
-    return torch.stack(G, 2), torch.stack(torch.broadcast_tensors(*P), 1)
+            G_l, P_l = matmul_cf(G0.unsqueeze(2), R_l), P0.unsqueeze(1) + matvec_cf(G0.unsqueeze(2), e_l)
+        G.index_copy_(2, i, G_l)
+        P.index_copy_(1, i, P_l.expand(3, len(i), N))
+    return G, P
+
+
+def _fk_levels(steps, device) -> list:
+    """[(bones, parents)] index tensors depth by depth for `_frames_cf`, from (bone, parent)
+    pairs (parent -1: the first level's frame; parents None there)."""
+    depth = {}
+    for i, q in steps:
+        depth[i] = 0 if q < 0 else depth[q] + 1
+    levels = []
+    for d in range(max(depth.values()) + 1):
+        rows = [(i, q) for i, q in steps if depth[i] == d]
+        idx = torch.tensor([i for i, _ in rows], dtype=torch.long, device=device)
+        par = None if d == 0 else torch.tensor([q for _, q in rows], dtype=torch.long, device=device)
+        levels.append((idx, par))
+    return levels
 
 
 def _moments_cf(alpha, beta, P, G):
@@ -1133,7 +1155,7 @@ def _keypoints_plan(body, active: tuple, keypoint_set: str) -> dict:
     if (active, keypoint_set) not in cache:
         order, qpos, e, alpha, beta, h0, pos_of = body._reduced_plan(active, keypoint_set)
         cache[(active, keypoint_set)] = {
-            "steps": list(enumerate(qpos)), "pos_of": pos_of, "alpha": alpha,
+            "levels": _fk_levels(list(enumerate(qpos)), alpha.device), "pos_of": pos_of, "alpha": alpha,
             "e": e.T.unsqueeze(-1).contiguous(), "beta": _flat_beta(beta), "h0": h0.view(3, 1)}
     return cache[(active, keypoint_set)]
 
@@ -1154,7 +1176,7 @@ def _reduced_keypoints_cf(body, active, R, keypoint_set, terms=None):
             e, beta, h0 = e[0].T.unsqueeze(-1), _flat_beta(beta[0]), h0.T
         else:
             e, h0 = e.permute(2, 1, 0), h0.T
-    G, P = _frames_cf(kp["steps"], R.index_select(2, kp["pos_of"]), None, h0, e)
+    G, P = _frames_cf(kp["levels"], R.index_select(2, kp["pos_of"]), None, h0, e)
     return _moments_cf(kp["alpha"], beta, P, G)
 
 
