@@ -685,8 +685,9 @@ def _spread_fast(R: torch.Tensor, idx: list[int], target: torch.Tensor) -> None:
 
 def _torso_candidates_fast(pose, tp, c):
     """kama.torso.torso_candidates for every map at once, the maps stacked along the batch and
-    components first (kama.geometry's layout): (3, 3, 19, M * B), map-major (limbs whose
-    keypoints were missing stay at rest), and the moved bones' rotations in `pose`, (3, 3, 19, B)."""
+    components first (kama.geometry's layout): (3, 3, 19, (M + 1) B), the moved bones'
+    rotations in `pose` first, then the maps', map-major (limbs whose keypoints were missing
+    stay at rest); one tensor, as `_torso_keypoints` takes them."""
     B = pose.shape[0]
     M, nb = tp["M"], tp["n_bones"]
     R = rotvec_to_rotmat_cf(pose.index_select(1, tp["moved"]).permute(2, 1, 0))  # (3, 3, 19, B)
@@ -696,7 +697,11 @@ def _torso_candidates_fast(pose, tp, c):
     f = torch.cat([feats.permute(2, 1, 0).reshape(B, -1), feats.new_ones(B, 1)], -1)
     y = (f @ tp["W"]).view(B, M, nb, 3).permute(3, 2, 1, 0).reshape(3, nb, M * B)
     rep = lambda t: t.repeat(*([1] * (t.dim() - 1)), M)  # noqa: E731
-    out = torch.cat([rotvec_to_rotmat_cf(y), rep(R[:, :, nb:])], 2)
+    R_all = R.new_empty(*R.shape[:3], (M + 1) * B)
+    R_all[..., :B] = R
+    out = R_all[..., B:]
+    out[:, :, :nb] = rotvec_to_rotmat_cf(y)
+    out[:, :, nb:].view(3, 3, -1, M, B).copy_(R[:, :, nb:].unsqueeze(3))
     _spread_fast(out, tp["spine"], rep(spine))
     _spread_fast(out, tp["neck"], rep(neck))
     for (collar, kept_idx) in zip(tp["collars"], tp["arm_kept"]):
@@ -707,7 +712,7 @@ def _torso_candidates_fast(pose, tp, c):
     for i, k, ch in tp["rest_limbs"]:
         undetermined = rep(~((c[:, k] > 0) & (c[:, ch] > 0)))
         out[:, :, i] = torch.where(undetermined, eye, out[:, :, i])
-    return out, R
+    return R_all
 
 
 def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, part, failed, model_kp=None, terms=None):
@@ -723,7 +728,8 @@ def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, par
         uniq, inverse = torch.unique(shape, dim=0, return_inverse=True)
         terms_b = tuple(t[inverse] for t in body.reduced_shape_terms(active, uniq, keypoint_set))
     terms = None if terms_b is None else terms_b if terms_b[0].shape[0] == 1 else tuple(rep(t) for t in terms_b)
-    R_m, R_moved = _torso_candidates_fast(pose, tp, c)  # (3, 3, 19, M B), (3, 3, 19, B)
+    R_all = _torso_candidates_fast(pose, tp, c)  # (3, 3, 19, (M + 1) B), the articulation's first
+    R_m = R_all[..., B:]
     as_batch_first = lambda R: R.permute(3, 2, 0, 1)  # noqa: E731  (N, 19, 3, 3) for the body model
     dp = tp["delta"]
     model_kp, (xp, cp, _) = (None, _observed_cf(x, c, c > 0)) if model_kp is None else model_kp
@@ -734,7 +740,7 @@ def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, par
         model_m = body.reduced_keypoints(active, R, keypoint_set, terms=terms).permute(2, 1, 0)  # (3, K, M B)
     else:
         R0 = rotvec_to_rotmat_cf(pose[:, 0].T)
-        model_m = model_kp.repeat(1, 1, M) + _torso_keypoints(dp, R0, torch.cat([R_moved, R_m], -1), B, terms_b)
+        model_m = model_kp.repeat(1, 1, M) + _torso_keypoints(dp, R0, R_all, B, terms_b)
         # a limb whose keypoints were missing stays at rest: its global rotation then changes
         # with the re-split, and so do those of the bones below it: the whole model there
         odd = torch.zeros(B, dtype=torch.bool, device=pose.device)
