@@ -690,7 +690,7 @@ def _torso_candidates_fast(pose, tp, c):
     stay at rest); one tensor, as `_torso_keypoints` takes them."""
     B = pose.shape[0]
     M, nb = tp["M"], tp["n_bones"]
-    R = rotvec_to_rotmat_cf(pose.index_select(1, tp["moved"]).permute(2, 1, 0))  # (3, 3, 19, B)
+    R = rotvec_to_rotmat_cf(pose.index_select(1, tp["moved"]).permute(2, 1, 0).contiguous())  # (3, 3, 19, B)
     spine, neck = _chain_cf(R, tp["spine"]), _chain_cf(R, tp["neck"])
     collars = [_chain_cf(R, idx) for idx in tp["collars"]]
     feats = rotmat_to_rotvec_cf(torch.stack([spine, neck, *collars], 2))  # (3, 4, B)
@@ -739,7 +739,7 @@ def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, par
         R = rep(_rotvec_to_rotmat(pose[:, active])).index_copy(1, tp["pos"], as_batch_first(R_m))
         model_m = body.reduced_keypoints(active, R, keypoint_set, terms=terms).permute(2, 1, 0)  # (3, K, M B)
     else:
-        R0 = rotvec_to_rotmat_cf(pose[:, 0].T)
+        R0 = rotvec_to_rotmat_cf(pose[:, 0].T.contiguous())
         model_m = model_kp.repeat(1, 1, M) + _torso_keypoints(dp, R0, R_all, B, terms_b)
         # a limb whose keypoints were missing stays at rest: its global rotation then changes
         # with the re-split, and so do those of the bones below it: the whole model there
@@ -1029,7 +1029,7 @@ def _walk_fast(plan: _Plan, obs, mode, rest, bend=False):
     dtype, device = xp.dtype, xp.device
     fp = _fast_plan(plan, K, device)
     rest = rest.to(device=device, dtype=dtype)
-    rest = torch.cat([rest, rest.new_zeros(rest.shape[0], 1, 3)], 1).permute(2, 1, 0)  # (3, K + 1, Bs)
+    rest = torch.cat([rest, rest.new_zeros(rest.shape[0], 1, 3)], 1).permute(2, 1, 0).contiguous()  # (3, K + 1, Bs)
     nbr = fp["multi_nbr"]
     source = _take(rest, nbr)
     source = source - source.mean(-2, keepdim=True)  # near its centroid: float32 sums keep their digits
@@ -1181,7 +1181,7 @@ def _reduced_keypoints_cf(body, active, R, keypoint_set, terms=None):
         if e.shape[0] == 1:
             e, beta, h0 = e[0].T.unsqueeze(-1), _flat_beta(beta[0]), h0.T
         else:
-            e, h0 = e.permute(2, 1, 0), h0.T
+            e, h0 = e.permute(2, 1, 0).contiguous(), h0.T.contiguous()
     G, P = _frames_cf(kp["levels"], R.index_select(2, kp["pos_of"]), None, h0, e)
     return _moments_cf(kp["alpha"], beta, P, G)
 

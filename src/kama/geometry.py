@@ -183,7 +183,10 @@ def swing_twist_angles(rotvec: torch.Tensor) -> torch.Tensor:
 # (3, 3, *batch) (R[i, j] the (i, j) entry of every rotation, the batch contiguous), a product
 # is three broadcast multiply-adds over whole batch vectors (several times faster on a CPU
 # core), a transpose is a free view (R.transpose(0, 1)) and a bone of a (3, 3, J, N) stack is
-# a (3, 3, N) view. Vectors are (3, *batch) alike. The functions below keep that layout.
+# a (3, 3, N) view. Vectors are (3, *batch) alike. The functions below keep that layout. The
+# batch must be contiguous in memory too: a permuted view of batch-first data (x.permute(2, 1,
+# 0) of (B, K, 3)) has the right shape but strides across the batch, and every elementwise
+# result inherits them (about ten times slower); copy it once (.contiguous()) on the way in.
 
 
 def norm_cf(v: torch.Tensor, keepdim: bool = False) -> torch.Tensor:
