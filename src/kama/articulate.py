@@ -262,14 +262,19 @@ def prepare_keypoints(keypoints, confidence, num_keypoints: int, body: SkinnedBo
         if outside.any():
             f, k = _first(outside)
             raise InputError(f"confidence must lie in [0, 1]; frame {f}, keypoint {k} has {c64[f, k].item():g}")
-    inf = torch.isinf(x64).any(-1)
-    if inf.any():
+    # the usual input (every coordinate finite) skips the masks that locate NaN and inf
+    all_finite = bool(torch.isfinite(x64).all())
+    inf = None if all_finite else torch.isinf(x64).any(-1)
+    if inf is not None and inf.any():
         f, k = _first(inf)
         raise InputError(
             f"keypoints have an infinite value at frame {f}, keypoint {k}: use NaN (or confidence 0) "
             "for a missing point"
         )
-    valid = ~torch.isnan(x64).any(-1) & (c64 >= MIN_CONFIDENCE)
+    valid = c64 >= MIN_CONFIDENCE
+    if not all_finite:
+        valid &= ~torch.isnan(x64).any(-1)
+    all_valid = bool(valid.all())
     far = (x64.abs().amax(-1) > MAX_COORDINATE_M) & valid
     if far.any():
         f, k = _first(far)
@@ -289,8 +294,11 @@ def prepare_keypoints(keypoints, confidence, num_keypoints: int, body: SkinnedBo
             f"need at least {MIN_VALID_KEYPOINTS} per frame"
         )
     v3 = valid.unsqueeze(-1)
-    hi = torch.where(v3, x64, torch.full_like(x64, -math.inf)).amax(1)
-    lo = torch.where(v3, x64, torch.full_like(x64, math.inf)).amin(1)
+    if all_valid:
+        hi, lo = x64.amax(1), x64.amin(1)
+    else:
+        hi = torch.where(v3, x64, torch.full_like(x64, -math.inf)).amax(1)
+        lo = torch.where(v3, x64, torch.full_like(x64, math.inf)).amin(1)
     span = (hi - lo).norm(dim=-1)  # (B,)
     span = torch.where(counts > 0, span, torch.zeros_like(span))  # frames without points: inf - inf
     if (span > MAX_SPAN_M).any():
@@ -307,8 +315,11 @@ def prepare_keypoints(keypoints, confidence, num_keypoints: int, body: SkinnedBo
             f"keypoints in frame {f} span {s:.4g} units; kama expects metres and a human spans under "
             f"{MAX_SPAN_M:.0f} m: {hint}"
         )
-    c = torch.where(valid, c64, torch.zeros_like(c64)).to(device=body.device, dtype=body.dtype)
-    x = torch.where(valid.unsqueeze(-1), x64, torch.zeros_like(x64)).to(device=body.device, dtype=body.dtype)
+    if not all_valid:
+        c64 = torch.where(valid, c64, torch.zeros_like(c64))
+        x64 = torch.where(v3, x64, torch.zeros_like(x64))
+    c = c64.to(device=body.device, dtype=body.dtype, copy=True)
+    x = x64.to(device=body.device, dtype=body.dtype, copy=True)  # never the caller's own tensor
     return x, c, valid.to(body.device)
 
 
