@@ -155,11 +155,11 @@ def test_torso_chain_correction_closed_form_equals_stepwise():
         assert (composite - target).abs().max() < 1e-12
 
 
-@pytest.mark.parametrize("n", [7, 3000])  # both sides of kama.geometry._CF_SMALL
+@pytest.mark.parametrize("n", [7, 3000])  # both sides of kama.geometry.CF_SMALL_BATCH
 def test_component_first_rotation_math_equals_batch_first(n):
-    from kama.geometry import _CF_SMALL, matmul_cf, matvec_cf, rotmat_to_rotvec_cf, rotvec_to_rotmat_cf
+    from kama.geometry import CF_SMALL_BATCH, matmul_cf, matvec_cf, rotmat_to_rotvec_cf, rotvec_to_rotmat_cf
 
-    assert 7 < _CF_SMALL < 3000
+    assert 7 < CF_SMALL_BATCH < 3000
     g = torch.Generator().manual_seed(6)
     A = roma.random_rotmat(n, generator=g, dtype=torch.float64)
     Bm = roma.random_rotmat(n, generator=g, dtype=torch.float64)

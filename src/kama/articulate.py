@@ -54,7 +54,7 @@ import torch
 from kama.bodies import SkinnedBody, load_body
 from kama.errors import InputError
 from kama.fit import Fit
-from kama.geometry import (matmul_cf, matvec_cf, minimal_rotation, minimal_rotation_cf, norm_cf, rotmat_to_rotvec_cf,
+from kama.geometry import (CF_SMALL_BATCH, matmul_cf, matvec_cf, minimal_rotation, minimal_rotation_cf, norm_cf, rotmat_to_rotvec_cf,
                            rotvec_to_rotmat_cf, similarity_fit, similarity_fit_cf, swing_twist, unitquat_to_rotmat_cf, weighted_kabsch)
 from kama.keypoints import get_keypoint_set, set_lineage
 from kama.rigmaps import HAND_NEIGHBOUR_WEIGHTS, HINGES, rig_map
@@ -751,7 +751,7 @@ def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, par
         model_m = body.reduced_keypoints(active, R, keypoint_set, terms=terms).permute(2, 1, 0)  # (3, K, M B)
     else:
         R0 = rotvec_to_rotmat_cf(pose[:, 0].T.contiguous())
-        model_m = model_kp.repeat(1, 1, M) + _torso_keypoints(dp, R0, R_all, B, terms_b)
+        model_m = (_torso_keypoints(dp, R0, R_all, B, terms_b).view(3, K, M, B) + model_kp.unsqueeze(2)).view(3, K, M * B)
         # a limb whose keypoints were missing stays at rest: its global rotation then changes
         # with the re-split, and so do those of the bones below it: the whole model there
         odd = torch.zeros(B, dtype=torch.bool, device=pose.device)
@@ -777,7 +777,9 @@ def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, par
     best = cost.argmin(0)
     scale = torch.cat([scale.unsqueeze(0), s]).gather(0, best.unsqueeze(0))[0]
     trans = torch.cat([trans.T.unsqueeze(1), t], 1).gather(1, best.expand(3, 1, B))[:, 0].T
-    fitted = torch.cat([fitted_cf.unsqueeze(2), f], 2).gather(2, best.expand(3, K, 1, B))[:, :, 0].permute(2, 1, 0)
+    for m in range(M):
+        fitted_cf = torch.where(best == m + 1, f[:, :, m], fitted_cf)
+    fitted = fitted_cf.permute(2, 1, 0)
     rows = torch.nonzero(best > 0).squeeze(1)
     if len(rows) == 0:
         return [pose, scale, trans, fitted]
@@ -1122,36 +1124,47 @@ def _frames_cf(levels, R, G0, P0, e):
     """Forward kinematics components first: bone i with parent q has the global rotation
     G_i = G_q R_i and position P_i = P_q + G_q e_i, the parent frame of the first level being
     (G0, P0) (G0 None: the identity). R (3, 3, S, N), e (3, S, N or 1), P0 (3, N or 1);
-    `levels` (`_fk_levels`) holds the bones depth by depth, so that each depth is one batched
-    step. Returns G (3, 3, S, N) and P (3, S, N)."""
+    `levels` (`_fk_levels`) holds the bones depth by depth. A few frames take one batched step
+    per depth (the fewest operations); many take one step per bone on views, which spares the
+    gathers of the batched step (the larger cost there). Returns G (3, 3, S, N), P (3, S, N)."""
     S, N = R.shape[2], R.shape[3]
     G, P = R.new_empty(3, 3, S, N), R.new_empty(3, S, N)
-    for i, q in levels:
-        R_l, e_l = R.index_select(2, i), e.index_select(1, i)
-        if q is not None:
-            Gq = G.index_select(2, q)
-            G_l, P_l = matmul_cf(Gq, R_l), P.index_select(1, q) + matvec_cf(Gq, e_l)
-        elif G0 is None:
-            G_l, P_l = R_l, P0.unsqueeze(1) + e_l
+    for idx, par, bones, parents in levels:
+        if N >= CF_SMALL_BATCH:
+            steps = [(slice(i, i + 1), None if q is None else slice(q, q + 1)) for i, q in zip(bones, parents)]
         else:
-            G_l, P_l = matmul_cf(G0.unsqueeze(2), R_l), P0.unsqueeze(1) + matvec_cf(G0.unsqueeze(2), e_l)
-        G.index_copy_(2, i, G_l)
-        P.index_copy_(1, i, P_l.expand(3, len(i), N))
+            steps = [(idx, par)]
+        for i, q in steps:
+            R_l, e_l = _bones(R, 2, i), _bones(e, 1, i)
+            if q is not None:
+                Gq = _bones(G, 2, q)
+                G[:, :, i], P[:, i] = matmul_cf(Gq, R_l), _bones(P, 1, q) + matvec_cf(Gq, e_l)
+            elif G0 is None:
+                G[:, :, i], P[:, i] = R_l, P0.unsqueeze(1) + e_l
+            else:
+                G[:, :, i], P[:, i] = matmul_cf(G0.unsqueeze(2), R_l), P0.unsqueeze(1) + matvec_cf(G0.unsqueeze(2), e_l)
     return G, P
 
 
+def _bones(t: torch.Tensor, dim: int, which) -> torch.Tensor:
+    """t's bones `which` along `dim`: a view for a slice, a gather for an index tensor."""
+    return t[(slice(None),) * dim + (which,)] if isinstance(which, slice) else t.index_select(dim, which)
+
+
 def _fk_levels(steps, device) -> list:
-    """[(bones, parents)] index tensors depth by depth for `_frames_cf`, from (bone, parent)
-    pairs (parent -1: the first level's frame; parents None there)."""
+    """[(bones, parents, bone list, parent list)] depth by depth for `_frames_cf` (index tensors
+    and the same as lists), from (bone, parent) pairs (parent -1: the first level's frame;
+    parents None there)."""
     depth = {}
     for i, q in steps:
         depth[i] = 0 if q < 0 else depth[q] + 1
     levels = []
     for d in range(max(depth.values()) + 1):
         rows = [(i, q) for i, q in steps if depth[i] == d]
-        idx = torch.tensor([i for i, _ in rows], dtype=torch.long, device=device)
-        par = None if d == 0 else torch.tensor([q for _, q in rows], dtype=torch.long, device=device)
-        levels.append((idx, par))
+        bones, parents = [i for i, _ in rows], [None if d == 0 else q for _, q in rows]
+        idx = torch.tensor(bones, dtype=torch.long, device=device)
+        par = None if d == 0 else torch.tensor(parents, dtype=torch.long, device=device)
+        levels.append((idx, par, bones, parents))
     return levels
 
 

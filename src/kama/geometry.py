@@ -198,12 +198,12 @@ def norm_cf(v: torch.Tensor, keepdim: bool = False) -> torch.Tensor:
 #: below this many matrices a product is one broadcast multiply and a sum (the fewest torch
 #: operations, which is what a few frames cost); from it on, multiply-adds of whole rows (the
 #: fewest passes over memory, up to twice as fast at thousands of frames)
-_CF_SMALL = 2048
+CF_SMALL_BATCH = 2048
 
 
 def matmul_cf(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """(3, 3, *batch) @ (3, 3, *batch) -> (3, 3, *batch), batches of the same rank broadcast."""
-    if a.numel() < 9 * _CF_SMALL and b.numel() < 9 * _CF_SMALL:
+    if a.numel() < 9 * CF_SMALL_BATCH and b.numel() < 9 * CF_SMALL_BATCH:
         return (a.unsqueeze(2) * b.unsqueeze(0)).sum(1)
     out = a[:, 0:1] * b[0:1]
     out = torch.addcmul(out, a[:, 1:2], b[1:2])
@@ -212,7 +212,7 @@ def matmul_cf(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 def matvec_cf(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """(3, 3, *batch) @ (3, *batch) -> (3, *batch), batches of the same rank broadcast."""
-    if a.numel() < 9 * _CF_SMALL and v.numel() < 3 * _CF_SMALL:
+    if a.numel() < 9 * CF_SMALL_BATCH and v.numel() < 3 * CF_SMALL_BATCH:
         return (a * v.unsqueeze(0)).sum(1)
     out = a[:, 0] * v[0:1]
     out = torch.addcmul(out, a[:, 1], v[1:2])
@@ -241,7 +241,7 @@ def _rotation_cf(w: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Ten
     R = (b * w).unsqueeze(1) * w.unsqueeze(0)
     aw = a * w
     d = 1.0 - b * (w * w).sum(0)
-    if w.numel() < 3 * _CF_SMALL:  # the fewest operations: [w]x as one product
+    if w.numel() < 3 * CF_SMALL_BATCH:  # the fewest operations: [w]x as one product
         hat, _, eye = _cf_consts(w.dtype, w.device)
         return (R.reshape(9, -1) + hat @ aw.reshape(3, -1) + eye * d.reshape(1, -1)).view(R.shape)
     R[0, 0] += d
