@@ -30,13 +30,17 @@ rotation that the spine bones share, the collar bones turn toward the observed s
 per frame the split whose keypoints fit best (see `articulate`).
 
 Speed: "hinge" and "top-down" run a fused walk (`_walk_fast`): every Kabsch fit in one batched
-call (an SVD-free quaternion solver from 64 neighbourhoods up), the limbs one batched step per
+call (an SVD-free quaternion solver), the limbs one batched step per
 tree depth, rotation maps written out as a few tensor operations; frames whose neighbourhoods
 do not fix a rotation are redone by the general walk (`_walk`), which the tests hold it to.
 torso="mocap" tries the maps all at once (`_torso_from_map_fast`): the candidates stacked
 along the batch, the chains' correction in closed form, and their keypoints from the
 articulation's by what the moved bones change (a re-split keeps the limbs' global rotations);
-kama.torso's map-by-map path is the reference the tests hold it to.
+kama.torso's map-by-map path is the reference the tests hold it to. The fused walk, the finish
+and the torso candidates keep their tensors components first, frames last (kama.geometry's
+`*_cf` layout: (3, K, B) points, (3, 3, n, B) rotations): their many 3x3 products and rotation
+maps are then multiply-adds over whole frame vectors instead of batched products of tiny
+matrices, several times faster on a CPU core.
 
 Everything is batched over frames in torch (a loop over the 26 keypoints, never over frames).
 """
