@@ -7,7 +7,7 @@ import roma
 import torch
 
 import kama
-from kama.geometry import minimal_rotation, weighted_kabsch
+from kama.geometry import minimal_rotation, minimal_rotation_cf, unitquat_to_rotmat_cf, weighted_kabsch
 from kama.synth import random_global, random_pose, random_shape
 
 art = importlib.import_module("kama.articulate")
@@ -72,10 +72,21 @@ def test_horn_kabsch_equals_svd_kabsch(dtype, tol):
     w[60:80, 2:] = 0.0  # two weighted points: no rotation
     src[80:100] = src[80:100, :1] * torch.arange(6, dtype=dtype).view(1, 6, 1)  # collinear
     R1, ok1 = weighted_kabsch(src, tgt, w)
-    R2, ok2 = art._kabsch(src, tgt, w)
+    # components first, one point set per frame: (3, 1, 6, n) and weights (1, 6, n)
+    R2, ok2 = art._kabsch(src.permute(2, 1, 0).unsqueeze(1), tgt.permute(2, 1, 0).unsqueeze(1), w.T.unsqueeze(0))
+    R2, ok2 = R2[:, :, 0].permute(2, 0, 1), ok2[0]
     assert torch.equal(ok1, ok2) and not ok1[60:100].any() and ok1[:60].all()
     assert (R1 - R2)[ok1].abs().max() < tol
     assert torch.allclose(torch.linalg.det(R2), torch.ones(n, dtype=dtype), atol=10 * tol)
+    # one source for every frame (the walk's rest neighbourhoods), two sets per frame
+    src1 = src[100:102]  # (2, 6, 3)
+    tgt2 = tgt[100:400].reshape(150, 2, 6, 3)
+    w2 = w[100:400].reshape(150, 2, 6)
+    R3, ok3 = weighted_kabsch(src1.expand(150, 2, 6, 3), tgt2, w2)
+    R4, ok4 = art._kabsch(src1.permute(2, 0, 1).unsqueeze(-1), tgt2.permute(3, 1, 2, 0), w2.permute(1, 2, 0))
+    R4, ok4 = R4.permute(3, 2, 0, 1), ok4.T
+    assert torch.equal(ok3, ok4) and ok3.all()
+    assert (R3 - R4).abs().max() < tol
 
 
 @pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-12), (torch.float32, 2e-6)])
@@ -91,7 +102,12 @@ def test_rotation_maps_equal_roma(dtype, tol):
     a, b = torch.randn(500, 3, generator=g, dtype=dtype), torch.randn(500, 3, generator=g, dtype=dtype)
     b[:5] = -a[:5]  # anti-parallel
     a[5] = 0.0  # zero length
-    assert (art._minimal_rotation(a, b) - minimal_rotation(a, b)).abs().max() < tol
+    # near a half turn the rotation is ill-conditioned: rounding grows as 1 / (1 + cos)
+    cos = (a * b).sum(-1) / (a.norm(dim=-1) * b.norm(dim=-1)).clamp_min(1e-12)
+    err = (minimal_rotation_cf(a.T, b.T).permute(2, 0, 1) - minimal_rotation(a, b)).abs().amax((1, 2))
+    assert (err <= tol / (1.0 + cos).clamp_min(1e-3)).all()
+    q = roma.random_unitquat(100, generator=g, dtype=dtype)
+    assert (unitquat_to_rotmat_cf(q.T).permute(2, 0, 1) - roma.unitquat_to_rotmat(q)).abs().max() < tol
 
 
 def both_torsos(monkeypatch, *args, **kwargs):
@@ -129,10 +145,44 @@ def test_torso_chain_correction_closed_form_equals_stepwise():
     target = roma.random_rotmat(n, generator=g, dtype=torch.float64)  # any turn, up to half a turn
     for idx in ([0, 1, 2, 3, 4], [1, 3, 4]):
         ref = _spread(R, idx, target)
-        got = R.clone()
-        art._spread_fast(got, idx, target)
+        got = R.permute(2, 3, 1, 0).contiguous()  # components first: (3, 3, 5, n)
+        art._spread_fast(got, idx, target.permute(1, 2, 0))
+        got = got.permute(3, 2, 0, 1)
         assert (got - ref).abs().max() < 1e-12
         composite = got[:, idx[0]]
         for i in idx[1:]:
             composite = composite @ got[:, i]
         assert (composite - target).abs().max() < 1e-12
+
+
+@pytest.mark.parametrize("n", [7, 3000])  # both sides of kama.geometry.CF_SMALL_BATCH
+def test_component_first_rotation_math_equals_batch_first(n):
+    from kama.geometry import CF_SMALL_BATCH, matmul_cf, matvec_cf, rotmat_to_rotvec_cf, rotvec_to_rotmat_cf
+
+    assert 7 < CF_SMALL_BATCH < 3000
+    g = torch.Generator().manual_seed(6)
+    A = roma.random_rotmat(n, generator=g, dtype=torch.float64)
+    Bm = roma.random_rotmat(n, generator=g, dtype=torch.float64)
+    v = torch.randn(n, 3, generator=g, dtype=torch.float64)
+    cf = lambda R: R.permute(1, 2, 0)  # noqa: E731
+    assert (matmul_cf(cf(A), cf(Bm)) - cf(A @ Bm)).abs().max() < 1e-14
+    assert (matmul_cf(cf(A).transpose(0, 1), cf(Bm)) - cf(A.transpose(1, 2) @ Bm)).abs().max() < 1e-14
+    assert (matvec_cf(cf(A), v.T) - (A @ v.unsqueeze(-1)).squeeze(-1).T).abs().max() < 1e-14
+    w = roma.rotmat_to_rotvec(A)
+    w[:3] = 0.0
+    assert (rotvec_to_rotmat_cf(w.T) - cf(roma.rotvec_to_rotmat(w))).abs().max() < 1e-13
+    assert (rotmat_to_rotvec_cf(cf(A)) - w.T)[:, 3:].abs().max() < 1e-12
+    a, b = torch.randn(n, 3, generator=g, dtype=torch.float64), torch.randn(n, 3, generator=g, dtype=torch.float64)
+    a[0], b[1] = 0.0, -a[1]
+    assert (minimal_rotation_cf(a.T, b.T) - cf(minimal_rotation(a, b))).abs().max() < 1e-10
+
+
+@pytest.mark.parametrize("torso", ["mocap", "bend", "rigid"])
+def test_fitted_keypoints_are_the_bodys_own_float64(anny64, torso):
+    # the articulation's keypoints (its reduced model, components first) against the full body
+    X, conf, shape = random_bodies(anny64, 12, seed=7)
+    for s in (None, shape[2], shape):
+        fit = kama.articulate(X, conf, body=anny64, shape=s, torso=torso)
+        shp = anny64.mean_shape(12) if s is None else s.expand(12, -1)
+        out = anny64(pose=fit.pose, shape=shp, scale=fit.scale, translation=fit.translation, vertices=False)
+        assert (out.keypoints - fit.keypoints).abs().max() < 1e-9

@@ -30,13 +30,17 @@ rotation that the spine bones share, the collar bones turn toward the observed s
 per frame the split whose keypoints fit best (see `articulate`).
 
 Speed: "hinge" and "top-down" run a fused walk (`_walk_fast`): every Kabsch fit in one batched
-call (an SVD-free quaternion solver from 64 neighbourhoods up), the limbs one batched step per
+call (an SVD-free quaternion solver), the limbs one batched step per
 tree depth, rotation maps written out as a few tensor operations; frames whose neighbourhoods
 do not fix a rotation are redone by the general walk (`_walk`), which the tests hold it to.
 torso="mocap" tries the maps all at once (`_torso_from_map_fast`): the candidates stacked
 along the batch, the chains' correction in closed form, and their keypoints from the
 articulation's by what the moved bones change (a re-split keeps the limbs' global rotations);
-kama.torso's map-by-map path is the reference the tests hold it to.
+kama.torso's map-by-map path is the reference the tests hold it to. The fused walk, the finish
+and the torso candidates keep their tensors components first, frames last (kama.geometry's
+`*_cf` layout: (3, K, B) points, (3, 3, n, B) rotations): their many 3x3 products and rotation
+maps are then multiply-adds over whole frame vectors instead of batched products of tiny
+matrices, several times faster on a CPU core.
 
 Everything is batched over frames in torch (a loop over the 26 keypoints, never over frames).
 """
@@ -49,13 +53,13 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-import roma
 import torch
 
 from kama.bodies import SkinnedBody, load_body
 from kama.errors import InputError
 from kama.fit import Fit
-from kama.geometry import minimal_rotation, similarity_fit, swing_twist, weighted_kabsch
+from kama.geometry import (CF_SMALL_BATCH, matmul_cf, matvec_cf, minimal_rotation, minimal_rotation_cf, norm_cf, rotmat_to_rotvec_cf,
+                           rotvec_to_rotmat_cf, similarity_fit, similarity_fit_cf, swing_twist, unitquat_to_rotmat_cf, weighted_kabsch)
 from kama.keypoints import get_keypoint_set, set_lineage
 from kama.rigmaps import HAND_NEIGHBOUR_WEIGHTS, HINGES, rig_map
 from kama.runtime import torch_threads
@@ -262,14 +266,19 @@ def prepare_keypoints(keypoints, confidence, num_keypoints: int, body: SkinnedBo
         if outside.any():
             f, k = _first(outside)
             raise InputError(f"confidence must lie in [0, 1]; frame {f}, keypoint {k} has {c64[f, k].item():g}")
-    inf = torch.isinf(x64).any(-1)
-    if inf.any():
+    # the usual input (every coordinate finite) skips the masks that locate NaN and inf
+    all_finite = bool(torch.isfinite(x64).all())
+    inf = None if all_finite else torch.isinf(x64).any(-1)
+    if inf is not None and inf.any():
         f, k = _first(inf)
         raise InputError(
             f"keypoints have an infinite value at frame {f}, keypoint {k}: use NaN (or confidence 0) "
             "for a missing point"
         )
-    valid = ~torch.isnan(x64).any(-1) & (c64 >= MIN_CONFIDENCE)
+    valid = c64 >= MIN_CONFIDENCE
+    if not all_finite:
+        valid &= ~torch.isnan(x64).any(-1)
+    all_valid = bool(valid.all())
     far = (x64.abs().amax(-1) > MAX_COORDINATE_M) & valid
     if far.any():
         f, k = _first(far)
@@ -289,8 +298,11 @@ def prepare_keypoints(keypoints, confidence, num_keypoints: int, body: SkinnedBo
             f"need at least {MIN_VALID_KEYPOINTS} per frame"
         )
     v3 = valid.unsqueeze(-1)
-    hi = torch.where(v3, x64, torch.full_like(x64, -math.inf)).amax(1)
-    lo = torch.where(v3, x64, torch.full_like(x64, math.inf)).amin(1)
+    if all_valid:
+        hi, lo = x64.amax(1), x64.amin(1)
+    else:
+        hi = torch.where(v3, x64, torch.full_like(x64, -math.inf)).amax(1)
+        lo = torch.where(v3, x64, torch.full_like(x64, math.inf)).amin(1)
     span = (hi - lo).norm(dim=-1)  # (B,)
     span = torch.where(counts > 0, span, torch.zeros_like(span))  # frames without points: inf - inf
     if (span > MAX_SPAN_M).any():
@@ -307,8 +319,11 @@ def prepare_keypoints(keypoints, confidence, num_keypoints: int, body: SkinnedBo
             f"keypoints in frame {f} span {s:.4g} units; kama expects metres and a human spans under "
             f"{MAX_SPAN_M:.0f} m: {hint}"
         )
-    c = torch.where(valid, c64, torch.zeros_like(c64)).to(device=body.device, dtype=body.dtype)
-    x = torch.where(valid.unsqueeze(-1), x64, torch.zeros_like(x64)).to(device=body.device, dtype=body.dtype)
+    if not all_valid:
+        c64 = torch.where(valid, c64, torch.zeros_like(c64))
+        x64 = torch.where(v3, x64, torch.zeros_like(x64))
+    c = c64.to(device=body.device, dtype=body.dtype, copy=True)
+    x = x64.to(device=body.device, dtype=body.dtype, copy=True)  # never the caller's own tensor
     return x, c, valid.to(body.device)
 
 
@@ -439,9 +454,10 @@ def _articulate(body, plan, keypoint_set, x, c, valid, mode, chunk_size, shape, 
         # the maps move too: its shape terms then serve the maps' candidates as well
         active = _torso_active(body, plan) if table is not None and chunk_shape is not None and _FAST_TORSO else None
         rest, terms = _rest_for(body, plan, keypoint_set, chunk_shape, bend, active)
-        *part, model_kp, why = _articulate_chunk(body, plan, keypoint_set, x[sl], c[sl], valid[sl], mode, rest, terms, bend, active)
+        *part, model_kp, obs, why = _articulate_chunk(body, plan, keypoint_set, x[sl], c[sl], valid[sl], mode, rest, terms, bend,
+                                                      active)
         if table is not None:
-            part = _torso_from_map(body, plan, keypoint_set, table, x[sl], c[sl], chunk_shape, part, [i for i, _ in why], model_kp,
+            part = _torso_from_map(body, plan, keypoint_set, table, x[sl], c[sl], chunk_shape, part, [i for i, _ in why], (model_kp, obs),
                                    terms if active is not None else None)
         parts.append(part)
         problems.extend((start + i, reason) for i, reason in why)
@@ -456,6 +472,7 @@ def _articulate(body, plan, keypoint_set, x, c, valid, mode, chunk_size, shape, 
             status[i] = f"failed: {reason}"
         log.warning("%d of %d frame(s) could not be fitted (first: frame %d, %s)", len(problems), B,
                     problems[0][0], problems[0][1])
+    fitted = fitted.contiguous()  # the articulation's own paths leave a view of a components-first tensor
     residuals = (fitted - x).norm(dim=-1)
     residuals = torch.where(valid, residuals, torch.full_like(residuals, float("nan")))
     return Fit(
@@ -495,7 +512,8 @@ def _torso_from_map(body, plan: _Plan, keypoint_set, maps, x, c, shape, part, fa
     per frame, the torso split that fits its keypoints best (the least confidence-weighted sum of
     squared residuals): the articulation's own ("bend") or one of the torso maps' (kama.torso),
     with the scale and translation re-solved for it. Refused frames keep their harmless
-    parameters. `model_kp`: the articulation's keypoints before scale and translation; `terms`:
+    parameters. `model_kp`: the articulation's keypoints before scale and translation (3, K, B)
+    and its `_observed_cf` keypoints and confidences, as `_articulate_chunk` returns them; `terms`:
     its reduced-model shape terms where they span `_torso_active`'s bones (else None).
     `_FAST_TORSO`: every map at once (`_torso_from_map_fast`), else map by map through
     kama.torso.torso_candidates (the reference the tests hold the fast one to)."""
@@ -613,57 +631,56 @@ def _torso_delta_plan(body, keypoint_set, active, moved, device):
         if anc not in kept:
             return None
         Alpha[:, moved.index(anc)] += alpha[:, i]
-    return {"steps": steps, "Alpha": Alpha, "beta": beta[:, [pos[b] for b in moved]].contiguous(),
-            "e": e[[pos[b] for b in moved]], "h0": h0, "cols": torch.tensor([pos[b] for b in moved], dtype=torch.long, device=device)}
+    # in `_torso_keypoints`' component-first layout: e (3, 19, 1), beta (K, 3 * 19) over (y, m), h0 (3, 1)
+    cols = [pos[b] for b in moved]
+    return {"levels": _fk_levels([(i, q) for i, _, q in steps], device), "Alpha": Alpha, "beta": _flat_beta(beta[:, cols]),
+            "e": e[cols].T.unsqueeze(-1).contiguous(), "h0": h0.view(3, 1),
+            "cols": torch.tensor(cols, dtype=torch.long, device=device)}
 
 
 def _torso_keypoints(dp, R0, R_all, B, terms):
-    """Keypoints (M B, K, 3) of the candidates from the articulation's, in closed form: with
-    the moved bones' frames (G, P) of the base pose and of each candidate, keypoint k moves by
-    sum over moved bones m of Alpha_km dP_m + dG_m beta_km. R0 (B, 3, 3) the root rotations,
-    R_all ((M + 1) B, 19, 3, 3) the moved bones' rotations, the base's first."""
-    N = R_all.shape[0]
+    """Keypoints of the candidates from the articulation's, in closed form, as (3, K, M B)
+    (components first, then keypoints, then (map, frame)): with the moved bones' frames (G, P)
+    of the base pose and of each candidate, keypoint k moves by sum over moved bones m of
+    Alpha_km dP_m + dG_m beta_km. R0 (3, 3, B) the root rotations, R_all (3, 3, 19, (M + 1) B)
+    the moved bones' rotations, the base's first. The layout (kama.geometry's component-first
+    one) makes the chain's products whole-batch multiply-adds and both sums over the moved
+    bones single matrix products, (K, 19) and (K, 3 * 19) against the frames."""
+    N = R_all.shape[-1]
     n = N // B
-    rep = lambda t: t.repeat(n, *([1] * (t.dim() - 1)))  # noqa: E731
+    rep = lambda t: t.repeat(*([1] * (t.dim() - 1)), n)  # noqa: E731
     if terms is not None and terms[0].shape[0] == 1:  # one shape for every frame
-        terms, one = None, (terms[0].index_select(1, dp["cols"]), terms[1][0].index_select(1, dp["cols"]), terms[2].expand(N, 3))
+        e = terms[0][0].index_select(0, dp["cols"]).T.unsqueeze(-1)  # (3, 19, 1)
+        beta = _flat_beta(terms[1][0].index_select(1, dp["cols"]))
+        terms, h0 = None, terms[2].T  # (3, 1)
+    elif terms is None:
+        e, beta, h0 = dp["e"], dp["beta"], dp["h0"]
     else:
-        one = (dp["e"].unsqueeze(0), dp["beta"], dp["h0"].expand(N, 3))
-    if terms is None:
-        e, beta, h0 = one
-    else:
-        e = rep(terms[0].index_select(1, dp["cols"]))
-        beta = terms[1].index_select(2, dp["cols"])
-        h0 = rep(terms[2])
-    G0 = rep(R0)
-    G = [None] * R_all.shape[1]
-    P = [None] * R_all.shape[1]
-    for i, _, q in dp["steps"]:
-        Gq, Pq = (G0, h0) if q < 0 else (G[q], P[q])
-        G[i] = Gq @ R_all[:, i]
-        P[i] = Pq + (Gq @ e[:, i].unsqueeze(-1)).squeeze(-1)
-    G = torch.stack(G, 1).view(n, B, -1, 3, 3)
-    P = torch.stack(P, 1).view(n, B, -1, 3)
-    dG = (G[1:] - G[:1]).flatten(0, 1)  # ((n - 1) B, 19, 3, 3)
-    dP = (P[1:] - P[:1]).flatten(0, 1)
-    delta = dp["Alpha"] @ dP
-    if terms is None:
-        S = dG.shape[1]
-        delta = delta + (dG.permute(0, 2, 1, 3).reshape(-1, 3, S * 3) @ beta.permute(1, 2, 0).reshape(S * 3, -1)).transpose(1, 2)
-    else:
-        delta = delta + torch.einsum("bsxy,bksy->bkx", dG, beta.repeat(n - 1, 1, 1, 1))
-    return delta
+        e = rep(terms[0].index_select(1, dp["cols"]).permute(2, 1, 0))  # (3, 19, N)
+        beta = terms[1].index_select(2, dp["cols"])  # (B, K, 19, 3)
+        h0 = rep(terms[2].T)
+    G, P = _frames_cf(dp["levels"], R_all, rep(R0), h0, e)
+    S = R_all.shape[2]
+    G = G.view(3, 3, S, n, B)
+    P = P.view(3, S, n, B)
+    dG = (G[:, :, :, 1:] - G[:, :, :, :1]).reshape(3, 3, S, -1)
+    dP = (P[:, :, 1:] - P[:, :, :1]).reshape(3, S, -1)
+    if terms is not None:
+        beta = beta.repeat(n - 1, 1, 1, 1)
+    return _moments_cf(dp["Alpha"], beta, dP, dG)
 
 
-def _chain_fast(R: torch.Tensor, idx: list[int]) -> torch.Tensor:
-    out = R[:, idx[0]]
+def _chain_cf(R: torch.Tensor, idx: list[int]) -> torch.Tensor:
+    """The composite R[idx[0]] @ R[idx[1]] @ ... of bones of (3, 3, J, N) rotations: (3, 3, N)."""
+    out = R[:, :, idx[0]]
     for i in idx[1:]:
-        out = out @ R[:, i]
+        out = matmul_cf(out, R[:, :, i])
     return out
 
 
 def _spread_fast(R: torch.Tensor, idx: list[int], target: torch.Tensor) -> None:
-    """kama.torso._spread in place, in closed form. There bone i takes 1 / (n - i) of D_i, the
+    """kama.torso._spread in place, in closed form, on (3, 3, J, N) rotations and (3, 3, N)
+    targets (components first). There bone i takes 1 / (n - i) of D_i, the
     rotation the chain from it on still misses (applied before it). Taking m_i = D_i^(1/(n-i))
     leaves D_(i+1) = R_i^T D_i^((n-i-1)/(n-i)) R_i: a conjugate, so its rotation vector is R_i^T
     that of D_i^((n-i-1)/(n-i)), and u_i = log(D_i) / (n - i) follows u_(i+1) = R_i^T u_i from
@@ -671,41 +688,46 @@ def _spread_fast(R: torch.Tensor, idx: list[int], target: torch.Tensor) -> None:
     half turn). So one rotation log, n - 1 rotated vectors and one batched exponential replace
     a log and an exponential per bone; the corrected chain composes to `target` to rounding."""
     n = len(idx)
-    full = R[:, idx[-1]]
+    full = R[:, :, idx[-1]]
     for b in reversed(idx[:-1]):
-        full = R[:, b] @ full
-    u = [_rotmat_to_rotvec(target @ full.transpose(-1, -2)) / n]
+        full = matmul_cf(R[:, :, b], full)
+    u = [rotmat_to_rotvec_cf(matmul_cf(target, full.transpose(0, 1))) / n]
     for b in idx[:-1]:
-        u.append((R[:, b].transpose(-1, -2) @ u[-1].unsqueeze(-1)).squeeze(-1))
+        u.append(matvec_cf(R[:, :, b].transpose(0, 1), u[-1]))
     sel = torch.tensor(idx, dtype=torch.long, device=R.device)
-    R.index_copy_(1, sel, _rotvec_to_rotmat(torch.stack(u, 1)) @ R.index_select(1, sel))
+    R.index_copy_(2, sel, matmul_cf(rotvec_to_rotmat_cf(torch.stack(u, 1)), R.index_select(2, sel)))
 
 
 def _torso_candidates_fast(pose, tp, c):
-    """kama.torso.torso_candidates for every map at once, the maps stacked along the batch:
-    (M * B, 19, 3, 3), map-major (limbs whose keypoints were missing stay at rest), and the
-    moved bones' rotations in `pose` (B, 19, 3, 3)."""
+    """kama.torso.torso_candidates for every map at once, the maps stacked along the batch and
+    components first (kama.geometry's layout): (3, 3, 19, (M + 1) B), the moved bones'
+    rotations in `pose` first, then the maps', map-major (limbs whose keypoints were missing
+    stay at rest); one tensor, as `_torso_keypoints` takes them."""
     B = pose.shape[0]
     M, nb = tp["M"], tp["n_bones"]
-    R = _rotvec_to_rotmat(pose.index_select(1, tp["moved"]))  # (B, 19, 3, 3)
-    spine, neck = _chain_fast(R, tp["spine"]), _chain_fast(R, tp["neck"])
-    collars = [_chain_fast(R, idx) for idx in tp["collars"]]
-    feats = _rotmat_to_rotvec(torch.stack([spine, neck, *collars], 1)).reshape(B, -1)
-    f = torch.cat([feats, feats.new_ones(B, 1)], -1)
-    y = (f @ tp["W"]).reshape(B, M, nb, 3).transpose(0, 1).reshape(M * B, nb, 3)
-    rep = lambda t: t.repeat(M, *([1] * (t.dim() - 1)))  # noqa: E731
-    out = torch.cat([_rotvec_to_rotmat(y), rep(R[:, nb:])], 1)
+    R = rotvec_to_rotmat_cf(pose.index_select(1, tp["moved"]).permute(2, 1, 0).contiguous())  # (3, 3, 19, B)
+    spine, neck = _chain_cf(R, tp["spine"]), _chain_cf(R, tp["neck"])
+    collars = [_chain_cf(R, idx) for idx in tp["collars"]]
+    feats = rotmat_to_rotvec_cf(torch.stack([spine, neck, *collars], 2))  # (3, 4, B)
+    f = torch.cat([feats.permute(2, 1, 0).reshape(B, -1), feats.new_ones(B, 1)], -1)
+    y = (f @ tp["W"]).view(B, M, nb, 3).permute(3, 2, 1, 0).reshape(3, nb, M * B)
+    rep = lambda t: t.repeat(*([1] * (t.dim() - 1)), M)  # noqa: E731
+    R_all = R.new_empty(*R.shape[:3], (M + 1) * B)
+    R_all[..., :B] = R
+    out = R_all[..., B:]
+    out[:, :, :nb] = rotvec_to_rotmat_cf(y)
+    out[:, :, nb:].view(3, 3, -1, M, B).copy_(R[:, :, nb:].unsqueeze(3))
     _spread_fast(out, tp["spine"], rep(spine))
     _spread_fast(out, tp["neck"], rep(neck))
     for (collar, kept_idx) in zip(tp["collars"], tp["arm_kept"]):
-        out[:, kept_idx[-1]] = _chain_fast(out, collar).transpose(-1, -2) @ rep(_chain_fast(R, kept_idx))
+        out[:, :, kept_idx[-1]] = matmul_cf(_chain_cf(out, collar).transpose(0, 1), rep(_chain_cf(R, kept_idx)))
     for p, ch in tp["hips"]:
-        out[:, ch] = out[:, p].transpose(-1, -2) @ rep(R[:, p] @ R[:, ch])
-    eye = torch.eye(3, dtype=out.dtype, device=out.device)
+        out[:, :, ch] = matmul_cf(out[:, :, p].transpose(0, 1), rep(matmul_cf(R[:, :, p], R[:, :, ch])))
+    eye = torch.eye(3, dtype=out.dtype, device=out.device).view(3, 3, 1)
     for i, k, ch in tp["rest_limbs"]:
         undetermined = rep(~((c[:, k] > 0) & (c[:, ch] > 0)))
-        out[:, i] = torch.where(undetermined[:, None, None], eye, out[:, i])
-    return out, R
+        out[:, :, i] = torch.where(undetermined, eye, out[:, :, i])
+    return R_all
 
 
 def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, part, failed, model_kp=None, terms=None):
@@ -721,14 +743,19 @@ def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, par
         uniq, inverse = torch.unique(shape, dim=0, return_inverse=True)
         terms_b = tuple(t[inverse] for t in body.reduced_shape_terms(active, uniq, keypoint_set))
     terms = None if terms_b is None else terms_b if terms_b[0].shape[0] == 1 else tuple(rep(t) for t in terms_b)
-    R_m, R_moved = _torso_candidates_fast(pose, tp, c)  # (M B, 19, 3, 3), (B, 19, 3, 3)
+    R_all = _torso_candidates_fast(pose, tp, c)  # (3, 3, 19, (M + 1) B), the articulation's first
+    R_m = R_all[..., B:]
+    as_batch_first = lambda R: R.permute(3, 2, 0, 1)  # noqa: E731  (N, 19, 3, 3) for the body model
     dp = tp["delta"]
+    model_kp, (xp, cp, _) = (None, _observed_cf(x, c, c > 0)) if model_kp is None else model_kp
+    K = x.shape[1]
+    x_cf, c_cf = xp[:, :K], cp[:K]
     if dp is None or model_kp is None:
-        R = rep(_rotvec_to_rotmat(pose[:, active])).index_copy(1, tp["pos"], R_m)
-        model_kp = body.reduced_keypoints(active, R, keypoint_set, terms=terms)
+        R = rep(_rotvec_to_rotmat(pose[:, active])).index_copy(1, tp["pos"], as_batch_first(R_m))
+        model_m = body.reduced_keypoints(active, R, keypoint_set, terms=terms).permute(2, 1, 0)  # (3, K, M B)
     else:
-        R0 = _rotvec_to_rotmat(pose[:, 0])
-        model_kp = rep(model_kp) + _torso_keypoints(dp, R0, torch.cat([R_moved, R_m]), B, terms_b)
+        R0 = rotvec_to_rotmat_cf(pose[:, 0].T.contiguous())
+        model_m = (_torso_keypoints(dp, R0, R_all, B, terms_b).view(3, K, M, B) + model_kp.unsqueeze(2)).view(3, K, M * B)
         # a limb whose keypoints were missing stays at rest: its global rotation then changes
         # with the re-split, and so do those of the bones below it: the whole model there
         odd = torch.zeros(B, dtype=torch.bool, device=pose.device)
@@ -737,27 +764,32 @@ def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, par
         rows = torch.nonzero(odd).squeeze(1)
         if len(rows):
             rows_m = (rows.unsqueeze(0) + B * torch.arange(M, device=pose.device).unsqueeze(1)).reshape(-1)
-            R = rep(_rotvec_to_rotmat(pose[rows][:, active])).index_copy(1, tp["pos"], R_m[rows_m])
+            R = rep(_rotvec_to_rotmat(pose[rows][:, active])).index_copy(1, tp["pos"], as_batch_first(R_m[..., rows_m]))
             sub_terms = terms_b if terms_b is None or terms_b[0].shape[0] == 1 else tuple(t[rows_m] for t in terms)
-            model_kp[rows_m] = body.reduced_keypoints(active, R, keypoint_set, terms=sub_terms)
-    xs, cs = rep(x), rep(c)
-    s, t = similarity_fit(model_kp, xs, cs)
-    f = s.view(M * B, 1, 1) * model_kp + t.unsqueeze(1)
-    cost = torch.cat([(c * (fitted - x).square().sum(-1)).sum(-1), (cs * (f - xs).square().sum(-1)).sum(-1)])
-    cost = torch.nan_to_num(cost.view(M + 1, B), nan=math.inf)
+            model_m[..., rows_m] = body.reduced_keypoints(active, R, keypoint_set, terms=sub_terms).permute(2, 1, 0)
+    # the candidates' similarities and costs components first, (map, frame) last: the sums
+    # over the keypoints then run over whole frame vectors
+    model_m = model_m.view(3, K, M, B)
+    s, t = similarity_fit_cf(model_m, x_cf.unsqueeze(2), c_cf.unsqueeze(1))  # (M, B), (3, M, B)
+    f = s * model_m + t.unsqueeze(1)  # (3, K, M, B)
+    fitted_cf = fitted.permute(2, 1, 0)
+    d0, d = fitted_cf - x_cf, f - x_cf.unsqueeze(2)
+    cost = torch.cat([(c_cf * (d0 * d0).sum(0)).sum(0, keepdim=True), (c_cf.unsqueeze(1) * (d * d).sum(0)).sum(0)])
+    cost = torch.nan_to_num(cost, nan=math.inf)  # (M + 1, B)
     if failed:
         cost[1:, failed] = math.inf
     best = cost.argmin(0)
-    frames = torch.arange(B, device=pose.device)
-    scale = torch.cat([scale, s]).view(M + 1, B)[best, frames]
-    trans = torch.cat([trans, t]).view(M + 1, B, 3)[best, frames]
-    fitted = torch.cat([fitted, f]).view(M + 1, B, *fitted.shape[1:])[best, frames]
+    scale = torch.cat([scale.unsqueeze(0), s]).gather(0, best.unsqueeze(0))[0]
+    trans = torch.cat([trans.T.unsqueeze(1), t], 1).gather(1, best.expand(3, 1, B))[:, 0].T
+    for m in range(M):
+        fitted_cf = torch.where(best == m + 1, f[:, :, m], fitted_cf)
+    fitted = fitted_cf.permute(2, 1, 0)
     rows = torch.nonzero(best > 0).squeeze(1)
     if len(rows) == 0:
         return [pose, scale, trans, fitted]
     new_pose = pose.clone()
-    chosen = R_m.view(M, B, *R_m.shape[1:])[best[rows] - 1, rows]
-    new_pose[rows[:, None], tp["moved"]] = _rotmat_to_rotvec(chosen)
+    chosen = R_m[..., (best[rows] - 1) * B + rows]  # (3, 3, 19, n)
+    new_pose[rows[:, None], tp["moved"]] = rotmat_to_rotvec_cf(chosen).permute(2, 1, 0)
     return [new_pose, scale, trans, fitted]
 
 
@@ -855,18 +887,32 @@ def _articulate_chunk(body, plan: _Plan, keypoint_set, x, c, valid, mode, rest, 
     (`_walk_fast`); its frames whose neighbourhoods do not fix a rotation, and the other
     variants, take the general one (`_walk`), which the fused walk reproduces."""
     src = plan.drive_index(x.device, x.dtype)[0]
+    obs = _observed_cf(x, c, valid)
     if _FAST_WALK and mode in ("hinge", "top-down"):
-        L_src, L_clav, redo = _walk_fast(plan, x, c, valid, mode, rest, bend)
+        L_src, L_clav, redo = _walk_fast(plan, obs, mode, rest, bend)  # components first
         if redo is not None:
             sub = rest if rest.shape[0] == 1 else rest[redo]
             L_sub, clav_sub = _walk(plan, x[redo], c[redo], valid[redo], mode, sub, bend)
-            L_src[redo] = L_sub[:, src]
+            L_src[..., redo] = _cf(L_sub[:, src])
             if bend:
-                L_clav[redo] = clav_sub
+                L_clav[..., redo] = _cf(clav_sub)
     else:
         L, L_clav = _walk(plan, x, c, valid, mode, rest, bend)
-        L_src = L[:, src]
-    return _finish(body, plan, keypoint_set, x, c, valid, L_src, rest, terms, L_clav, active)
+        L_src, L_clav = _cf(L[:, src]), None if L_clav is None else _cf(L_clav)
+    *part, model_kp, problems = _finish(body, plan, keypoint_set, x, c, valid, obs, L_src, rest, terms, L_clav, active)
+    return *part, model_kp, obs, problems
+
+
+def _observed_cf(x, c, valid):
+    """The keypoints (3, K + 1, B), confidences (K + 1, B) and validity (K + 1, B) of (B, K, 3),
+    (B, K), (B, K) observations components first, with a weightless point K (the walk's
+    padding slot: roots' parents, padded neighbourhoods)."""
+    B, K = c.shape
+    xp = x.new_zeros(3, K + 1, B)
+    xp[:, :K] = x.permute(2, 1, 0)
+    cp = torch.cat([c.T, c.new_zeros(1, B)])
+    vp = torch.cat([valid.T, valid.new_zeros(1, B)])
+    return xp, cp, vp
 
 
 def _walk(plan: _Plan, x, c, valid, mode, rest, bend=False):
@@ -886,6 +932,7 @@ def _walk(plan: _Plan, x, c, valid, mode, rest, bend=False):
     G_raw = G_final.clone()  # raw estimates (twist="local")
     L = eye.repeat(B, K + 1, 1, 1)  # local rotations
     L_clav = eye.repeat(B, len(plan.clavicles), 1, 1) if bend else None
+    xp_cf, vp_cf, rest_cf = _cf(xp), _cf(vp), _cf(rest)  # for the helpers shared with `_walk_fast`
 
     for lev in _levels(plan, K):
         if len(lev.one_k):
@@ -895,11 +942,12 @@ def _walk(plan: _Plan, x, c, valid, mode, rest, bend=False):
             one_mode = "top-down" if mode == "hinge" else mode
             Gp = G_final[:, p]
             if bend and len(lev.clav_pos):
-                Gp, R_c = _collar_turn(lev, Gp, rest, xp, vp, k, p)
+                Gp, R_c = (_bf(r) for r in _collar_turn(lev, _cf(Gp), rest_cf, xp_cf, vp_cf, k, p))
                 L_clav[:, lev.clav_slot.to(device)] = R_c
             R_loc, G, G_r = _one_child(one_mode, v_rest, xp[:, ch] - xp[:, k], ok, Gp, G_raw[:, p])
             if mode == "hinge" and len(lev.hinge_pos):
-                R_loc, G = _hinge_twist(lev, R_loc, G, Gp, v_rest, xp, vp, k, ch, device, dtype, rest)
+                R_loc, G = (_bf(r) for r in _hinge_twist(lev, _cf(R_loc), _cf(G), _cf(Gp), _cf(v_rest), xp_cf, vp_cf, k, ch,
+                                                         device, dtype, rest_cf))
                 G_r = G
             G_final[:, k], G_raw[:, k], L[:, k] = G, G_r, R_loc
         if len(lev.multi_k):
@@ -911,7 +959,7 @@ def _walk(plan: _Plan, x, c, valid, mode, rest, bend=False):
             if bend and plan.pelvis is not None and PELVIS_TILT_SHARE != 1.0 and plan.pelvis[0] in lev.multi_k.tolist():
                 i = lev.multi_k.tolist().index(plan.pelvis[0])
                 theta = theta.clone()
-                theta[:, i] = _pelvis_tilt(theta[:, i], rest, plan.pelvis)
+                theta[:, i] = _pelvis_tilt(theta[:, i].permute(1, 2, 0), rest_cf, plan.pelvis).permute(2, 0, 1)
             G, G_r = theta, theta
             if not rank_ok.all():
                 # where the neighbourhood does not fix a rotation: one-child rule on the mean child
@@ -942,99 +990,104 @@ def _neighbour_scale(plan: _Plan, nbr, k, K, device, dtype, bend: bool = True):
 
 
 def _pelvis_tilt(G, rest, pelvis):
-    """The pelvis rotation G (B, 3, 3) with only PELVIS_TILT_SHARE of its twist about the rest
-    hip axis a (its forward/backward tilt); the spine, whose rotation is the thorax's relative
-    to the pelvis, takes up the rest. The twist angle is 2 atan2(2 s.a, 1 + tr G), s the axial
-    vector of (G - G^T) / 2 (from the quaternion: q_v.a / q_w = 2 s.a / (1 + tr))."""
+    """The pelvis rotations G (3, 3, B) with only PELVIS_TILT_SHARE of their twist about the
+    rest hip axis a (their forward/backward tilt); the spine, whose rotation is the thorax's
+    relative to the pelvis, takes up the rest. The twist angle is 2 atan2(2 s.a, 1 + tr G), s
+    the axial vector of (G - G^T) / 2 (from the quaternion: q_v.a / q_w = 2 s.a / (1 + tr)).
+    rest (3, K + 1, Bs), components first as G."""
     _, r, l = pelvis
     a = rest[:, l] - rest[:, r]
-    a = (a / a.norm(dim=-1, keepdim=True)).expand(G.shape[0], 3)
-    _, vee, tr, _ = _consts(G.dtype, G.device)
-    flat = G.flatten(-2)
-    phi = 2.0 * torch.atan2(2.0 * ((flat @ vee) * a).sum(-1), 1.0 + (flat @ tr).squeeze(-1))
-    return G @ _rotvec_to_rotmat(((PELVIS_TILT_SHARE - 1.0) * phi).unsqueeze(-1) * a)
+    a = a / norm_cf(a, keepdim=True)
+    s = 0.5 * torch.stack([G[2, 1] - G[1, 2], G[0, 2] - G[2, 0], G[1, 0] - G[0, 1]])
+    phi = 2.0 * torch.atan2(2.0 * (s * a).sum(0), 1.0 + G[0, 0] + G[1, 1] + G[2, 2])
+    return matmul_cf(G, rotvec_to_rotmat_cf((PELVIS_TILT_SHARE - 1.0) * phi * a))
+
 
 
 def _collar_turn(lev, Gp, rest, xp, vp, k, p):
     """The shoulders' parent frames turned by their collar bones (torso="bend"): the collar
     takes CLAVICLE_SHARE of the minimal rotation, in the thorax frame (the neck keypoint's), of
     the rest neck-to-shoulder direction onto the observed one, so the upper arm then starts
-    where the observed shoulder is. Returns Gp with those frames and the turns (B, nc, 3, 3)."""
-    B = Gp.shape[0]
+    where the observed shoulder is. Components first (`_walk_fast`'s layout): Gp (3, 3, n, B),
+    rest (3, K + 1, Bs), xp (3, K + 1, B), vp (K + 1, B). Returns Gp with those frames and the
+    turns (3, 3, nc, B)."""
     pos = lev.clav_pos.to(Gp.device)
     ks, ns = k[pos], p[pos]
     Gn = _take(Gp, pos)
-    v_rest = (_take(rest, ks) - _take(rest, ns)).expand(B, -1, 3)
-    v_obs = (Gn.transpose(-1, -2) @ (_take(xp, ks) - _take(xp, ns)).unsqueeze(-1)).squeeze(-1)
-    R = _minimal_rotation(v_rest, v_obs)
+    v_rest = _take(rest, ks) - _take(rest, ns)
+    v_obs = matvec_cf(Gn.transpose(0, 1), _take(xp, ks) - _take(xp, ns))
+    R = minimal_rotation_cf(v_rest, v_obs)
     if CLAVICLE_SHARE != 1.0:
-        R = _rotvec_to_rotmat(CLAVICLE_SHARE * _rotmat_to_rotvec(R))
-    ok = (_take(vp, ks) & _take(vp, ns))[..., None, None]
-    R = torch.where(ok, R, torch.eye(3, dtype=R.dtype, device=R.device))
-    G_h = Gn @ R
-    if len(pos) == Gp.shape[1]:
+        R = rotvec_to_rotmat_cf(CLAVICLE_SHARE * rotmat_to_rotvec_cf(R))
+    ok = _take(vp, ks) & _take(vp, ns)
+    R = torch.where(ok, R, _eye_cf(R))
+    G_h = matmul_cf(Gn, R)
+    if len(pos) == Gp.shape[2]:
         return G_h, R
-    return Gp.index_copy(1, pos, G_h), R
+    return Gp.index_copy(2, pos, G_h), R
 
 
-def _walk_fast(plan: _Plan, x, c, valid, mode, rest, bend=False):
+
+def _walk_fast(plan: _Plan, obs, mode, rest, bend=False):
     """`_walk` for "hinge" and "top-down", fused: a multi-child keypoint's rotation is the
     Kabsch fit of its own neighbourhood and depends on no other estimate, so all of them are
     computed in one batched call up front; only the one-child keypoints (the limbs) follow the
     tree, one batched step per depth. Returns the local rotations of the driving keypoints
-    (B, n, 3, 3), the collar bones' with `bend` (else None) and the frames (index tensor, or None) where a neighbourhood did not fix a
-    rotation, which `_walk` redoes with its fallback."""
-    B, K = c.shape
-    dtype, device = x.dtype, x.device
+    (3, 3, n, B), the collar bones' (3, 3, nc, B) with `bend` (else None) and the frames (index
+    tensor, or None) where a neighbourhood did not fix a rotation, which `_walk` redoes with
+    its fallback. `obs`: the observations as `_observed_cf` gives them.
+
+    Everything here is components first, frames last (kama.geometry's layout: points
+    (3, K + 1, B), rotations (3, 3, K + 1, B), slot K the padding): the walk is a chain of
+    3x3 products and rotation maps over all frames at once, which that layout turns into
+    multiply-adds over whole frame vectors, and a keypoint's rows are a contiguous slice."""
+    xp, cp, vp = obs
+    K, B = cp.shape[0] - 1, cp.shape[1]
+    dtype, device = xp.dtype, xp.device
     fp = _fast_plan(plan, K, device)
-    xp = torch.cat([x, x.new_zeros(B, 1, 3)], 1)
-    cp = torch.cat([c, c.new_zeros(B, 1)], 1)
-    vp = torch.cat([valid, valid.new_zeros(B, 1)], 1)
     rest = rest.to(device=device, dtype=dtype)
-    rest = torch.cat([rest, rest.new_zeros(rest.shape[0], 1, 3)], 1)
+    rest = torch.cat([rest, rest.new_zeros(rest.shape[0], 1, 3)], 1).permute(2, 1, 0).contiguous()  # (3, K + 1, Bs)
     nbr = fp["multi_nbr"]
-    kabsch = _kabsch if B * nbr.shape[0] >= _KABSCH_MIN_BATCH else weighted_kabsch
     source = _take(rest, nbr)
     source = source - source.mean(-2, keepdim=True)  # near its centroid: float32 sums keep their digits
-    w_nbr = _take(cp, nbr)
     key = ("neighbour_scale", dtype, bend)
     if key not in fp:
-        fp[key] = _neighbour_scale(plan, nbr, fp["multi_k"], K, device, dtype, bend)
-    w_nbr = w_nbr * fp[key]
-    theta, rank_ok = kabsch(source, _take(xp, nbr), w_nbr)  # source broadcasts over frames
-    G = torch.eye(3, dtype=dtype, device=device).repeat(B, K + 1, 1, 1)
+        fp[key] = _neighbour_scale(plan, nbr, fp["multi_k"], K, device, dtype, bend).unsqueeze(-1)
+    w_nbr = _take(cp, nbr) * fp[key]
+    theta, rank_ok = _kabsch(source, _take(xp, nbr), w_nbr)  # (3, 3, n, B); source broadcasts over frames
+    G = _eye_cf(theta).repeat(1, 1, K + 1, B)
     if bend and plan.pelvis is not None and PELVIS_TILT_SHARE != 1.0:
         i = fp["multi_k"].tolist().index(plan.pelvis[0])
         theta = theta.clone()
-        theta[:, i] = _pelvis_tilt(theta[:, i], rest, plan.pelvis)
-    G.index_copy_(1, fp["multi_k"], theta)
-    L_clav = torch.eye(3, dtype=dtype, device=device).repeat(B, len(plan.clavicles), 1, 1) if bend else None
+        theta[:, :, i] = _pelvis_tilt(theta[:, :, i], rest, plan.pelvis)
+    G.index_copy_(2, fp["multi_k"], theta)
+    L_clav = _eye_cf(G).repeat(1, 1, len(plan.clavicles), B) if bend else None
     L_shoulder = L_clav.clone() if bend else None  # the shoulders' rotations relative to their collars
     for lev, (k, ch, p) in zip(fp["levels"], fp["one"]):
         Gp = _take(G, p)
         if bend and len(lev.clav_pos):
             Gp, R_c = _collar_turn(lev, Gp, rest, xp, vp, k, p)
-            L_clav.index_copy_(1, lev.clav_slot.to(device), R_c)
-        v_rest = (_take(rest, ch) - _take(rest, k)).expand(B, -1, 3)
-        v_obs = (Gp.transpose(-1, -2) @ (_take(xp, ch) - _take(xp, k)).unsqueeze(-1)).squeeze(-1)
-        R_loc = _minimal_rotation(v_rest, v_obs)
-        ok = (_take(vp, k) & _take(vp, ch))[..., None, None]
-        R_loc = torch.where(ok, R_loc, torch.eye(3, dtype=dtype, device=device))
+            L_clav.index_copy_(2, lev.clav_slot.to(device), R_c)
+        v_rest = _take(rest, ch) - _take(rest, k)
+        v_obs = matvec_cf(Gp.transpose(0, 1), _take(xp, ch) - _take(xp, k))
+        R_loc = minimal_rotation_cf(v_rest, v_obs)
+        R_loc = torch.where(_take(vp, k) & _take(vp, ch), R_loc, _eye_cf(R_loc))
         if mode == "hinge" and len(lev.hinge_pos):
-            R_loc, Gk = _hinge_twist(lev, R_loc, Gp @ R_loc, Gp, v_rest, xp, vp, k, ch, device, dtype, rest)
+            R_loc, Gk = _hinge_twist(lev, R_loc, matmul_cf(Gp, R_loc), Gp, v_rest, xp, vp, k, ch, device, dtype, rest)
         else:
-            Gk = Gp @ R_loc
+            Gk = matmul_cf(Gp, R_loc)
         if bend and len(lev.clav_pos):
-            L_shoulder.index_copy_(1, lev.clav_slot.to(device), _take(R_loc, lev.clav_pos.to(device)))
-        G.index_copy_(1, k, Gk)
-    L_src = _take(G, fp["src_parent"]).transpose(-1, -2) @ _take(G, fp["src"])
+            L_shoulder.index_copy_(2, lev.clav_slot.to(device), _take(R_loc, lev.clav_pos.to(device)))
+        G.index_copy_(2, k, Gk)
+    L_src = matmul_cf(_take(G, fp["src_parent"]).transpose(0, 1), _take(G, fp["src"]))
     if bend:  # a shoulder's parent frame is the thorax turned by its collar bone
-        L_src = L_src.index_copy(1, fp["clav_src"], L_shoulder)
+        L_src = L_src.index_copy(2, fp["clav_src"], L_shoulder)
     if fp["src_leaf"] is not None:  # keypoints without children keep no rotation of their own
-        L_src = torch.where(fp["src_leaf"], torch.eye(3, dtype=dtype, device=device), L_src)
+        L_src = torch.where(fp["src_leaf"], _eye_cf(L_src), L_src)
     L_src = _take(L_src, fp["src_row"])
-    redo = None if bool(rank_ok.all()) else torch.nonzero(~rank_ok.all(1)).squeeze(1)
+    redo = None if bool(rank_ok.all()) else torch.nonzero(~rank_ok.all(0)).squeeze(1)
     return L_src, L_clav, redo
+
 
 
 def _fast_plan(plan: _Plan, K: int, device) -> dict:
@@ -1056,15 +1109,109 @@ def _fast_plan(plan: _Plan, K: int, device) -> dict:
             "src_row": src_row,
             "clav_src": torch.tensor([src.tolist().index(k) for k in plan.clavicles], dtype=torch.long, device=device),
             "src_parent": parent.to(device)[src],
-            "src_leaf": leaf[:, None, None].to(device) if leaf.any() else None,
+            "src_leaf": leaf[:, None].to(device) if leaf.any() else None,
         }
     return cache[key]
 
 
 def _take(t: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """t[:, index] for an index tensor of any shape (index_select: several times cheaper than
-    advanced indexing for the small index lists of the walk)."""
-    return t.index_select(1, index.reshape(-1)).view(t.shape[0], *index.shape, *t.shape[2:])
+    """t at an index tensor of any shape along its keypoint (or bone) axis, the second to last
+    in the component-first layout ((3, K, B) points, (3, 3, K, B) rotations, (K, B) weights and
+    masks): index_select, several times cheaper than advanced indexing for the small index
+    lists of the walk."""
+    if index.dim() == 1:
+        return t.index_select(-2, index)
+    return t.index_select(-2, index.reshape(-1)).view(*t.shape[:-2], *index.shape, t.shape[-1])
+
+
+def _frames_cf(levels, R, G0, P0, e):
+    """Forward kinematics components first: bone i with parent q has the global rotation
+    G_i = G_q R_i and position P_i = P_q + G_q e_i, the parent frame of the first level being
+    (G0, P0) (G0 None: the identity). R (3, 3, S, N), e (3, S, N or 1), P0 (3, N or 1);
+    `levels` (`_fk_levels`) holds the bones depth by depth. A few frames take one batched step
+    per depth (the fewest operations); many take one step per bone on views, which spares the
+    gathers of the batched step (the larger cost there). Returns G (3, 3, S, N), P (3, S, N)."""
+    S, N = R.shape[2], R.shape[3]
+    G, P = R.new_empty(3, 3, S, N), R.new_empty(3, S, N)
+    for idx, par, bones, parents in levels:
+        if N >= CF_SMALL_BATCH:
+            steps = [(slice(i, i + 1), None if q is None else slice(q, q + 1)) for i, q in zip(bones, parents)]
+        else:
+            steps = [(idx, par)]
+        for i, q in steps:
+            R_l, e_l = _bones(R, 2, i), _bones(e, 1, i)
+            if q is not None:
+                Gq = _bones(G, 2, q)
+                G[:, :, i], P[:, i] = matmul_cf(Gq, R_l), _bones(P, 1, q) + matvec_cf(Gq, e_l)
+            elif G0 is None:
+                G[:, :, i], P[:, i] = R_l, P0.unsqueeze(1) + e_l
+            else:
+                G[:, :, i], P[:, i] = matmul_cf(G0.unsqueeze(2), R_l), P0.unsqueeze(1) + matvec_cf(G0.unsqueeze(2), e_l)
+    return G, P
+
+
+def _bones(t: torch.Tensor, dim: int, which) -> torch.Tensor:
+    """t's bones `which` along `dim`: a view for a slice, a gather for an index tensor."""
+    return t[(slice(None),) * dim + (which,)] if isinstance(which, slice) else t.index_select(dim, which)
+
+
+def _fk_levels(steps, device) -> list:
+    """[(bones, parents, bone list, parent list)] depth by depth for `_frames_cf` (index tensors
+    and the same as lists), from (bone, parent) pairs (parent -1: the first level's frame;
+    parents None there)."""
+    depth = {}
+    for i, q in steps:
+        depth[i] = 0 if q < 0 else depth[q] + 1
+    levels = []
+    for d in range(max(depth.values()) + 1):
+        rows = [(i, q) for i, q in steps if depth[i] == d]
+        bones, parents = [i for i, _ in rows], [None if d == 0 else q for _, q in rows]
+        idx = torch.tensor(bones, dtype=torch.long, device=device)
+        par = None if d == 0 else torch.tensor(parents, dtype=torch.long, device=device)
+        levels.append((idx, par, bones, parents))
+    return levels
+
+
+def _moments_cf(alpha, beta, P, G):
+    """Keypoints (3, K, N) of the reduced model's sum_s alpha_ks P_s + G_s beta_ks over bones s
+    with positions P (3, S, N) and rotations G (3, 3, S, N); beta (K, 3 S) over (y, s), shared
+    by the frames, or (N, K, S, 3) per frame. Components first, both sums are one matrix
+    product against all frames."""
+    out = alpha @ P
+    if beta.dim() == 2:
+        return out + beta @ G.reshape(3, -1, G.shape[-1])
+    return out + torch.einsum("xysn,nksy->xkn", G, beta)
+
+
+def _keypoints_plan(body, active: tuple, keypoint_set: str) -> dict:
+    """`_reduced_keypoints_cf`'s view of the body's reduced model over `active` (computed once)."""
+    cache = body.__dict__.setdefault("_kama_cf_plans", {})
+    if (active, keypoint_set) not in cache:
+        order, qpos, e, alpha, beta, h0, pos_of = body._reduced_plan(active, keypoint_set)
+        cache[(active, keypoint_set)] = {
+            "levels": _fk_levels(list(enumerate(qpos)), alpha.device), "pos_of": pos_of, "alpha": alpha,
+            "e": e.T.unsqueeze(-1).contiguous(), "beta": _flat_beta(beta), "h0": h0.view(3, 1)}
+    return cache[(active, keypoint_set)]
+
+
+def _flat_beta(beta):
+    """(K, S, 3) keypoint moments -> (K, 3 S) over (y, s), as `_moments_cf` takes them."""
+    return beta.permute(0, 2, 1).reshape(beta.shape[0], -1).contiguous()
+
+
+def _reduced_keypoints_cf(body, active, R, keypoint_set, terms=None):
+    """SkinnedBody.reduced_keypoints components first: R (3, 3, A, B) the active bones'
+    rotations in `active` order, terms as there (None: the mean shape) -> (3, K, B)."""
+    kp = _keypoints_plan(body, tuple(int(a) for a in active), keypoint_set)
+    e, beta, h0 = kp["e"], kp["beta"], kp["h0"]
+    if terms is not None:
+        e, beta, h0 = terms  # (Bt, A, 3), (Bt, K, A, 3), (Bt, 3), Bt = 1 or B
+        if e.shape[0] == 1:
+            e, beta, h0 = e[0].T.unsqueeze(-1), _flat_beta(beta[0]), h0.T
+        else:
+            e, h0 = e.permute(2, 1, 0).contiguous(), h0.T.contiguous()
+    G, P = _frames_cf(kp["levels"], R.index_select(2, kp["pos_of"]), None, h0, e)
+    return _moments_cf(kp["alpha"], beta, P, G)
 
 
 def _finish_plan(plan: _Plan, device, dtype, bend: bool = False, active: tuple | None = None) -> dict:
@@ -1111,32 +1258,34 @@ def _pad_columns(index: torch.Tensor, fill: int, width: int) -> torch.Tensor:
     return torch.cat([index, index.new_full((index.shape[0], width - index.shape[1]), fill)], 1)
 
 
-def _finish(body, plan: _Plan, keypoint_set, x, c, valid, L_src, rest, terms, L_clav=None, active=None):
-    """Local rotations of the driving keypoints (B, n, 3, 3) -> pose, scale, translation,
-    fitted keypoints and the refused frames."""
+def _finish(body, plan: _Plan, keypoint_set, x, c, valid, obs, L_src, rest, terms, L_clav=None, active=None):
+    """Local rotations of the driving keypoints (3, 3, n, B), components first as `_walk_fast`
+    leaves them (and the collar bones' (3, 3, nc, B)) -> pose, scale, translation, fitted
+    keypoints (B, K, 3), the keypoints before scale and translation (3, K, B) and the refused
+    frames."""
     B, K = c.shape
     dtype, device = x.dtype, x.device
     # local rotations -> body bones; only the driven bones rotate, so the body's keypoints come
     # from its reduced model over those bones (exact, see SkinnedBody.reduced_keypoints)
     bend = L_clav is not None
     _, bones, frac = plan.drive_index(device, dtype, bend)
-    rv = _rotmat_to_rotvec(L_src)  # (B, n, 3)
+    rv = rotmat_to_rotvec_cf(L_src)  # (3, n, B)
     pose = torch.zeros(B, body.num_joints, 3, dtype=dtype, device=device)
-    pose[:, bones] = frac.unsqueeze(-1) * rv
+    pose[:, bones] = (frac.unsqueeze(-1) * rv).permute(2, 1, 0)
     if bend:
-        pose[:, list(plan.clavicles.values())] = _rotmat_to_rotvec(L_clav)
+        pose[:, list(plan.clavicles.values())] = rotmat_to_rotvec_cf(L_clav).permute(2, 1, 0)
     # the active bones' rotations: a bone given its keypoint's whole rotation takes the matrix
     # itself, a fraction of one (spine, neck) the exponential of that fraction (one per keypoint
     # and fraction, shared by the bones that split it)
     if active is None:  # the bones of the reduced model (`terms` are over them); extra ones stay at rest
         active = plan.active_bend if bend else plan.active
     fin = _finish_plan(plan, device, dtype, bend, tuple(active))
-    parts = [L_src, torch.eye(3, dtype=dtype, device=device).expand(B, 1, 3, 3)] + ([L_clav] if bend else [])
+    parts = [L_src, _eye_cf(L_src).expand(3, 3, 1, B)] + ([L_clav] if bend else [])
     if len(fin["part_rows"]):
-        parts.append(_rotvec_to_rotmat(fin["part_frac"] * _take(rv, fin["part_rows"])))
-    R_act = _take(torch.cat(parts, 1), fin["active_slot"])
-    model_kp = body.reduced_keypoints(active, R_act, keypoint_set, terms=terms)
-    scale, trans = similarity_fit(model_kp, x, c)
+        parts.append(rotvec_to_rotmat_cf(fin["part_frac"] * _take(rv, fin["part_rows"])))
+    R_act = _take(torch.cat(parts, 2), fin["active_slot"])
+    model_kp = _reduced_keypoints_cf(body, active, R_act, keypoint_set, terms)  # (3, K, B)
+    scale, trans = similarity_fit_cf(model_kp, obs[0][:, :K], obs[1][:K])  # (B,), (3, B)
     problems = _frame_problems(x, valid, scale)
     if problems:
         # refused frames: the rest body at its own size over the observed points' centroid
@@ -1146,17 +1295,15 @@ def _finish(body, plan: _Plan, keypoint_set, x, c, valid, L_src, rest, terms, L_
         w = c / c.sum(1, keepdim=True).clamp_min(MIN_CONFIDENCE)
         t_rest = ((x - rest_kp) * w.unsqueeze(-1)).sum(1)
         pose = torch.where(bad.view(B, 1, 1), torch.zeros_like(pose), pose)
-        model_kp = torch.where(bad.view(B, 1, 1), rest_kp, model_kp)
+        model_kp = torch.where(bad, rest_kp.permute(2, 1, 0), model_kp)
         scale = torch.where(bad, torch.ones_like(scale), scale)
-        trans = torch.where(bad.unsqueeze(-1), t_rest, trans)
-    fitted = scale.view(B, 1, 1) * model_kp + trans.unsqueeze(1)
+        trans = torch.where(bad, t_rest.T, trans)
+    fitted = (scale * model_kp + trans.unsqueeze(1)).permute(2, 1, 0)  # (B, K, 3), a view
+    trans = trans.T
     return pose, scale, trans, fitted, model_kp, problems
 
 
-#: the fused walk uses its Kabsch (`_kabsch`) from this many neighbourhoods per call, below it
-#: roma's SVD; 0: always, since at a handful of matrices the SVD route's LAPACK determinant
-#: measured 20-40 ms per call with 2 torch threads on a loaded machine (0.3 ms for `_kabsch`)
-_KABSCH_MIN_BATCH = 0
+
 #: below this many frames a CPU articulation runs on one torch thread (kama.refine does the
 #: same): its tensors are too small for intra-op threads, which then only wait on each other
 SMALL_BATCH = 64
@@ -1169,108 +1316,76 @@ _FAST_TORSO = True
 # ---------------------------------------------------------------- fused rotation math
 # The batched paths below replace generic library calls whose cost at thousands of frames is
 # dominated by many small kernels (roma's rotation-vector maps, the 3x3 SVD); each is exact
-# (the same rotation to float rounding) and tested against the generic form.
-
-_HAT = torch.zeros(3, 9, dtype=torch.float64)  # w @ _HAT = [w]x, flattened row-major
-for _i, (_r, _c, _s) in enumerate(((2, 1, 1.0), (1, 2, -1.0), (0, 2, 1.0), (2, 0, -1.0), (1, 0, 1.0), (0, 1, -1.0))):
-    _HAT[_i // 2, 3 * _r + _c] = _s
-_VEE = 0.5 * _HAT.T  # R.flatten @ _VEE = the axial vector of (R - R^T) / 2
-_TRACE = torch.eye(3, dtype=torch.float64).reshape(9, 1)
-_CONSTS: dict = {}
+# (the same rotation to float rounding) and tested against the generic form. The fused walk
+# and the torso maps run components first (kama.geometry's `*_cf` layout, see there); the
+# helpers below convert at the edges.
 
 
-def _consts(dtype, device):
-    key = (dtype, str(device))
-    if key not in _CONSTS:
-        cast = dict(dtype=dtype, device=device)
-        _CONSTS[key] = (_HAT.to(**cast), _VEE.to(**cast), _TRACE.to(**cast), torch.eye(3, **cast).reshape(9))
-    return _CONSTS[key]
+def _cf(t: torch.Tensor) -> torch.Tensor:
+    """(B, n, *components) -> (*components, n, B) (a view)."""
+    return t.permute(*range(2, t.dim()), 1, 0)
+
+
+def _bf(t: torch.Tensor) -> torch.Tensor:
+    """(*components, n, B) -> (B, n, *components) (a view): `_cf`'s inverse."""
+    d = t.dim()
+    return t.permute(d - 1, d - 2, *range(d - 2))
+
+
+def _eye_cf(like: torch.Tensor) -> torch.Tensor:
+    """The identity (3, 3, 1, ..., 1) that broadcasts against the (3, 3, ...) rotations `like`."""
+    return torch.eye(3, dtype=like.dtype, device=like.device).view(3, 3, *[1] * (like.dim() - 2))
 
 
 def _rotvec_to_rotmat(w: torch.Tensor) -> torch.Tensor:
-    """(..., 3) rotation vectors -> (..., 3, 3): R = I + a [w]x + b [w]x^2 (Rodrigues), with
-    [w]x^2 = w w^T - |w|^2 I and a, b by their series near zero."""
-    hat, _, _, eye = _consts(w.dtype, w.device)
-    t2 = (w * w).sum(-1, keepdim=True)
-    small = t2 < 1e-6
-    t = t2.clamp_min(1e-12).sqrt()
-    a = torch.where(small, 1.0 - t2 / 6.0, torch.sin(t) / t)
-    b = torch.where(small, 0.5 - t2 / 24.0, (1.0 - torch.cos(t)) / t2.clamp_min(1e-12))
-    R = (1.0 - b * t2) * eye + a * (w @ hat) + b * (w.unsqueeze(-1) * w.unsqueeze(-2)).flatten(-2)
-    return R.unflatten(-1, (3, 3))
+    """(..., 3) rotation vectors -> (..., 3, 3) (kama.geometry.rotvec_to_rotmat_cf)."""
+    return rotvec_to_rotmat_cf(w.movedim(-1, 0)).movedim((0, 1), (-2, -1))
 
 
 def _rotmat_to_rotvec(R: torch.Tensor) -> torch.Tensor:
-    """(..., 3, 3) rotations -> (..., 3) rotation vectors, angle in [0, pi]. The angle comes from
-    atan2(|axial part|, (trace - 1) / 2); near a half turn, where the axial part vanishes, the
-    rows fall back to roma's quaternion route (rare)."""
-    _, vee, tr, _ = _consts(R.dtype, R.device)
-    flat = R.flatten(-2)
-    s = flat @ vee  # sin(angle) * axis
-    c = ((flat @ tr).squeeze(-1) - 1.0) * 0.5
-    n = s.norm(dim=-1)
-    angle = torch.atan2(n, c)
-    factor = torch.where(n > 1e-7, angle / n.clamp_min(1e-30), 1.0 + n * n / 6.0)
-    rv = s * factor.unsqueeze(-1)
-    near_pi = c < -0.9
-    if near_pi.any():  # roma on those rows only (it costs several times the closed form)
-        rows = near_pi.nonzero(as_tuple=True)
-        rv = rv.index_put(rows, roma.rotmat_to_rotvec(R[rows]))
-    return rv
-
-
-def _minimal_rotation(v_from: torch.Tensor, v_to: torch.Tensor) -> torch.Tensor:
-    """kama.geometry.minimal_rotation in fewer operations (same formula and special cases):
-    R = I + [v]x + [v]x^2 / (1 + c), v = a x b, c = a . b."""
-    hat, _, _, eye = _consts(v_from.dtype, v_from.device)
-    na = v_from.norm(dim=-1, keepdim=True)
-    nb = v_to.norm(dim=-1, keepdim=True)
-    a = v_from / na.clamp_min(1e-9)
-    b = v_to / nb.clamp_min(1e-9)
-    v = torch.linalg.cross(a, b)
-    c = (a * b).sum(-1, keepdim=True)
-    opposite = c < -1.0 + 1e-7
-    k = 1.0 / torch.where(opposite, torch.ones_like(c), 1.0 + c)
-    vv = (v * v).sum(-1, keepdim=True)
-    R = (1.0 - k * vv) * eye + v @ hat + k * (v.unsqueeze(-1) * v.unsqueeze(-2)).flatten(-2)
-    R = R.unflatten(-1, (3, 3))
-    valid = ((na > 1e-9) & (nb > 1e-9)).unsqueeze(-1)
-    if opposite.any():
-        R = torch.where(opposite.unsqueeze(-1), minimal_rotation(v_from, v_to), R)
-    return torch.where(valid, R, eye.view(3, 3))
+    """(..., 3, 3) rotations -> (..., 3) rotation vectors (kama.geometry.rotmat_to_rotvec_cf)."""
+    return rotmat_to_rotvec_cf(R.movedim((-2, -1), (0, 1))).movedim(0, -1)
 
 
 def _kabsch(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor):
-    """kama.geometry.weighted_kabsch without the SVD, for large batches: Horn's quaternion form.
+    """kama.geometry.weighted_kabsch without the SVD, for large batches: Horn's quaternion form,
+    components first (kama.geometry's layout): n point sets of P points per frame, source
+    (3, n, P, Bs) (Bs = 1: the same sets for every frame), target (3, n, P, B), weights (n, P, B).
 
     The rotation is the unit quaternion q maximising q^T N q for Horn's symmetric 4x4 matrix N
     of the cross-covariance M; N's largest eigenvalue is the largest root of its characteristic
     polynomial lambda^4 + c2 lambda^2 + c1 lambda + c0, found by Newton's iteration from an
     upper bound (all roots are real, so Newton from above converges monotonically to it;
     Theobald 2005), and q is the largest row of adj(N - lambda I), by 2x2 minors. Everything
-    runs in float64 on one (n,) vector per matrix entry: a few hundred elementwise operations
-    instead of a batched LAPACK call per 3x3 matrix.
-    Returns R (..., 3, 3) in the input dtype and rank_ok as weighted_kabsch: the second singular
-    value of M against the first, through the sum of its squared 2x2 minors.
+    runs in float64 on one (n, B) array per matrix entry: a few hundred elementwise operations
+    instead of a batched LAPACK call per 3x3 matrix; with one source for all frames the sums
+    against it are matrix products over the frames.
+    Returns R (3, 3, n, B) in the input dtype and rank_ok (n, B) as weighted_kabsch: the second
+    singular value of M against the first, through the sum of its squared 2x2 minors.
     """
     dtype = target.dtype
-    lead = torch.broadcast_shapes(source.shape[:-2], target.shape[:-2], weights.shape[:-1])
     # float64 from here: the rank test below must see the covariance of collinear points as
     # rank one, which float32 sums blur by more than its threshold
     s, t, w = source.double(), target.double(), weights.double().clamp_min(0)
-    wsum = w.sum(-1)
+    wsum = w.sum(-2)
     # centring the target suffices: then sum w (s - s_bar) t^T = sum w s t^T
-    t = t - (w.unsqueeze(-2) @ t) / wsum.clamp_min(1e-9)[..., None, None]
-    ws = w.unsqueeze(-1) * s
-    M = ws.transpose(-1, -2) @ t  # M_ab = sum_i w_i s_ia t_ib
-    sw = ws.sum(-2)
-    ga = (ws * s).sum((-1, -2)) - (sw * sw).sum(-1) / wsum.clamp_min(1e-9)  # sum w |s - s_bar|^2
-    gb = (w * (t * t).sum(-1)).sum(-1)
-    f2 = (M * M).sum((-1, -2)).reshape(-1)
-    MtM = M.transpose(-1, -2) @ M
-    minors2 = 0.5 * (f2 * f2 - (MtM * MtM).sum((-1, -2)).reshape(-1))  # sum of squared 2x2 minors
-    ga, gb = ga.reshape(-1), gb.reshape(-1)
-    xx, xy, xz, yx, yy, yz, zx, zy, zz = M.reshape(-1, 9).T.contiguous()
+    t = t - (w * t).sum(-2, keepdim=True) / wsum.clamp_min(1e-9).unsqueeze(-2)
+    wt = w * t
+    if s.shape[-1] == 1:  # M_ab = sum_i s_ia (w_i t_ib), sw = sum_i w_i s_i, sum_i w_i |s_i|^2
+        s = s[..., 0]
+        M = torch.einsum("anp,bnpf->abnf", s, wt)
+        sw = torch.einsum("anp,npf->anf", s, w)
+        wss = torch.einsum("np,npf->nf", (s * s).sum(0), w)
+    else:
+        M = (s.unsqueeze(1) * wt.unsqueeze(0)).sum(-2)
+        ws = w * s
+        sw, wss = ws.sum(-2), (ws * s).sum((0, -2))
+    ga = wss - (sw * sw).sum(0) / wsum.clamp_min(1e-9)  # sum w |s - s_bar|^2
+    gb = (wt * t).sum((0, -2))
+    f2 = (M * M).sum((0, 1))
+    MtM = matmul_cf(M.transpose(0, 1), M)
+    minors2 = 0.5 * (f2 * f2 - (MtM * MtM).sum((0, 1)))  # sum of squared 2x2 minors
+    (xx, xy, xz), (yx, yy, yz), (zx, zy, zz) = M
     # Horn's N, quaternion order (w, x, y, z); symmetric, entries n_ij
     n00, n01, n02, n03 = xx + yy + zz, yz - zy, zx - xz, xy - yx
     n11, n12, n13 = xx - yy - zz, xy + yx, zx + xz
@@ -1291,10 +1406,11 @@ def _kabsch(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor):
         if i % 2 == 1 and bool((step.abs() <= 1e-13 * lam.abs().clamp_min(1e-300)).all()):
             break
     q = _top_adjugate_row(n00 - lam, n01, n02, n03, n11 - lam, n12, n13, n22 - lam, n23, n33 - lam)
-    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-300)
-    R = roma.unitquat_to_rotmat(torch.cat([q[..., 1:], q[..., :1]], -1))
+    q = q / norm_cf(q, keepdim=True).clamp_min(1e-300)
+    R = unitquat_to_rotmat_cf(torch.stack([q[1], q[2], q[3], q[0]]))
     rank_ok = (minors2 > 1e-12 * f2 * f2) & (f2 > 1e-24)
-    return R.to(dtype).reshape(*lead, 3, 3), rank_ok.reshape(lead)
+    return R.to(dtype), rank_ok
+
 
 
 def _minors2(a0, a1, a2, a3, b0, b1, b2, b3):
@@ -1310,24 +1426,31 @@ def _det4_sym(a00, a01, a02, a03, a11, a12, a13, a22, a23, a33):
 
 
 def _top_adjugate_row(a00, a01, a02, a03, a11, a12, a13, a22, a23, a33):
-    """(n, 4): the row of largest norm of adj(A), A symmetric 4x4 of rank 3 (its rows span A's
-    null space, which is the wanted eigenvector), from the Laplace expansion by 2x2 minors."""
+    """(4, ...): the row of largest norm of adj(A), A symmetric 4x4 of rank 3 given by its
+    entries (each (...)): its rows span A's null space, which is the wanted eigenvector; from
+    the Laplace expansion by 2x2 minors."""
     r0, r1, r2, r3 = (a00, a01, a02, a03), (a01, a11, a12, a13), (a02, a12, a22, a23), (a03, a13, a23, a33)
     s01, s02, s03, s12, s13, s23 = _minors2(*r0, *r1)
     c01, c02, c03, c12, c13, c23 = _minors2(*r2, *r3)
     # adj = transposed cofactors; rows 0, 1 from the minors of rows 2, 3 and rows 2, 3 from rows 0, 1
     adj = torch.stack([
         torch.stack([r1[1] * c23 - r1[2] * c13 + r1[3] * c12, -r0[1] * c23 + r0[2] * c13 - r0[3] * c12,
-                     r3[1] * s23 - r3[2] * s13 + r3[3] * s12, -r2[1] * s23 + r2[2] * s13 - r2[3] * s12], -1),
+                     r3[1] * s23 - r3[2] * s13 + r3[3] * s12, -r2[1] * s23 + r2[2] * s13 - r2[3] * s12]),
         torch.stack([-r1[0] * c23 + r1[2] * c03 - r1[3] * c02, r0[0] * c23 - r0[2] * c03 + r0[3] * c02,
-                     -r3[0] * s23 + r3[2] * s03 - r3[3] * s02, r2[0] * s23 - r2[2] * s03 + r2[3] * s02], -1),
+                     -r3[0] * s23 + r3[2] * s03 - r3[3] * s02, r2[0] * s23 - r2[2] * s03 + r2[3] * s02]),
         torch.stack([r1[0] * c13 - r1[1] * c03 + r1[3] * c01, -r0[0] * c13 + r0[1] * c03 - r0[3] * c01,
-                     r3[0] * s13 - r3[1] * s03 + r3[3] * s01, -r2[0] * s13 + r2[1] * s03 - r2[3] * s01], -1),
+                     r3[0] * s13 - r3[1] * s03 + r3[3] * s01, -r2[0] * s13 + r2[1] * s03 - r2[3] * s01]),
         torch.stack([-r1[0] * c12 + r1[1] * c02 - r1[2] * c01, r0[0] * c12 - r0[1] * c02 + r0[2] * c01,
-                     -r3[0] * s12 + r3[1] * s02 - r3[2] * s01, r2[0] * s12 - r2[1] * s02 + r2[2] * s01], -1),
-    ], -2)  # (n, 4 (column of adj), 4): adj[:, j, i]; A symmetric, so adj is too
-    best = (adj * adj).sum(-1).argmax(-1, keepdim=True)
-    return torch.take_along_dim(adj, best.unsqueeze(-1), -2).squeeze(-2)
+                     -r3[0] * s12 + r3[1] * s02 - r3[2] * s01, r2[0] * s12 - r2[1] * s02 + r2[2] * s01]),
+    ])  # (4 (column of adj), 4, ...): adj[j, i]; A symmetric, so adj is too
+    # the first row of largest norm (argmax over a leading axis of 4 is slow in torch: by hand)
+    sq = (adj * adj).sum(1)
+    best, top = torch.zeros_like(sq[0], dtype=torch.long), sq[0]
+    for j in range(1, 4):
+        better = sq[j] > top
+        best, top = torch.where(better, j, best), torch.maximum(top, sq[j])
+    return adj.gather(0, best.expand(1, 4, *best.shape))[0]
+
 
 
 def _frame_problems(x, valid, scale) -> list[tuple[int, str]]:
@@ -1393,40 +1516,44 @@ def _hinge_twist(lev, R_loc, G, Gp, v_rest, xp, vp, k, ch, device, dtype, rest, 
     cos t a + sin t (b x a); the condition gives tan t = -(a.u) / ((b x a).u), and of the two
     solutions the one that flexes the hinge the way it bends (positive about the axis) is kept.
     Nearly straight limbs do not fix the twist: it fades to zero below `min_bend_deg`, and twists
-    beyond `max_twist_deg` (not anatomical) are dropped.
+    beyond `max_twist_deg` (not anatomical) are dropped. Components first (`_walk_fast`'s
+    layout): R_loc, G, Gp (3, 3, n, B), v_rest (3, n, Bs), xp (3, K + 1, B), vp (K + 1, B),
+    rest (3, K + 1, Bs).
     """
     pos = lev.hinge_pos.to(device)
     kk, cc, gg = k[pos], ch[pos], lev.hinge_grandchild.to(device)
     bone = _take(rest, cc) - _take(rest, kk)  # the hinge axes of the frames' own rest bodies
-    axis_rest = torch.linalg.cross(bone, lev.hinge_bend.to(device=device, dtype=dtype).expand_as(bone))
-    axis_rest = axis_rest / axis_rest.norm(dim=-1, keepdim=True)
+    bend = lev.hinge_bend.to(device=device, dtype=dtype).T.unsqueeze(-1).expand_as(bone)
+    axis_rest = torch.linalg.cross(bone, bend, dim=0)
+    axis_rest = axis_rest / norm_cf(axis_rest, keepdim=True)
     Gh = _take(G, pos)
-    a = (Gh @ axis_rest.unsqueeze(-1)).squeeze(-1)  # hinge axis after the swing (world)
+    a = matvec_cf(Gh, axis_rest)  # hinge axis after the swing (world)
     vr = _take(v_rest, pos)
-    b = (Gh @ vr.unsqueeze(-1)).squeeze(-1)
-    b = b / b.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    b = matvec_cf(Gh, vr)
+    b = b / norm_cf(b, keepdim=True).clamp_min(1e-12)
     u = _take(xp, gg) - _take(xp, cc)
     ok = _take(vp, kk) & _take(vp, cc) & _take(vp, gg)
-    bxa = torch.linalg.cross(b, a)
-    t = torch.atan2(-(a * u).sum(-1), (bxa * u).sum(-1))
-    a_new = torch.cos(t).unsqueeze(-1) * a + torch.sin(t).unsqueeze(-1) * bxa
-    flex = (torch.linalg.cross(b, u) * a_new).sum(-1)
+    bxa = torch.linalg.cross(b, a, dim=0)
+    t = torch.atan2(-(a * u).sum(0), (bxa * u).sum(0))
+    a_new = torch.cos(t) * a + torch.sin(t) * bxa
+    flex = (torch.linalg.cross(b, u, dim=0) * a_new).sum(0)
     t = torch.where(flex < 0, t - torch.sign(t) * math.pi + (t == 0) * math.pi, t)  # the other root
     t = torch.remainder(t + math.pi, 2 * math.pi) - math.pi
-    u_n = u / u.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    sin_bend = torch.linalg.cross(b, u_n).norm(dim=-1)
+    u_n = u / norm_cf(u, keepdim=True).clamp_min(1e-12)
+    sin_bend = norm_cf(torch.linalg.cross(b, u_n, dim=0))
     lo, hi = math.sin(math.radians(min_bend_deg)), math.sin(math.radians(2 * min_bend_deg))
     fade = ((sin_bend - lo) / (hi - lo)).clamp(0, 1)
     keep = ok & (t.abs() <= math.radians(max_twist_deg))
     t = torch.where(keep, t * fade, torch.zeros_like(t))
     # R_loc' = R_loc Rot(v_rest, t): twist about the rest bone axis, then the swing
-    n = vr / vr.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    twist = _rotvec_to_rotmat(t.unsqueeze(-1) * n)
-    R_h = _take(R_loc, pos) @ twist
-    G_h = _take(Gp, pos) @ R_h
-    if len(pos) == R_loc.shape[1]:  # every keypoint of the level heads a hinge limb (pos ascending)
+    n = vr / norm_cf(vr, keepdim=True).clamp_min(1e-12)
+    twist = rotvec_to_rotmat_cf(t * n)
+    R_h = matmul_cf(_take(R_loc, pos), twist)
+    G_h = matmul_cf(_take(Gp, pos), R_h)
+    if len(pos) == R_loc.shape[2]:  # every keypoint of the level heads a hinge limb (pos ascending)
         return R_h, G_h
-    return R_loc.index_copy(1, pos, R_h), G.index_copy(1, pos, G_h)
+    return R_loc.index_copy(2, pos, R_h), G.index_copy(2, pos, G_h)
+
 
 
 def _one_child(mode, v_rest, v_obs, ok, Gp, Gp_raw):

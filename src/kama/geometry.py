@@ -145,17 +145,9 @@ def similarity_fit(
     Returns:
         s (B,), t (B, 3).
     """
-    w = weights.clamp_min(0)
-    wsum = w.sum(-1, keepdim=True).clamp_min(_EPS)
-    m = (w.unsqueeze(-1) * source).sum(-2) / wsum
-    y = (w.unsqueeze(-1) * target).sum(-2) / wsum
-    dm = source - m.unsqueeze(-2)
-    dy = target - y.unsqueeze(-2)
-    num = (w * (dm * dy).sum(-1)).sum(-1)
-    den = (w * (dm * dm).sum(-1)).sum(-1).clamp_min(_EPS)
-    s = num / den
-    t = y - s.unsqueeze(-1) * m
-    return s, t
+    cf = lambda p: p.movedim(-1, 0).movedim(-1, 1)  # noqa: E731  (..., K, 3) -> (3, K, ...)
+    s, t = similarity_fit_cf(cf(source), cf(target), weights.movedim(-1, 0))
+    return s, t.movedim(0, -1)
 
 
 def swing_twist_angles(rotvec: torch.Tensor) -> torch.Tensor:
@@ -182,3 +174,161 @@ def swing_twist_angles(rotvec: torch.Tensor) -> torch.Tensor:
     n = torch.sqrt(torch.clamp(sx * sx + sy * sy, min=1e-24))
     factor = 2.0 * torch.atan2(n, s) / n
     return torch.stack([factor * sx, factor * sy, twist], dim=-1)
+
+
+# ---------------------------------------------------------------- component-first rotations
+# Many tiny 3x3 products (thousands of frames times a few bones) are slow through torch.bmm,
+# which pays a per-matrix cost, and through elementwise forms on (..., 3, 3) tensors, whose
+# innermost axes have length 3. With the components first, a batch of rotations shaped
+# (3, 3, *batch) (R[i, j] the (i, j) entry of every rotation, the batch contiguous), a product
+# is three broadcast multiply-adds over whole batch vectors (several times faster on a CPU
+# core), a transpose is a free view (R.transpose(0, 1)) and a bone of a (3, 3, J, N) stack is
+# a (3, 3, N) view. Vectors are (3, *batch) alike. The functions below keep that layout. The
+# batch must be contiguous in memory too: a permuted view of batch-first data (x.permute(2, 1,
+# 0) of (B, K, 3)) has the right shape but strides across the batch, and every elementwise
+# result inherits them (about ten times slower); copy it once (.contiguous()) on the way in.
+
+
+def norm_cf(v: torch.Tensor, keepdim: bool = False) -> torch.Tensor:
+    """The lengths (*batch) of (C, *batch) vectors ((1, *batch) with `keepdim`): torch's norm
+    reduces over a leading axis many times slower than this sum of squares."""
+    return (v * v).sum(0, keepdim=keepdim).sqrt()
+
+
+#: below this many matrices a product is one broadcast multiply and a sum (the fewest torch
+#: operations, which is what a few frames cost); from it on, multiply-adds of whole rows (the
+#: fewest passes over memory, up to twice as fast at thousands of frames)
+CF_SMALL_BATCH = 2048
+
+
+def matmul_cf(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(3, 3, *batch) @ (3, 3, *batch) -> (3, 3, *batch), batches of the same rank broadcast."""
+    if a.numel() < 9 * CF_SMALL_BATCH and b.numel() < 9 * CF_SMALL_BATCH:
+        return (a.unsqueeze(2) * b.unsqueeze(0)).sum(1)
+    out = a[:, 0:1] * b[0:1]
+    out = torch.addcmul(out, a[:, 1:2], b[1:2])
+    return torch.addcmul(out, a[:, 2:3], b[2:3])
+
+
+def matvec_cf(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """(3, 3, *batch) @ (3, *batch) -> (3, *batch), batches of the same rank broadcast."""
+    if a.numel() < 9 * CF_SMALL_BATCH and v.numel() < 3 * CF_SMALL_BATCH:
+        return (a * v.unsqueeze(0)).sum(1)
+    out = a[:, 0] * v[0:1]
+    out = torch.addcmul(out, a[:, 1], v[1:2])
+    return torch.addcmul(out, a[:, 2], v[2:3])
+
+
+_CF_CONSTS: dict = {}
+
+
+def _cf_consts(dtype, device):
+    """(hat (9, 3): [w]x flattened = hat @ w, vee (3, 9): the axial vector of (R - R^T) / 2 =
+    vee @ R flattened, eye (9, 1))."""
+    key = (dtype, str(device))
+    if key not in _CF_CONSTS:
+        hat = torch.zeros(9, 3, dtype=torch.float64)
+        for (r, c, k, s) in ((2, 1, 0, 1.0), (1, 2, 0, -1.0), (0, 2, 1, 1.0), (2, 0, 1, -1.0), (1, 0, 2, 1.0), (0, 1, 2, -1.0)):
+            hat[3 * r + c, k] = s
+        cast = dict(dtype=dtype, device=device)
+        _CF_CONSTS[key] = (hat.to(**cast), (0.5 * hat.T).to(**cast), torch.eye(3, **cast).reshape(9, 1))
+    return _CF_CONSTS[key]
+
+
+def _rotation_cf(w: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(3, 3, *batch) R = (1 - b |w|^2) I + a [w]x + b w w^T from (3, *batch) w and (*batch,)
+    a, b: the form of Rodrigues' formula and of the minimal rotation."""
+    R = (b * w).unsqueeze(1) * w.unsqueeze(0)
+    aw = a * w
+    d = 1.0 - b * (w * w).sum(0)
+    if w.numel() < 3 * CF_SMALL_BATCH:  # the fewest operations: [w]x as one product
+        hat, _, eye = _cf_consts(w.dtype, w.device)
+        return (R.reshape(9, -1) + hat @ aw.reshape(3, -1) + eye * d.reshape(1, -1)).view(R.shape)
+    R[0, 0] += d
+    R[1, 1] += d
+    R[2, 2] += d
+    R[0, 1] -= aw[2]
+    R[1, 0] += aw[2]
+    R[0, 2] += aw[1]
+    R[2, 0] -= aw[1]
+    R[1, 2] -= aw[0]
+    R[2, 1] += aw[0]
+    return R
+
+
+def rotvec_to_rotmat_cf(w: torch.Tensor) -> torch.Tensor:
+    """(3, *batch) rotation vectors -> (3, 3, *batch) rotations (Rodrigues):
+    R = (1 - b |w|^2) I + a [w]x + b w w^T, a = sin t / t, b = (1 - cos t) / t^2 (t = |w|), by
+    their series near zero."""
+    t2 = (w * w).sum(0)
+    small = t2 < 1e-6
+    t = t2.clamp_min(1e-12).sqrt()
+    a = torch.where(small, 1.0 - t2 / 6.0, torch.sin(t) / t)
+    b = torch.where(small, 0.5 - t2 / 24.0, (1.0 - torch.cos(t)) / t2.clamp_min(1e-12))
+    return _rotation_cf(w, a, b)
+
+
+def minimal_rotation_cf(v_from: torch.Tensor, v_to: torch.Tensor) -> torch.Tensor:
+    """`minimal_rotation` of (3, *batch) directions (batches of the same rank broadcast):
+    (3, 3, *batch). With unit a, b, v = a x b and c = a . b, R = I + [v]x + [v]x^2 / (1 + c),
+    that is (1 - |v|^2 / (1 + c)) I + [v]x + v v^T / (1 + c); the same special cases."""
+    na = norm_cf(v_from, keepdim=True)
+    nb = norm_cf(v_to, keepdim=True)
+    a = v_from / na.clamp_min(_EPS)
+    b = v_to / nb.clamp_min(_EPS)
+    a, b = torch.broadcast_tensors(a, b)
+    v = torch.linalg.cross(a, b, dim=0)
+    c = (a * b).sum(0)
+    opposite = c < -1.0 + 1e-7
+    R = _rotation_cf(v, torch.ones_like(c), 1.0 / torch.where(opposite, torch.ones_like(c), 1.0 + c))
+    if opposite.any():  # rare: half turns, by the general form
+        half = minimal_rotation(a.movedim(0, -1), b.movedim(0, -1)).movedim((-2, -1), (0, 1))
+        R = torch.where(opposite, half, R)
+    valid = (na > _EPS) & (nb > _EPS)
+    return torch.where(valid.squeeze(0), R, torch.eye(3, dtype=R.dtype, device=R.device).view(3, 3, *[1] * c.dim()))
+
+
+def unitquat_to_rotmat_cf(q: torch.Tensor) -> torch.Tensor:
+    """(4, *batch) unit quaternions, (x, y, z, w) as roma's -> (3, 3, *batch) rotations."""
+    x, y, z, w = q
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz, wx, wy, wz = x * y, x * z, y * z, w * x, w * y, w * z
+    return torch.stack([1.0 - 2.0 * (yy + zz), 2.0 * (xy - wz), 2.0 * (xz + wy),
+                        2.0 * (xy + wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx),
+                        2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy)]).view(3, 3, *q.shape[1:])
+
+
+def rotmat_to_rotvec_cf(R: torch.Tensor) -> torch.Tensor:
+    """(3, 3, *batch) rotations -> (3, *batch) rotation vectors, angle in [0, pi]: the angle is
+    atan2(|axial part|, (trace - 1) / 2); near a half turn, where the axial part vanishes,
+    those rotations take roma's quaternion route (rare)."""
+    _, vee, _ = _cf_consts(R.dtype, R.device)
+    batch = R.shape[2:]
+    flat = R.reshape(9, -1)
+    s = vee @ flat  # sin(angle) * axis
+    c = (flat[0] + flat[4] + flat[8] - 1.0) * 0.5
+    n = (s * s).sum(0).sqrt()
+    angle = torch.atan2(n, c)
+    factor = torch.where(n > 1e-7, angle / n.clamp_min(1e-30), 1.0 + n * n / 6.0)
+    rv = s * factor
+    near_pi = c < -0.9
+    if near_pi.any():
+        cols = near_pi.nonzero().squeeze(1)
+        rv[:, cols] = roma.rotmat_to_rotvec(flat[:, cols].T.reshape(-1, 3, 3)).T
+    return rv.view(3, *batch)
+
+
+def similarity_fit_cf(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """`similarity_fit` components first: source, target (3, K, *batch), weights (K, *batch)
+    (batches of the same rank broadcast) -> s (*batch), t (3, *batch). The sums over the K
+    points then run over whole batch vectors."""
+    w = weights.clamp_min(0)
+    wsum = w.sum(0).clamp_min(_EPS)
+    m = (w * source).sum(1) / wsum
+    y = (w * target).sum(1) / wsum
+    dm = source - m.unsqueeze(1)
+    dy = target - y.unsqueeze(1)
+    num = (w * (dm * dy).sum(0)).sum(0)
+    den = (w * (dm * dm).sum(0)).sum(0).clamp_min(_EPS)
+    s = num / den
+    return s, y - s * m
