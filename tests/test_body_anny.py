@@ -250,6 +250,14 @@ def test_repeated_shape_state_is_recalled_safely(anny64):
         A1[0, 0] = 7.0  # and of the first answer (the one recalled)
         A3 = anny64.bone_alignment(c1)
         assert torch.equal(A3, kept)
+    # inside inference mode (the least-squares solver's) alike, and its answers serve outside
+    with torch.inference_mode():
+        A4 = anny64.bone_alignment(c1)
+        assert torch.equal(A4, kept)
+        A4.zero_()
+        A5 = anny64.bone_alignment(anny64.blend_coefficients(shape * 0.5))
+    A6 = anny64.bone_alignment(anny64.blend_coefficients(shape * 0.5))
+    assert torch.equal(A6, A5) and not A6.is_inference() and torch.equal(anny64.bone_alignment(c1), kept)
     shape.requires_grad_(True)
     c = anny64.blend_coefficients(shape)
     A = anny64.bone_alignment(c)

@@ -304,6 +304,23 @@ def test_large_batches_split_over_threads_match_one_call(anny64):
     assert one.extras["robust_weights"][5, 3] < 0.5 and one.extras["robust_rounds"][5] >= 1
 
 
+def test_a_body_first_used_by_the_solver_serves_autograd_later():
+    """The least-squares solver runs in inference mode; the tables a body builds on its first
+    use there (bone-alignment tables, Jacobian plans, the mean state) serve gradient-based code
+    afterwards (Adam's refinement, the silhouette stage)."""
+    body = kama.load_body("anny", cache=False)
+    X = body(vertices=False).keypoints[:, :, :] + torch.tensor([0.0, 0.0, 3.0])
+    fresh = kama.load_body("anny", cache=False)
+    with torch.inference_mode():
+        problem = set_up(None, X, body=fresh)
+        lm.solve_staged(problem, initial_state(problem, None, "mean"), 1)
+    shape = torch.full((1, fresh.num_shape), 0.4, requires_grad=True)
+    fresh(shape=shape, vertices=False).keypoints.sum().backward()
+    assert torch.isfinite(shape.grad).all() and shape.grad.abs().max() > 0
+    adam = refine(None, X, body=fresh, init="mean", solver="adam", iterations=2)
+    assert torch.isfinite(adam.pose).all()
+
+
 def test_two_starts_keep_the_lower_objective_per_frame(anny32):
     """init="fit+mean": per frame the lower final objective of the articulation's start and the
     prior's mean-pose start, never above either."""

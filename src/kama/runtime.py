@@ -29,6 +29,14 @@ def torch_threads(n: int | None):
         torch.set_num_threads(before)
 
 
+def kept_tables(build):
+    """A builder of tables kept between calls (a body's plans, a prior, joint limits), run
+    outside inference mode: tables made on a first call from inside it (kama.refine's
+    least-squares solver runs there) then serve autograd later too (Adam, the silhouette stage:
+    tensors made in inference mode cannot be saved for backward)."""
+    return torch.inference_mode(False)(build)
+
+
 def machine_description() -> str:
     """CPU model, torch threads and versions, printed next to every throughput figure."""
     cpu = platform.processor() or "unknown CPU"
@@ -40,4 +48,4 @@ def machine_description() -> str:
     return f"{cpu}, {torch.get_num_threads()} torch threads, torch {torch.__version__}, Python {platform.python_version()}"
 
 
-__all__ = ["machine_description", "torch_threads"]
+__all__ = ["kept_tables", "machine_description", "torch_threads"]

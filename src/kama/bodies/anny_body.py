@@ -26,6 +26,7 @@ import numpy as np
 
 from kama.bodies.anny_limits import ANNY_LIMITS
 from kama.bodies.base import BodyParts, SkinnedBody
+from kama.runtime import kept_tables
 from kama.cache import cache_dir
 from kama.export import ANNY_TO_KAMA as _ANNY_TO_KAMA
 from kama.keypoints import HAND_NAMES, KAMA26_NAMES, get_keypoint_set
@@ -109,27 +110,28 @@ class _RecentResults:
     build no autograd graph: the refinement asks for the same shape's blend coefficients and
     bone alignments again and again (a held shape's stages, the robust rounds' forward passes,
     the final fit), each costing dozens to hundreds of ops. An input matches by dtype, device,
-    size and exact values (torch.equal); a repeat gets a copy, so no caller sees another's
-    in-place edits, and an output edited in place since (its version changed) is recomputed."""
+    size and exact values (torch.equal). The pairs are private copies and a repeat gets a copy
+    of its output, so no caller sees another's in-place edits (inside inference mode too, where
+    tensors keep no version counter). Batches above `max_rows` are not kept (their copies cost
+    more than the refinement's repeats save)."""
 
-    def __init__(self, size: int = 4) -> None:
-        self.size = size
-        self.entries: list[tuple[torch.Tensor, torch.Tensor, int]] = []
+    def __init__(self, size: int = 4, max_rows: int = 1024) -> None:
+        self.size, self.max_rows = size, max_rows
+        self.entries: list[tuple[torch.Tensor, torch.Tensor]] = []
         self.lock = threading.Lock()  # one body may serve several threads
 
     def __call__(self, fn, x: torch.Tensor) -> torch.Tensor:
-        if ((torch.is_grad_enabled() and x.requires_grad) or fwAD._current_level >= 0 or x.is_inference()
-                or torch.is_inference_mode_enabled() or torch._C._functorch.is_functorch_wrapped_tensor(x)):
-            return fn(x)  # a graph, a dual, an inference or a transformed tensor: always computed
+        if ((torch.is_grad_enabled() and x.requires_grad) or fwAD._current_level >= 0 or x.dim() == 0
+                or x.shape[0] > self.max_rows or torch._C._functorch.is_functorch_wrapped_tensor(x)):
+            return fn(x)  # a graph, a dual, a transformed tensor or a large batch: always computed
         with self.lock:
-            for i, (key, out, version) in enumerate(self.entries):
-                if (key.shape == x.shape and key.dtype == x.dtype and key.device == x.device
-                        and out._version == version and torch.equal(key, x)):
+            for i, (key, out) in enumerate(self.entries):
+                if key.shape == x.shape and key.dtype == x.dtype and key.device == x.device and torch.equal(key, x):
                     self.entries.insert(0, self.entries.pop(i))
                     return out.clone()
         out = fn(x)
         with self.lock:
-            self.entries.insert(0, (x.detach().clone(), out, out._version))
+            self.entries.insert(0, (x.detach().clone(), out.detach().clone()))
             del self.entries[self.size :]
         return out
 
@@ -138,10 +140,10 @@ class _RecentResults:
             self.entries.clear()
 
     def __getstate__(self) -> dict:  # a copied or pickled body starts with no recalled results
-        return {"size": self.size}
+        return {"size": self.size, "max_rows": self.max_rows}
 
     def __setstate__(self, state: dict) -> None:
-        self.__init__(state["size"])
+        self.__init__(state["size"], state.get("max_rows", 1024))
 
 
 class AnnyBody(SkinnedBody):
@@ -223,6 +225,7 @@ class AnnyBody(SkinnedBody):
             self._pheno_groups = [(k, n, self._anchors.get(k)) for k, n, _ in self._pheno_groups]
         return self
 
+    @kept_tables
     def _build_coefficient_tables(self, mask: torch.Tensor) -> None:
         """The tables of `blend_coefficients`, from anny's (624, 26) mask of the variations each
         phenotype blendshape multiplies (columns in PHENOTYPE_VARIATIONS order).
@@ -318,6 +321,7 @@ class AnnyBody(SkinnedBody):
         R = _nearest_rotation_horn(M, plan["q0"], plan["squarings"])
         return torch.cat([A, plan["Uother"] @ R.transpose(-1, -2)], 1).index_select(1, plan["inverse"])
 
+    @kept_tables
     def _alignment_plan(self) -> dict:
         """Tables of `bone_alignment` for the model's dtype and device (built once).
 

@@ -38,6 +38,7 @@ import torch
 
 from kama.keypoints import get_keypoint_set
 from kama.rigmaps import RIG_MAPS
+from kama.runtime import kept_tables
 
 
 @dataclass
@@ -475,6 +476,7 @@ class SkinnedBody(torch.nn.Module):
         h = self.template_joints + torch.einsum("bc,cjd->bjd", coeffs, self.joint_dirs)
         return coeffs, h, self.bone_alignment(coeffs) if alignment else None
 
+    @kept_tables
     def _mean_state(self):
         key = (self.dtype, self.device)
         cached = getattr(self, "_mean_state_cache", None)
@@ -627,6 +629,7 @@ class SkinnedBody(torch.nn.Module):
         offsets[:, 0] = h[:, 0]
         return GA, torch.einsum("ij,bjd->bid", self._ancestors, offsets)
 
+    @kept_tables
     def rest_keypoint_model(self, keypoint_set: str = "kama26", shape: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """The zero-pose keypoints as an affine function of the blend coefficients, with the bone
         alignments held at those of `shape` ((S,) or (1, S); None: the mean shape):
@@ -672,14 +675,16 @@ class SkinnedBody(torch.nn.Module):
         mom = self._moments[keypoint_set]
         K, J = len(get_keypoint_set(keypoint_set).names), self.num_joints
         if "a_dense" not in mom:
-            a_dense = torch.zeros(K, J, dtype=self.dtype, device=self.device)
-            a_dense[mom["k"], mom["c"]] = mom["a"]
+            with torch.inference_mode(False):  # a kept table (kama.runtime.kept_tables)
+                a_dense = torch.zeros(K, J, dtype=self.dtype, device=self.device)
+                a_dense[mom["k"], mom["c"]] = mom["a"]
             mom["a_dense"] = a_dense
         a_dense = mom["a_dense"]
         if mean_shape and pose_feat is None:
             key = ("m_mean", self.dtype, str(self.device))
             if key not in mom:
-                mom[key] = self._dense_m(mom, coeffs[:1], h[:1], K, J).detach()
+                with torch.inference_mode(False):
+                    mom[key] = self._dense_m(mom, coeffs[:1], h[:1], K, J).detach()
             m = mom[key]
             rotated = torch.einsum("bjxy,kjy->bkx", GA, m[0])
         elif shared_shape and pose_feat is None:  # one shape for every frame: one moment table
@@ -786,6 +791,7 @@ class SkinnedBody(torch.nn.Module):
             beta = beta.reshape(B, K * n_act, 3).index_add(1, slot, Am).view(B, K, n_act, 3)
         return e_all[:, sp["order"]], beta, h[:, 0]
 
+    @kept_tables
     def _reduced_shape_plan(self, active: tuple, keypoint_set: str) -> dict:
         """Shape-independent index data for `reduced_shape_terms`."""
         cache = self.__dict__.setdefault("_reduced_plans", {})
@@ -827,6 +833,7 @@ class SkinnedBody(torch.nn.Module):
         cache[key] = plan
         return plan
 
+    @kept_tables
     def _reduced_plan(self, active: tuple, keypoint_set: str):
         cache = self.__dict__.setdefault("_reduced_plans", {})
         key = (active, keypoint_set, self.dtype, str(self.device))
@@ -1093,6 +1100,7 @@ class SkinnedBody(torch.nn.Module):
         out = dcon.new_zeros(B, len(bones), 3, K, 3).index_add(3, plan["k"], dcon)
         return out.permute(0, 3, 4, 1, 2)
 
+    @kept_tables
     def _jacobian_plan(self, keypoint_set: str, bones: tuple) -> dict:
         """Tables of `keypoint_jacobian` for one keypoint set and bone list (cached)."""
         cache = self.__dict__.setdefault("_jacobian_plans", {})

@@ -29,6 +29,7 @@ import torch
 
 from kama.geometry import swing_twist_angles
 from kama.mirror import mirror_bone_name
+from kama.runtime import kept_tables
 
 
 @dataclass(frozen=True)
@@ -179,6 +180,7 @@ class JointLimits(torch.nn.Module):
 _CACHE: "weakref.WeakKeyDictionary[torch.nn.Module, JointLimits]" = weakref.WeakKeyDictionary()
 
 
+@kept_tables
 def joint_limits_for(body) -> JointLimits:
     """The (cached) JointLimits of a body with its own table (`body.parts.joint_limits`)."""
     lim = _CACHE.get(body)

@@ -55,11 +55,13 @@ from kama.refine.terms import (
     residuals,
     shape_residuals,
 )
+from kama.runtime import kept_tables
 
 _MIN_DEPTH = 1e-3  # the perspective's clamp (kama.refine.terms.perspective)
 
 
 @functools.lru_cache(maxsize=None)
+@kept_tables
 def _eye3(dtype, device) -> torch.Tensor:
     """The 3 x 3 identity (shared: read only), made once per dtype and device."""
     return torch.eye(3, dtype=dtype, device=device)

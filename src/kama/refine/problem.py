@@ -24,6 +24,7 @@ from kama.errors import InputError
 from kama.fit import Fit
 from kama.geometry import similarity_fit, weighted_kabsch
 from kama.refine.prior import GMMPosePrior
+from kama.runtime import kept_tables
 
 F_REF = 1000.0  # the reference focal length (pixels) the 2D weight is stated for
 ALL_LOSSES = ("2d", "3d", "pose", "shape")
@@ -161,6 +162,7 @@ def load_pose_prior(body: SkinnedBody, path: str | pathlib.Path | None = None) -
 
 
 @functools.lru_cache(maxsize=8)
+@kept_tables
 def _read_pose_prior(path: str) -> GMMPosePrior:
     p = pathlib.Path(path)
     if not p.is_file():
@@ -186,7 +188,9 @@ def _resolve_prior(body: SkinnedBody, losses, pose_prior) -> GMMPosePrior | None
         # a prior over more joints than the body has (SMPLify's SMPL prior on SMPL-H / SMPL-X,
         # whose joints 22-23 are fingers or jaw): its marginal over the shared bones
         prior = prior.marginal(present)
-    return prior.to(device=body.device, dtype=body.dtype)
+    # (Module.to converts the loaded prior, kept between calls, in place: see kept_tables)
+    with torch.inference_mode(False):
+        return prior.to(device=body.device, dtype=body.dtype)
 
 
 def set_up(
