@@ -3,6 +3,7 @@
 import roma
 import torch
 
+import kama
 from kama.bodies.anny_body import ANNY_TO_KAMA, load_anny_model
 
 
@@ -280,3 +281,22 @@ def test_empty_batch_and_copies(anny64):
         twin = copy.deepcopy(anny64)
         assert not twin._recent["alignment"].entries
         assert torch.equal(twin.bone_alignment(twin.blend_coefficients(shape)), A)
+
+
+def test_alignment_facts_are_kept_in_the_cache_folder(tmp_path, monkeypatch):
+    """The shape-space samples' facts (which bones take Newton's polar steps, the step counts)
+    are computed once and read back from the cache folder; a damaged file is computed anew."""
+    import kama.bodies.anny_body as ab
+
+    body = kama.load_body("anny")
+    monkeypatch.setattr(ab, "_anny_cache_path", lambda: (tmp_path, True))
+    orient0, dirs = body._orient0.double().cpu(), body._orient_dirs.double().cpu()
+    facts = ab._alignment_facts(body, orient0, dirs)
+    files = list(tmp_path.glob("alignment_facts_*.json"))
+    assert len(files) == 1 and facts["iterations"] >= 2 and len(facts["polar"]) + len(facts["other"]) == body.num_joints
+    assert ab._alignment_facts(body, orient0, dirs) == facts
+    files[0].write_text("{not json")
+    assert ab._alignment_facts(body, orient0, dirs) == facts
+    # a model with other orientations has other facts, in another file
+    ab._alignment_facts(body, orient0 * 1.01, dirs)
+    assert len(list(tmp_path.glob("alignment_facts_*.json"))) == 2

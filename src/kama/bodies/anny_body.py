@@ -13,6 +13,8 @@ download non-commercial files and are never touched.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import os
 import pathlib
@@ -339,24 +341,11 @@ class AnnyBody(SkinnedBody):
         plan = self.__dict__.get("_alignment_tables")
         if plan is not None:
             return plan
-        samples = 4096
-        g = torch.Generator().manual_seed(0)
-        shapes = torch.rand(samples, self.num_shape, generator=g, dtype=torch.float64)
-        corners = torch.cartesian_prod(*[torch.tensor([0.0, 1.0], dtype=torch.float64)] * self.num_shape)
         orient0, dirs = self._orient0.double().cpu(), self._orient_dirs.double().cpu()
-        with torch.no_grad():
-            c = self._blend_coefficients(torch.cat([shapes, corners]).to(device=self.device, dtype=self.dtype)).double().cpu()
-            M = orient0 + torch.einsum("bc,cjkl->bjkl", c, dirs)
-            d = torch.linalg.det(M)
-            scale = M.flatten(-2).norm(dim=-1) ** 3
-            ok = (d / scale).amin(0) > 1e-5
-            polar = torch.nonzero(ok).squeeze(1)
-            other = torch.nonzero(~ok).squeeze(1)
-            tol = torch.finfo(self.dtype).eps ** 0.5
-            X = M[:, polar].flatten(-2).transpose(1, 2)  # (b, 9, n)
-            iterations = _fewest_steps(lambda k: _polar_rows(X, k), tol)
-            q0 = roma.rotmat_to_unitquat(roma.special_procrustes(M[:, other].mean(0)))[:, [3, 0, 1, 2]]  # (w, x, y, z)
-            squarings = _fewest_steps(lambda k: _nearest_rotation_horn(M[:, other], q0, k), tol) if len(other) else 0
+        facts = _alignment_facts(self, orient0, dirs)
+        polar, other = torch.tensor(facts["polar"], dtype=torch.long), torch.tensor(facts["other"], dtype=torch.long)
+        iterations, squarings = facts["iterations"], facts["squarings"]
+        q0 = torch.tensor(facts["q0"], dtype=torch.float64).reshape(-1, 4)
         cast = dict(dtype=self.dtype, device=self.device)
         C, n = dirs.shape[0], len(polar)
         U = self._U.double().cpu()
@@ -382,12 +371,72 @@ class AnnyBody(SkinnedBody):
         return plan
 
 
-def _fewest_steps(result, tol: float, limit: int = 16) -> int:
-    """The fewest steps k of a quadratically converging iteration (result(k): its value after k
-    steps) whose last step moved it by less than tol (at most `limit`)."""
-    previous = result(1)
+#: the sampled facts of `_alignment_facts` are kept in the cache folder, keyed by the model's
+#: orientation data and the dtype: a process would otherwise pay ~0.2-0.3 s on its first
+#: alignment (a photo's whole fit takes about as long)
+_FACTS_VERSION = 1
+
+
+def _alignment_facts(body: "AnnyBody", orient0: torch.Tensor, dirs: torch.Tensor) -> dict:
+    """What `AnnyBody._alignment_plan` samples over the shape space: the bones whose M keeps a
+    clearly positive determinant ("polar") and the others, Newton's and Horn's step counts in
+    the body's dtype, and Horn's start quaternions (w, x, y, z) per other bone. Read from the
+    cache folder when there, else computed and written there (an unreadable or foreign file
+    is computed anew)."""
+    corners = torch.cartesian_prod(*[torch.tensor([0.0, 1.0], dtype=torch.float64)] * body.num_shape)
+    with torch.no_grad():  # (the blend coefficients' tables enter through the corners' coefficients)
+        corner_coeffs = body._blend_coefficients(corners.to(device=body.device, dtype=body.dtype)).double().cpu()
+    digest = hashlib.sha256()
+    for t in (orient0, dirs, corner_coeffs):
+        digest.update(t.contiguous().numpy().tobytes())
+    name = f"alignment_facts_v{_FACTS_VERSION}_{str(body.dtype).split('.')[-1]}_{digest.hexdigest()[:20]}.json"
+    path = _anny_cache_path()[0] / name
+    try:
+        facts = json.loads(path.read_text())
+        if facts.get("version") == _FACTS_VERSION:
+            return facts
+    except (OSError, ValueError):
+        pass
+    samples = 4096
+    g = torch.Generator().manual_seed(0)
+    shapes = torch.rand(samples, body.num_shape, generator=g, dtype=torch.float64)
+    with torch.no_grad():
+        c = body._blend_coefficients(torch.cat([shapes, corners]).to(device=body.device, dtype=body.dtype)).double().cpu()
+        M = orient0 + torch.einsum("bc,cjkl->bjkl", c, dirs)
+        d = torch.linalg.det(M)
+        scale = M.flatten(-2).norm(dim=-1) ** 3
+        ok = (d / scale).amin(0) > 1e-5
+        polar = torch.nonzero(ok).squeeze(1)
+        other = torch.nonzero(~ok).squeeze(1)
+        tol = torch.finfo(body.dtype).eps ** 0.5
+        # the step counts from the corners and the first 1024 samples (the extremes sit at the corners)
+        Ms = torch.cat([M[samples:], M[:1024]])
+        X = Ms[:, polar].flatten(-2).transpose(1, 2)  # (b, 9, n)
+        iterations = _fewest_steps(X, lambda x: _polar_rows(x, 1), lambda x: x, tol)
+        q0 = roma.rotmat_to_unitquat(roma.special_procrustes(M[:, other].mean(0)))[:, [3, 0, 1, 2]]  # (w, x, y, z)
+        Mo = Ms[:, other]
+        squarings = _fewest_steps(_horn_start(Mo), _horn_square, lambda P: _horn_rotation(P, q0, Mo.shape), tol) if len(other) else 0
+    facts = {"version": _FACTS_VERSION, "polar": polar.tolist(), "other": other.tolist(), "iterations": iterations,
+             "squarings": squarings, "q0": q0.flatten().tolist()}
+    try:  # written beside and moved in: a reader never sees half a file
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.{threading.get_ident()}.tmp")
+        tmp.write_text(json.dumps(facts))
+        os.replace(tmp, path)
+    except OSError:
+        pass
+    return facts
+
+
+def _fewest_steps(start, step, value, tol: float, limit: int = 16) -> int:
+    """The fewest steps k of a quadratically converging iteration (state <- step(state) from
+    `start`; value(state) what it computes) whose last step moved the value by less than tol
+    (at most `limit`)."""
+    state = step(start)
+    previous = value(state)
     for k in range(2, limit + 1):
-        current = result(k)
+        state = step(state)
+        current = value(state)
         if float((current - previous).abs().max()) < tol:
             return k
         previous = current
@@ -426,16 +475,31 @@ def _nearest_rotation_horn(M: torch.Tensor, q0: torch.Tensor, squarings: int) ->
     applied to a start q0 (..., 4) (w, x, y, z) not orthogonal to the answer, give q. Plain
     products all through: cheap at B = 1 and differentiable by autograd (the derivative
     converges with the value; it is ill-conditioned only where the nearest rotation is)."""
-    T = _QUATERNION_TABLE.to(M)
-    m = M.reshape(M.numel() // 9, 9)  # one batch dimension: bmm, no broadcasting matmul's reshapes
-    b = m.shape[0]
-    eye = torch.eye(4, dtype=M.dtype, device=M.device).view(1, 16)
-    P = torch.addcmul(m @ T, m.norm(dim=1, keepdim=True), eye, value=3.0 ** 0.5).view(b, 4, 4)
+    P = _horn_start(M)
     for _ in range(squarings):
-        P = torch.bmm(P, P)
-        P = P / torch.linalg.vector_norm(P, dim=(1, 2), keepdim=True)
-    q = torch.nn.functional.normalize(torch.bmm(P, q0.expand(*M.shape[:-2], 4).reshape(b, 4, 1)), dim=1)
-    return (torch.bmm(q, q.transpose(1, 2)).view(b, 16) @ T.T).view(M.shape)
+        P = _horn_square(P)
+    return _horn_rotation(P, q0, M.shape)
+
+
+def _horn_start(M: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) -> (b, 4, 4) N + sqrt(3) |M|_F I, one batch dimension (bmm, no broadcasting
+    matmul's reshapes)."""
+    T = _QUATERNION_TABLE.to(M)
+    m = M.reshape(M.numel() // 9, 9)
+    eye = torch.eye(4, dtype=M.dtype, device=M.device).view(1, 16)
+    return torch.addcmul(m @ T, m.norm(dim=1, keepdim=True), eye, value=3.0 ** 0.5).view(m.shape[0], 4, 4)
+
+
+def _horn_square(P: torch.Tensor) -> torch.Tensor:
+    P = torch.bmm(P, P)
+    return P / torch.linalg.vector_norm(P, dim=(1, 2), keepdim=True)
+
+
+def _horn_rotation(P: torch.Tensor, q0: torch.Tensor, shape) -> torch.Tensor:
+    """The rotation R(q) of q = P q0 normalised, shaped `shape` (..., 3, 3)."""
+    b = P.shape[0]
+    q = torch.nn.functional.normalize(torch.bmm(P, q0.expand(*shape[:-2], 4).reshape(b, 4, 1)), dim=1)
+    return (torch.bmm(q, q.transpose(1, 2)).view(b, 16) @ _QUATERNION_TABLE.to(P).T).view(shape)
 
 
 #: flat indices (row-major 3 x 3) of the four entries whose products form each cofactor:
