@@ -6,12 +6,27 @@ chosen noise levels (kama.eval.noise), each frame is articulated three ways and,
 estimate's own error (rest-pose mesh distance to the true shape, each centred, mm).
 
     .venv/bin/python benchmarks/bench_shape_estimation.py --frames 200 --levels gt medium --refine
+
+--speed instead times the shape estimate alone and kama.articulate(..., shape="estimate") at each
+--batch-sizes on random plausible anny bodies with random adult shapes (kama.synth, float32, 1 cm
+keypoint noise), wall and CPU ms per call (medians, --threads torch threads); with --baseline-rev
+REV the same calls with kama/shape_estimation.py as of REV (read from git and run in this process
+on the current body code, calls interleaved so that a changing load hits both alike), and the
+largest difference of the two estimates in float64 (shape parameters and rest keypoints, mm):
+
+    .venv/bin/python benchmarks/bench_shape_estimation.py --speed --baseline-rev bfd74f7 --threads 1
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
+import os
+import pathlib
+import subprocess
+import sys
 import time
+import types
 
 import torch
 
@@ -23,6 +38,7 @@ from kama.eval.noise import apply_noise
 from kama.keypoints import EVAL14_INDICES
 from kama.refine import refine
 from kama.shape_estimation import estimate_shape
+from kama.synth import random_pose, random_shape
 
 from common import machine
 
@@ -40,6 +56,88 @@ def rest_error_mm(body, a, b) -> float:
     return float(1000 * (va - vb).norm(dim=-1).mean())
 
 
+def _baseline(rev: str):
+    """kama/shape_estimation.py as of git revision `rev`, loaded beside the current one."""
+    root = pathlib.Path(__file__).resolve().parent.parent
+    res = subprocess.run(["git", "-C", str(root), "show", f"{rev}:src/kama/shape_estimation.py"],
+                         capture_output=True, text=True)
+    if res.returncode != 0:
+        raise SystemExit(f"git show {rev}:src/kama/shape_estimation.py failed: {res.stderr.strip()}")
+    mod = types.ModuleType("kama_shape_estimation_baseline")
+    sys.modules[mod.__name__] = mod
+    exec(compile(res.stdout, f"shape_estimation@{rev}", "exec"), mod.__dict__)
+    return mod
+
+
+def _inputs(body, B: int, seed: int = 1):
+    g = torch.Generator().manual_seed(seed)
+    pose = random_pose(body, B, g, twist=True, bones="articulated").to(body.dtype)
+    shape = random_shape(body, B, g).to(body.dtype)
+    x = body(pose=pose, shape=shape, vertices=False).keypoints
+    x = x + 0.01 * torch.randn(x.shape, generator=g, dtype=x.dtype) + torch.tensor([0.0, 0.0, 4.0], dtype=x.dtype)
+    return x, torch.ones(x.shape[:2], dtype=x.dtype)
+
+
+def _interleaved(fns: dict, min_time: float) -> dict:
+    """Median wall and CPU seconds per call of each function, calls interleaved round-robin."""
+    for f in fns.values():
+        f()
+    wall, cpu = {k: [] for k in fns}, {k: [] for k in fns}
+    start = time.perf_counter()
+    while time.perf_counter() - start < min_time or min(len(v) for v in wall.values()) < 5:
+        for k, f in fns.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            f()
+            wall[k].append(time.perf_counter() - t0)
+            cpu[k].append(time.process_time() - c0)
+    med = lambda v: sorted(v)[len(v) // 2]  # noqa: E731
+    return {k: (med(wall[k]), med(cpu[k])) for k in fns}
+
+
+def speed(batch_sizes, rev, min_time: float, device: str) -> None:
+    art_module = importlib.import_module("kama.articulate")
+    old = None if rev is None else _baseline(rev)
+    if old is not None:
+        body64 = load_body("anny", dtype=torch.float64, device=device)
+        x, c = _inputs(body64, 256)
+        c[:8, 4] = 0.0  # a few missing wrists
+        for pooled in (False, True):
+            a, b = old.estimate_shape(x, c, body64, pooled=pooled), estimate_shape(x, c, body64, pooled=pooled)
+            ka, kb = body64(shape=a, vertices=False).keypoints, body64(shape=b, vertices=False).keypoints
+            print(f"(float64, 256 noisy bodies{', pooled' if pooled else ''}: current vs {rev}: shape parameters "
+                  f"{(a - b).abs().max().item():.1e} apart, rest keypoints {1000 * (ka - kb).norm(dim=-1).max().item():.1e} mm)")
+    body = load_body("anny", dtype=torch.float32, device=device)
+    load = os.getloadavg()
+    print(f"\nfloat32, device {device}, {torch.get_num_threads()} torch threads, load average "
+          f"{load[0]:.1f} / {load[1]:.1f} on {os.cpu_count()} cores\n")
+    print("| B | call | wall ms / call | CPU ms / call | bodies / s (wall) |")
+    print("|---|---|---|---|---|")
+    for B in batch_sizes:
+        x, c = _inputs(body, B)
+        x, c = x.to(device), c.to(device)
+        fns = {"shape estimate": lambda: estimate_shape(x, c, body)}
+        if old is not None:
+            fns[f"shape estimate, {rev}"] = lambda: old.estimate_shape(x, c, body)
+
+        def articulate_with(estimate):
+            def run():
+                current = art_module.estimate_shape
+                art_module.estimate_shape = estimate
+                try:
+                    articulate(x, c, body=body, shape="estimate")
+                finally:
+                    art_module.estimate_shape = current
+            return run
+
+        fns['articulate(shape="estimate")'] = articulate_with(estimate_shape)
+        if old is not None:
+            fns[f'articulate(shape="estimate"), {rev}'] = articulate_with(old.estimate_shape)
+        for name, (wall, cpu) in _interleaved(fns, min_time).items():
+            print(f"| {B} | {name} | {wall * 1000:.2f} | {cpu * 1000:.2f} | {B / wall:,.0f} |", flush=True)
+    load = os.getloadavg()
+    print(f"\n(load average at the end {load[0]:.1f} / {load[1]:.1f})")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=200)
@@ -47,9 +145,20 @@ def main() -> None:
     ap.add_argument("--levels", nargs="+", default=["gt", "medium"])
     ap.add_argument("--refine", action="store_true")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--speed", action="store_true", help="time the estimate instead (see the docstring)")
+    ap.add_argument("--baseline-rev", default=None, help="with --speed: also time shape_estimation.py of this git revision")
+    ap.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 4096])
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    ap.add_argument("--min-time", type=float, default=10.0, help="with --speed: seconds per batch size")
+    ap.add_argument("--device", default="cpu")
     args = ap.parse_args()
-    body = load_body("anny", dtype=torch.float32)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     print(machine())
+    if args.speed:
+        speed(args.batch_sizes, args.baseline_rev, args.min_time, args.device)
+        return
+    body = load_body("anny", dtype=torch.float32)
     print(f"{args.frames} frames per set, seed {args.seed}; MPVE / PA-MPJPE mm")
     print("| set | noise | shape | shape error mm | articulation | refined | estimate s |")
     print("|---|---|---|---|---|---|---|")

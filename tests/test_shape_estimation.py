@@ -6,7 +6,7 @@ import torch
 from kama.articulate import articulate
 from kama import shape_estimation
 from kama.errors import InputError
-from kama.shape_estimation import estimate_shape, segment_pairs
+from kama.shape_estimation import estimate_shape, segment_lengths, segment_pairs
 from kama.synth import random_pose, random_shape
 
 
@@ -88,24 +88,112 @@ def test_articulate_with_the_estimated_shape(anny64, bodies):
         articulate(kp, body=anny64, shape="tall")
 
 
-def test_rest_keypoint_model_is_the_forward_pass_with_the_alignment_held(anny64, tmp_path):
-    """The affine zero-pose model the shape search probes equals the body's own forward pass at
-    the held alignment (anny) and everywhere (an SMPL-H file: no alignments), in float64."""
+@pytest.fixture(scope="module")
+def smplh64(tmp_path_factory):
     import kama
     import smpl_synthetic as synth
 
-    synth.write_npz(tmp_path / "h.npz", synth.make_humanoid_arrays("smplh", seed=2))
-    smplh = kama.load_body("smplh", path=tmp_path / "h.npz", dtype=torch.float64)
-    for body in (anny64, smplh):
+    path = tmp_path_factory.mktemp("smplh") / "h.npz"
+    synth.write_npz(path, synth.make_humanoid_arrays("smplh", seed=2))
+    return kama.load_body("smplh", path=path, dtype=torch.float64)
+
+
+def test_rest_keypoint_model_is_the_forward_pass_with_the_alignment_held(anny64, smplh64):
+    """The affine zero-pose model the shape search probes equals the body's own forward pass at
+    the held alignment (anny) and everywhere (an SMPL-H file: no alignments), in float64, for
+    the keypoints and for differences of keypoint pairs."""
+    pairs = segment_pairs("kama26")
+    for body in (anny64, smplh64):
         g = torch.Generator().manual_seed(5)
         shape = random_shape(body, 6, g).to(torch.float64)
         held = body.shape_prior()[0]
-        K0, D = body.rest_keypoint_model("kama26", held)
-        model = K0 + torch.einsum("bc,ckd->bkd", body.blend_coefficients(shape), D)
         A = body.shape_state(held[None])[2]
         forward = body.forward(shape=shape, vertices=False, keypoint_set="kama26",
                                alignment=None if A is None else A.expand(6, -1, -1, -1)).keypoints
-        assert (model - forward).norm(dim=-1).max() < 1e-9
+        coeffs = body.blend_coefficients(shape)
+        K0, D = body.rest_keypoint_model("kama26", held)
+        assert (K0 + torch.einsum("bc,ckd->bkd", coeffs, D) - forward).norm(dim=-1).max() < 1e-9
+        d0, Dd = body.rest_keypoint_model("kama26", held, pairs=pairs)
+        seg = forward[:, pairs[:, 0]] - forward[:, pairs[:, 1]]
+        assert (d0 + torch.einsum("bc,ckd->bkd", coeffs, Dd) - seg).norm(dim=-1).max() < 1e-9
         if A is not None:  # the shapes' own alignments do move the keypoints: the model holds them
             own = body.forward(shape=shape, vertices=False, keypoint_set="kama26").keypoints
             assert (own - forward).norm(dim=-1).max() > 1e-4
+
+
+def test_rest_keypoint_terms_take_any_alignment(anny64):
+    """The per-bone terms, each turned by its bone's alignment and summed per row, are the zero-pose
+    forward pass with those alignments: the shapes' own and random rotations, for a vertex
+    regressor set, the body's own joints and keypoint pairs (whose shared chain terms cancel)."""
+    import roma
+
+    g = torch.Generator().manual_seed(6)
+    shape = random_shape(anny64, 5, g).to(torch.float64)
+    own = anny64.shape_state(shape)[2]
+    rand = roma.random_rotmat((5, anny64.num_joints), dtype=torch.float64)
+    pairs = segment_pairs("kama26")
+    for A in (own, rand):
+        for keypoint_set, pair in (("kama26", None), ("anny_joints", None), ("kama26", pairs)):
+            bone, row, T0, T = anny64.rest_keypoint_model(keypoint_set, pairs=pair, per_bone=True)
+            turn = torch.cat([A, torch.eye(3, dtype=A.dtype).expand(5, 1, 3, 3)], 1)[:, bone]
+            rest = T0 + torch.einsum("bc,cnd->bnd", anny64.blend_coefficients(shape), T)
+            rows = torch.zeros(5, int(row.max()) + 1, 3, dtype=A.dtype).index_add(1, row, (turn @ rest[..., None])[..., 0])
+            kp = anny64.forward(shape=shape, vertices=False, keypoint_set=keypoint_set, alignment=A).keypoints
+            if pair is not None:
+                kp = kp[:, pair[:, 0]] - kp[:, pair[:, 1]]
+                assert len(bone) < 21 * anny64.num_joints // 4  # most chain terms cancel
+            assert rows.shape == kp.shape and (rows - kp).norm(dim=-1).max() < 1e-10
+
+
+def reference_estimate(body, lengths, w, iterations=3):
+    """The Gauss-Newton search of the module docstring with every length from a forward pass:
+    the prior mean's bone alignments held until the last iteration, then each shape's own."""
+    pairs = segment_pairs("kama26")
+    mu, sigma = body.shape_prior()
+    B, S = lengths.shape[0], mu.numel()
+    s = mu.expand(B, S).clone()
+    held = body.shape_state(mu[None])[2]
+    for it in range(iterations):
+        A = held.expand(B, -1, -1, -1) if it < iterations - 1 else body.shape_state(s)[2]
+
+        def rest_lengths(x):
+            return segment_lengths(body.forward(shape=x, vertices=False, alignment=A).keypoints, pairs)
+
+        step = torch.where(s + 1e-4 > body.shape_bounds[:, 1], -1e-4, 1e-4)
+        L0 = rest_lengths(s)
+        J = torch.stack([(rest_lengths(s + step[:, i:i + 1] * torch.eye(S, dtype=s.dtype)[i]) - L0) / step[:, i:i + 1]
+                         for i in range(S)], -1) / shape_estimation.LENGTH_SIGMA_M
+        r = (L0 - lengths) / shape_estimation.LENGTH_SIGMA_M
+        k = shape_estimation.HUBER_M / shape_estimation.LENGTH_SIGMA_M
+        wr = w * torch.where(r.abs() > k, k / r.abs(), torch.ones_like(r))
+        H = J.transpose(1, 2) @ (wr[..., None] * J) + torch.diag(sigma**-2)
+        g = J.transpose(1, 2) @ (wr * r)[..., None] + ((s - mu) / sigma**2)[..., None]
+        s = (s - torch.linalg.solve(H, g)[..., 0]).clamp(0.0, 1.0)
+    return s
+
+
+@pytest.mark.parametrize("chunked", [False, True])
+def test_estimate_is_the_forward_pass_search(anny64, bodies, monkeypatch, chunked):
+    """The shape search through the segment model gives the estimates of the same search run on
+    forward passes (float64), per frame with noisy keypoints (Huber weights active), a missing
+    keypoint and a body too large for the shape space (its estimate reaches an upper bound, where
+    the probes step inwards); in one block and with coefficients, alignments and lengths in
+    chunks; a frame alone gets the estimate it gets among others."""
+    shape, pose, kp = bodies
+    kp = kp * torch.tensor([1.3] + [1.0] * 7, dtype=kp.dtype)[:, None, None]
+    kp = kp + 0.01 * torch.randn(kp.shape, generator=torch.Generator().manual_seed(7), dtype=kp.dtype)
+    conf = torch.ones(kp.shape[:2], dtype=kp.dtype)
+    conf[2, 7] = 0.0
+    if chunked:
+        for name, size in (("CHUNK_FRAMES", 3), ("CHUNK_ROWS", 10), ("ALIGNMENT_ROWS", 3)):
+            monkeypatch.setattr(shape_estimation, name, size)
+    est = estimate_shape(kp, conf, body=anny64)
+    pairs = segment_pairs("kama26")
+    w = torch.minimum(conf[:, pairs[:, 0]], conf[:, pairs[:, 1]])
+    ref = reference_estimate(anny64, segment_lengths(kp, pairs), w)
+    assert (est - ref).abs().max() < 1e-8
+    assert (est - anny64.shape_prior()[0]).abs().max() > 0.1 and (est == 1.0).any()
+    rest = anny64.forward(shape=est, vertices=False).keypoints
+    assert (rest - anny64.forward(shape=ref, vertices=False).keypoints).norm(dim=-1).max() < 1e-9
+    one = estimate_shape(kp[3], conf[3], body=anny64)
+    assert (one - est[3]).abs().max() < 1e-10

@@ -23,6 +23,7 @@ scale comes out near 1 when the estimated shape is right.
 
 from __future__ import annotations
 
+import weakref
 from typing import Sequence
 
 import torch
@@ -153,67 +154,139 @@ def estimate_shape(
     return _solve(body, keypoint_set, pairs, lengths, w, iterations, prior_scale)
 
 
-#: rows (shapes) per body call of the estimate: the call's dense (rows, K, J, 3) keypoint moments
-#: fit the caches (measured on anny: 1024 rows 2x faster per row than 28,672; 256 about as 1024)
-CHUNK_ROWS = 512
+#: shapes per blend-coefficient call, per bone-alignment call, and frames per block of the
+#: own-alignment lengths: their intermediates then stay in the caches (measured on anny,
+#: float32, one thread: 2048 rows 1.2x faster per row than 28,672, 256 alignments 1.5x faster
+#: per frame than 4096, 64 frames 2x faster per frame than 1024)
+CHUNK_ROWS = 2048
+ALIGNMENT_ROWS = 256
+CHUNK_FRAMES = 64
 
 
-def _rest_lengths(body, keypoint_set, pairs, shapes, alignment) -> torch.Tensor:
-    """(N, P) segment lengths of the zero-pose bodies of (N, S) shapes, with the bone alignments
-    (N, J, 3, 3) (None: each shape's own), CHUNK_ROWS shapes per body call."""
-    out = []
-    for i in range(0, shapes.shape[0], CHUNK_ROWS):
-        A = None if alignment is None else alignment[i:i + CHUNK_ROWS]
-        kp = body.forward(shape=shapes[i:i + CHUNK_ROWS], vertices=False, keypoint_set=keypoint_set, alignment=A).keypoints
-        out.append(segment_lengths(kp, pairs))
-    return out[0] if len(out) == 1 else torch.cat(out)
+def _coefficients(body, shapes: torch.Tensor) -> torch.Tensor:
+    """(N, S) shapes -> (N, C) blend coefficients, CHUNK_ROWS shapes per call."""
+    if shapes.shape[0] <= CHUNK_ROWS:
+        return body.blend_coefficients(shapes)
+    return torch.cat([body.blend_coefficients(shapes[i:i + CHUNK_ROWS]) for i in range(0, shapes.shape[0], CHUNK_ROWS)])
+
+
+def _alignment(body, coeffs: torch.Tensor) -> torch.Tensor:
+    """(B, C) -> (B, J, 3, 3) bone alignments, ALIGNMENT_ROWS shapes per call."""
+    if coeffs.shape[0] <= ALIGNMENT_ROWS:
+        return body.bone_alignment(coeffs)
+    return torch.cat([body.bone_alignment(coeffs[i:i + ALIGNMENT_ROWS]) for i in range(0, coeffs.shape[0], ALIGNMENT_ROWS)])
+
+
+class _SegmentModel:
+    """The rest body's segment vectors (differences of the pairs' zero-pose keypoints) as
+    functions of the blend coefficients (SkinnedBody.rest_keypoint_model with `pairs`): with
+    the alignments held at the prior mean's, one affine map; with each frame's own, a sum of
+    per-bone terms A_b (T0 + c T)."""
+
+    def __init__(self, body, keypoint_set, pairs, mu):
+        self.P = pairs.shape[0]
+        d0, D = body.rest_keypoint_model(keypoint_set, mu, pairs=pairs)
+        self.d0, self.D = d0.reshape(1, -1), D.flatten(1)  # (1, P 3), (C, P 3)
+        self.first = {}  # the first iteration's lengths: every frame starts at the prior mean
+        if body.aligns_bones:
+            bone, row, T0, T = body.rest_keypoint_model(keypoint_set, pairs=pairs, per_bone=True)
+            N = bone.numel()
+            # each term's rest vector as columns (y, n), the constant first: (1 + C, 3 N)
+            self.terms = torch.cat([T0[None], T]).transpose(1, 2).reshape(T.shape[0] + 1, 3 * N)
+            # where each term's bone alignment entry (x, y) sits in a frame's (bone, x, y)
+            x, y = torch.arange(3, device=T.device)[:, None, None], torch.arange(3, device=T.device)[:, None]
+            self.gather = (bone * 9 + x * 3 + y).reshape(-1)
+            self.to_segment = torch.zeros(N, self.P, dtype=T.dtype, device=T.device)
+            self.to_segment[torch.arange(N, device=T.device), row] = 1.0
+
+    def held_lengths(self, coeffs: torch.Tensor) -> torch.Tensor:
+        """(N, C) -> (N, P) segment lengths with the prior mean's alignments."""
+        return torch.addmm(self.d0, coeffs, self.D).view(-1, self.P, 3).norm(dim=-1)
+
+    def own_lengths(self, A: torch.Tensor, coeffs: torch.Tensor) -> torch.Tensor:
+        """Alignments A (B, J, 3, 3) and coefficients (B, R, C) of R bodies per frame, all with
+        the frame's alignments -> (B, R, P) segment lengths: each term's rest vector turned by
+        its bone's alignment, summed per segment (CHUNK_FRAMES frames at a time; every step is
+        per frame, so a frame's lengths do not depend on the frames beside it)."""
+        B, R, _ = coeffs.shape
+        rows = torch.cat([coeffs.new_ones(B, R, 1), coeffs], -1)  # (B, R, 1 + C)
+        eye = torch.eye(3, dtype=A.dtype, device=A.device).expand(B, 1, 3, 3)
+        A = torch.cat([A, eye], 1).reshape(B, -1)  # (B, bone x y), bone J: unturned
+        out = []
+        for i in range(0, B, CHUNK_FRAMES):
+            Ag = A[i:i + CHUNK_FRAMES].index_select(1, self.gather)
+            b = Ag.shape[0]
+            Ag = Ag.view(b, 1, 3, 3, -1)  # (b, 1, x, y, N)
+            q = (rows[i:i + CHUNK_FRAMES] @ self.terms).view(b, R, 1, 3, -1)  # (b, R, 1, y, N)
+            turned = Ag[:, :, :, 0] * q[:, :, :, 0]
+            turned = turned.addcmul(Ag[:, :, :, 1], q[:, :, :, 1]).addcmul(Ag[:, :, :, 2], q[:, :, :, 2])
+            d = turned @ self.to_segment  # (b, R, x, P)
+            out.append((d[:, :, 0].square() + d[:, :, 1].square() + d[:, :, 2].square()).sqrt())
+        return out[0] if len(out) == 1 else torch.cat(out)
+
+
+#: body -> {(keypoint set, pairs, dtype, device): _SegmentModel}; weak, so a body's models go with it
+_MODELS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _segment_model(body, keypoint_set, pairs, mu) -> _SegmentModel:
+    models = _MODELS.setdefault(body, {})
+    key = (keypoint_set, tuple(map(tuple, pairs.tolist())), body.dtype, str(body.device))
+    if key not in models:
+        models[key] = _SegmentModel(body, keypoint_set, pairs, mu)
+    return models[key]
+
+
+def _probe_lengths(body, model, s, step, own) -> torch.Tensor:
+    """(S + 1, n, P) segment lengths of the shapes s (n, S) and of each one stepped along each
+    axis, with the prior mean's alignments or (own) each shape's."""
+    n, S = s.shape
+    probe = (s[None] + step.T[..., None] * torch.eye(S, dtype=s.dtype, device=s.device)[:, None]).reshape(-1, S)
+    coeffs = _coefficients(body, torch.cat([s, probe]))  # ((S + 1) n, C)
+    if not own:
+        return model.held_lengths(coeffs).view(S + 1, n, -1)
+    A = _alignment(body, coeffs[:n])
+    return model.own_lengths(A, coeffs.view(S + 1, n, -1).transpose(0, 1)).transpose(0, 1)
 
 
 def _solve(body, keypoint_set, pairs, target, w, iterations, prior_scale) -> torch.Tensor:
     B, P = target.shape
     mu, sigma = body.shape_prior()
     mu, sigma = mu.to(target), (sigma * prior_scale).to(target)
-    S = mu.numel()
-    s = mu.expand(B, S).clone()
-    bounds = body.shape_bounds
-    eye = torch.eye(S, dtype=target.dtype, device=target.device)[:, None]  # (S, 1, S): one probe per parameter
+    inv_var = 1.0 / sigma**2
+    prior = torch.diag_embed(inv_var)
+    upper = lower = None
+    if body.shape_bounds is not None:
+        lower, upper = body.shape_bounds.to(target).unbind(1)
     h = 1e-4 if target.dtype == torch.float64 else 1e-2
-    # the zero-pose keypoints are affine in the blend coefficients with the bone alignments held
-    # (SkinnedBody.rest_keypoint_model): every probe is one small product, not a forward pass
-    K0, D = body.rest_keypoint_model(keypoint_set, mu)
-    K0, D = K0.to(target), D.to(target)
-
-    def lengths(shape):
-        kp = K0 + torch.einsum("bc,ckd->bkd", body.blend_coefficients(shape), D)
-        return segment_lengths(kp, pairs)
-
+    huber_r = HUBER_M / LENGTH_SIGMA_M  # the Huber threshold in units of the lengths' spread
+    # the zero-pose segment vectors are affine in the blend coefficients with the bone alignments
+    # held: every probe is a few small products, not a forward pass
+    model = _segment_model(body, keypoint_set, pairs.to(body.device), mu)
+    s = mu[None]  # (1, S): every frame starts at the prior mean, so the first iteration is shared
     for it in range(iterations):
-        step = torch.full_like(s, h)
-        if bounds is not None:  # step inwards at an upper bound (the shape space ends there)
-            step = torch.where(s + h > bounds[:, 1].to(s), -step, step)
-        # anny's per-shape bone alignments move the lengths by millimetres only: the prior mean's
-        # (the affine model, exact for them) until the last iteration, then the estimate's own
-        # (one alignment solve per frame), held fixed for the Jacobian's probes
-        probe = (s[None] + step.T[..., None] * eye).reshape(-1, S)  # (S B, S)
-        if body.aligns_bones and it == iterations - 1:
-            _, _, A = body.shape_state(s)
-            # the estimate and its probes in one pass of row chunks (rows are independent): a
-            # call's fixed cost dominates small batches, its (rows, K, J, 3) moments large ones
-            L0, L = _rest_lengths(body, keypoint_set, pairs, torch.cat([s, probe]), A.repeat(S + 1, 1, 1, 1)).split([B, S * B])
-            L = L.reshape(S, B, P)
+        # anny's per-shape bone alignments move the lengths by millimetres only: the prior
+        # mean's until the last iteration, then the estimate's own (one alignment solve per
+        # frame), held fixed for the Jacobian's probes
+        own = body.aligns_bones and it == iterations - 1
+        if it > 0 or own not in model.first:
+            step = torch.full_like(s, h)
+            if upper is not None:  # step inwards at an upper bound (the shape space ends there)
+                step = torch.where(s + h > upper, -step, step)
+            lengths = _probe_lengths(body, model, s, step, own)
+            if it == 0:
+                model.first[own] = step, lengths
         else:
-            L0, L = lengths(s), lengths(probe).reshape(S, B, P)
-        J = ((L - L0[None]) / step.T[..., None]).permute(1, 2, 0)  # (B, P, S)
+            step, lengths = model.first[own]
+        L0, L = lengths[0], lengths[1:]
+        J = ((L - L0[None]) / (step.T[..., None] * LENGTH_SIGMA_M)).permute(1, 2, 0)  # (n, P, S)
         r = (L0 - target) / LENGTH_SIGMA_M  # (B, P), in units of the lengths' spread
-        J = J / LENGTH_SIGMA_M
-        huber = torch.where(r.abs() > HUBER_M / LENGTH_SIGMA_M, HUBER_M / LENGTH_SIGMA_M / r.abs().clamp_min(1e-12),
-                            torch.ones_like(r))
-        wr = w * huber
-        A = J.transpose(1, 2) @ (wr[..., None] * J) + torch.diag_embed(1.0 / sigma**2).expand(B, S, S)
-        g = J.transpose(1, 2) @ (wr * r)[..., None] + ((s - mu) / sigma**2)[..., None]
+        wr = w * (huber_r / r.abs().clamp_min(1e-12)).clamp(max=1.0)
+        A = J.transpose(1, 2) @ (wr[..., None] * J) + prior
+        g = J.transpose(1, 2) @ (wr * r)[..., None] + ((s - mu) * inv_var)[..., None]
         s = s - torch.linalg.solve(A, g)[..., 0]
-        if bounds is not None:
-            s = torch.maximum(torch.minimum(s, bounds[:, 1].to(s)), bounds[:, 0].to(s))
+        if upper is not None:
+            s = torch.maximum(torch.minimum(s, upper), lower)
     return s
 
 

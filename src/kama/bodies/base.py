@@ -587,39 +587,100 @@ class SkinnedBody(torch.nn.Module):
         offsets[:, 0] = h[:, 0]
         return GA, torch.einsum("ij,bjd->bid", self._ancestors, offsets)
 
-    def rest_keypoint_model(self, keypoint_set: str = "kama26", shape: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """The zero-pose keypoints as an affine function of the blend coefficients, with the bone
-        alignments held at those of `shape` ((S,) or (1, S); None: the mean shape):
-        keypoints(c) = K0 + sum_i c_i D_i, K0 (K, 3), D (C, K, 3).
+    def rest_keypoint_model(self, keypoint_set: str = "kama26", shape: torch.Tensor | None = None,
+                            pairs: torch.Tensor | None = None, per_bone: bool = False) -> tuple[torch.Tensor, ...]:
+        """The zero-pose keypoints as an affine function of the blend coefficients c.
 
-        Exact for a held alignment (rest joints, skin moments and hence keypoints are affine in c
-        at zero pose); a shape's own alignment differs from the held one by a few degrees per
-        bone. Lets a search over shapes (kama.shape_estimation) evaluate thousands of candidate
-        bodies with one small product each instead of a forward pass. Cached per keypoint set,
-        held shape, dtype and device.
+        At zero pose the rest joints, the skin moments and hence the keypoints are affine in c
+        once the bone alignments A are held: keypoint_k = sum over its terms n of
+        A_(bone n) (T0_n + sum_i c_i T_in), each term the part of the keypoint that one bone's
+        alignment turns (its skin moments, and its children's offsets weighted by the keypoint's
+        share of them). Lets a search over shapes (kama.shape_estimation) evaluate thousands of
+        candidate bodies with a few small products each instead of a forward pass.
+
+        Args:
+            shape: (S,) or (1, S) shape whose alignments are held (None: the mean shape).
+            pairs: (P, 2) keypoint index pairs: model the differences keypoint_a - keypoint_b
+                (P rows) instead of the K keypoints; their terms on one bone merge, and the
+                ones that cancel (the chain above both keypoints) drop out.
+            per_bone: return the terms themselves, for any alignments, instead of the model at
+                the held ones (`shape` is then unused).
+        Returns:
+            per_bone False: K0 (R, 3) and D (C, R, 3) with rows(c) = K0 + sum_i c_i D_i, exact
+            for the held alignments (a shape's own differ from them by a few degrees per bone).
+            per_bone True: bone (N,) (num_joints for a term no alignment turns: the root's own
+            offset, and its children's where `root_offsets_unaligned`), row (N,) sorted, T0
+            (N, 3) and T (C, N, 3). R is K, or P with `pairs`. Cached per keypoint set, pairs,
+            held shape, dtype and device.
         """
-        held = self.mean_shape(1) if shape is None else shape.reshape(1, -1).to(self.dtype)
         cache = self.__dict__.setdefault("_rest_model_cache", {})
-        key = (keypoint_set, tuple(held.flatten().tolist()), self.dtype, str(self.device))
+        pair_key = None if pairs is None else tuple(map(tuple, pairs.tolist()))
+        if per_bone:
+            key = ("terms", keypoint_set, pair_key, self.dtype, str(self.device))
+            if key not in cache:
+                terms = self._rest_keypoint_terms(keypoint_set, pairs)
+                cache[key] = terms[:2] + tuple(t.to(self.dtype) for t in terms[2:])
+            return cache[key]
+        held = self.mean_shape(1) if shape is None else shape.reshape(1, -1).to(self.dtype)
+        key = (keypoint_set, pair_key, tuple(held.flatten().tolist()), self.dtype, str(self.device))
         if key not in cache:
-            self._check_set(keypoint_set)
-            C, J = self.shape_dirs.shape[0], self.num_joints
+            bone, row, T0, T = self._rest_keypoint_terms(keypoint_set, pairs)
             with torch.no_grad():
                 A = self.shape_state(held.to(self.device))[2]
-                coeffs = torch.cat([torch.zeros(1, C, dtype=self.dtype, device=self.device),
-                                    torch.eye(C, dtype=self.dtype, device=self.device)])
-                h = self.template_joints + torch.einsum("bc,cjd->bjd", coeffs, self.joint_dirs)
-                A = None if A is None else A.expand(C + 1, -1, -1, -1)
-                G = torch.eye(3, dtype=self.dtype, device=self.device).expand(C + 1, J, 3, 3)
-                GA, joints = self._posed_joints(G, A, h)
-                if keypoint_set in self._joint_sets:
-                    kp = joints[:, self._joint_sets[keypoint_set]]
-                else:
-                    kp = self._fast_keypoints(keypoint_set, coeffs, GA, joints, h, None)
+            J = self.num_joints
+            R = len(get_keypoint_set(keypoint_set).names) if pairs is None else pairs.shape[0]
+            turn = torch.eye(3, dtype=T.dtype, device=T.device).expand(J + 1, 3, 3)
+            if A is not None:
+                turn = torch.cat([A[0].to(T.dtype), turn[:1]])
+            turn = turn[bone]  # (N, 3, 3)
+            K0 = T0.new_zeros(R, 3).index_add(0, row, (turn @ T0[..., None])[..., 0])
+            D = T.new_zeros(T.shape[0], R, 3).index_add(1, row, torch.einsum("nxy,cny->cnx", turn, T))
             if len(cache) > 16:
                 cache.clear()
-            cache[key] = (kp[0], kp[1:] - kp[:1])
+            cache[key] = (K0.to(self.dtype), D.to(self.dtype))
         return cache[key]
+
+    def _rest_keypoint_terms(self, keypoint_set: str, pairs: torch.Tensor | None):
+        """`rest_keypoint_model`'s per-bone terms in float64: bone (N,), row (N,), T0 (N, 3),
+        T (C, N, 3), from the forward model at zero pose (G = I): keypoint_k = sum_c a_kc p_c +
+        A_c m_kc with p_c = h_0 + sum over c's chain of A_par(j) (h_j - h_par(j)), so with
+        alpha = a @ ancestors each bone b carries m_kb + sum over its children j of
+        alpha_kj (h_j - h_b), and h, n (hence m) are affine in the coefficients."""
+        self._check_set(keypoint_set)
+        J, K = self.num_joints, len(get_keypoint_set(keypoint_set).names)
+        f64 = dict(dtype=torch.float64, device=self.device)
+        a = torch.zeros(K, J, **f64)
+        # h (rest joints) and n (skin moments) with the constant first: (1 + C, ...)
+        h = torch.cat([self.template_joints[None], self.joint_dirs]).double()
+        if keypoint_set in self._joint_sets:  # keypoint k is joint idx[k]: a one-hot, no skin
+            a[torch.arange(K, device=self.device), self._joint_sets[keypoint_set]] = 1.0
+            mom = None
+        else:
+            mom = self._moments[keypoint_set]
+            a[mom["k"], mom["c"]] = mom["a"].double()
+        alpha = a @ self._ancestors.double()  # (K, J): each keypoint's share of each bone's offset
+        terms = h.new_zeros(h.shape[0], K, J + 1, 3)  # slot J: the unturned terms
+        child = torch.arange(1, J, device=self.device)
+        parent = self._parent_index[1:]
+        slot = torch.where(parent == 0, J, parent) if self.root_offsets_unaligned else parent
+        offsets = alpha[None, :, 1:, None] * (h[:, child] - h[:, parent])[:, None]  # (1 + C, K, J - 1, 3)
+        terms.index_add_(2, slot, offsets)
+        terms[:, :, J] += alpha[None, :, 0, None] * h[:, None, 0]
+        if mom is not None:
+            k, c = mom["k"], mom["c"]
+            n = torch.cat([mom["n0"][None], mom["nS"]]).double()
+            m = n - mom["a"].double()[None, :, None] * h[:, c]  # m_kc = n_kc - a_kc h_c
+            terms.view(h.shape[0], K * (J + 1), 3).index_add_(1, k * (J + 1) + c, m)
+        if pairs is not None:
+            pairs = pairs.to(self.device)
+            terms = terms[:, pairs[:, 0]] - terms[:, pairs[:, 1]]
+        # rounding leaves the cancelled chain terms at the precision of the body's data (1e-16
+        # relative in float64, 1e-7 in float32): drop them
+        size = terms.abs().amax((0, 3))
+        tol = 1e-13 if self.dtype == torch.float64 else torch.finfo(self.dtype).eps
+        row, bone = torch.nonzero(size > tol * float(size.max()), as_tuple=True)
+        picked = terms[:, row, bone]  # (1 + C, N, 3)
+        return bone, row, picked[0], picked[1:]
 
     def _fast_keypoints(self, keypoint_set, coeffs, GA, joints, h, pose_feat, mean_shape=False, shared_shape=False):
         """keypoint_k = sum_c a_kc p_c + G_c A_c m_kc with m_kc = n_kc - a_kc h_c.
