@@ -135,13 +135,14 @@ def estimate_shape(
         raise InputError(f"keypoint set {keypoint_set!r} has {K} keypoints, got {x.shape[1]}")
     c = torch.ones(x.shape[:2], dtype=x.dtype, device=x.device) if confidence is None else \
         torch.as_tensor(confidence, dtype=x.dtype, device=x.device).reshape(x.shape[:2])
-    if torch.isnan(c).any() or (c < 0).any() or (c > 1).any():
+    if not bool(((c >= 0) & (c <= 1)).all()):  # NaN fails both
         raise InputError("confidence must be in [0, 1] without NaN")
     if not isinstance(iterations, int) or iterations < 1:
         raise InputError(f"iterations must be a positive integer, got {iterations!r}")
     if not prior_scale > 0:
         raise InputError(f"prior_scale must be > 0, got {prior_scale!r}")
-    pairs = segment_pairs(keypoint_set).to(x.device)
+    model = _segment_model(body, keypoint_set)
+    pairs = model.pairs
     missing = torch.isnan(x).any(-1) | (c <= 0)
     c = torch.where(missing, torch.zeros_like(c), c)
     lengths = segment_lengths(torch.nan_to_num(x), pairs)  # (B, P)
@@ -151,7 +152,7 @@ def estimate_shape(
         med = _weighted_median(lengths, w)
         w = torch.where(torch.isnan(med), 0.0, w.mean(0))[None]
         lengths = torch.nan_to_num(med)[None]
-    return _solve(body, keypoint_set, pairs, lengths, w, iterations, prior_scale)
+    return _solve(body, model, lengths, w, iterations, prior_scale)
 
 
 #: shapes per blend-coefficient call, per bone-alignment call, and frames per block of the
@@ -183,8 +184,13 @@ class _SegmentModel:
     the alignments held at the prior mean's, one affine map; with each frame's own, a sum of
     per-bone terms A_b (T0 + c T)."""
 
-    def __init__(self, body, keypoint_set, pairs, mu):
+    def __init__(self, body, keypoint_set):
+        self.pairs = pairs = segment_pairs(keypoint_set).to(body.device)
         self.P = pairs.shape[0]
+        mu, self.sigma = body.shape_prior()  # (S,), (S,)
+        self.mu, self.eye = mu, torch.eye(mu.numel(), dtype=mu.dtype, device=mu.device)
+        bounds = body.shape_bounds
+        self.lower, self.upper = (None, None) if bounds is None else bounds.to(mu).unbind(1)
         d0, D = body.rest_keypoint_model(keypoint_set, mu, pairs=pairs)
         self.d0, self.D = d0.reshape(1, -1), D.flatten(1)  # (1, P 3), (C, P 3)
         self.first = {}  # the first iteration's lengths: every frame starts at the prior mean
@@ -225,15 +231,17 @@ class _SegmentModel:
         return out[0] if len(out) == 1 else torch.cat(out)
 
 
-#: body -> {(keypoint set, pairs, dtype, device): _SegmentModel}; weak, so a body's models go with it
+#: body -> {(keypoint set, dtype, device): _SegmentModel}; weak, so a body's models go with it
 _MODELS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
-def _segment_model(body, keypoint_set, pairs, mu) -> _SegmentModel:
+def _segment_model(body, keypoint_set) -> _SegmentModel:
+    """The body's segment model for SEGMENTS of the keypoint set, built once per body, dtype
+    and device."""
     models = _MODELS.setdefault(body, {})
-    key = (keypoint_set, tuple(map(tuple, pairs.tolist())), body.dtype, str(body.device))
+    key = (keypoint_set, body.dtype, str(body.device))
     if key not in models:
-        models[key] = _SegmentModel(body, keypoint_set, pairs, mu)
+        models[key] = _SegmentModel(body, keypoint_set)
     return models[key]
 
 
@@ -241,7 +249,7 @@ def _probe_lengths(body, model, s, step, own) -> torch.Tensor:
     """(S + 1, n, P) segment lengths of the shapes s (n, S) and of each one stepped along each
     axis, with the prior mean's alignments or (own) each shape's."""
     n, S = s.shape
-    probe = (s[None] + step.T[..., None] * torch.eye(S, dtype=s.dtype, device=s.device)[:, None]).reshape(-1, S)
+    probe = (s[None] + step.T[..., None] * model.eye[:, None]).reshape(-1, S)
     coeffs = _coefficients(body, torch.cat([s, probe]))  # ((S + 1) n, C)
     if not own:
         return model.held_lengths(coeffs).view(S + 1, n, -1)
@@ -249,20 +257,12 @@ def _probe_lengths(body, model, s, step, own) -> torch.Tensor:
     return model.own_lengths(A, coeffs.view(S + 1, n, -1).transpose(0, 1)).transpose(0, 1)
 
 
-def _solve(body, keypoint_set, pairs, target, w, iterations, prior_scale) -> torch.Tensor:
-    B, P = target.shape
-    mu, sigma = body.shape_prior()
-    mu, sigma = mu.to(target), (sigma * prior_scale).to(target)
+def _solve(body, model, target, w, iterations, prior_scale) -> torch.Tensor:
+    mu, sigma, upper, lower = model.mu, model.sigma * prior_scale, model.upper, model.lower
     inv_var = 1.0 / sigma**2
     prior = torch.diag_embed(inv_var)
-    upper = lower = None
-    if body.shape_bounds is not None:
-        lower, upper = body.shape_bounds.to(target).unbind(1)
     h = 1e-4 if target.dtype == torch.float64 else 1e-2
     huber_r = HUBER_M / LENGTH_SIGMA_M  # the Huber threshold in units of the lengths' spread
-    # the zero-pose segment vectors are affine in the blend coefficients with the bone alignments
-    # held: every probe is a few small products, not a forward pass
-    model = _segment_model(body, keypoint_set, pairs.to(body.device), mu)
     s = mu[None]  # (1, S): every frame starts at the prior mean, so the first iteration is shared
     for it in range(iterations):
         # anny's per-shape bone alignments move the lengths by millimetres only: the prior
