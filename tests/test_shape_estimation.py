@@ -153,13 +153,14 @@ def reference_estimate(body, lengths, w, iterations=3):
     B, S = lengths.shape[0], mu.numel()
     s = mu.expand(B, S).clone()
     held = body.shape_state(mu[None])[2]
+    bounds = body.shape_bounds
     for it in range(iterations):
-        A = held.expand(B, -1, -1, -1) if it < iterations - 1 else body.shape_state(s)[2]
+        A = body.shape_state(s)[2] if it == iterations - 1 or held is None else held.expand(B, -1, -1, -1)
 
         def rest_lengths(x):
             return segment_lengths(body.forward(shape=x, vertices=False, alignment=A).keypoints, pairs)
 
-        step = torch.where(s + 1e-4 > body.shape_bounds[:, 1], -1e-4, 1e-4)
+        step = torch.full_like(s, 1e-4) if bounds is None else torch.where(s + 1e-4 > bounds[:, 1], -1e-4, 1e-4)
         L0 = rest_lengths(s)
         J = torch.stack([(rest_lengths(s + step[:, i:i + 1] * torch.eye(S, dtype=s.dtype)[i]) - L0) / step[:, i:i + 1]
                          for i in range(S)], -1) / shape_estimation.LENGTH_SIGMA_M
@@ -168,7 +169,9 @@ def reference_estimate(body, lengths, w, iterations=3):
         wr = w * torch.where(r.abs() > k, k / r.abs(), torch.ones_like(r))
         H = J.transpose(1, 2) @ (wr[..., None] * J) + torch.diag(sigma**-2)
         g = J.transpose(1, 2) @ (wr * r)[..., None] + ((s - mu) / sigma**2)[..., None]
-        s = (s - torch.linalg.solve(H, g)[..., 0]).clamp(0.0, 1.0)
+        s = s - torch.linalg.solve(H, g)[..., 0]
+        if bounds is not None:
+            s = torch.maximum(torch.minimum(s, bounds[:, 1]), bounds[:, 0])
     return s
 
 
@@ -197,3 +200,17 @@ def test_estimate_is_the_forward_pass_search(anny64, bodies, monkeypatch, chunke
     assert (rest - anny64.forward(shape=ref, vertices=False).keypoints).norm(dim=-1).max() < 1e-9
     one = estimate_shape(kp[3], conf[3], body=anny64)
     assert (one - est[3]).abs().max() < 1e-10
+
+
+def test_estimate_without_alignments_is_the_forward_pass_search(smplh64):
+    """A body without bone alignments or shape bounds (an SMPL-H file): every iteration through
+    the affine model, the same estimates as the forward-pass search."""
+    g = torch.Generator().manual_seed(8)
+    betas = torch.randn(6, smplh64.num_shape, generator=g, dtype=torch.float64)
+    pose = 0.3 * torch.randn(6, smplh64.num_joints, 3, generator=g, dtype=torch.float64)
+    kp = smplh64.forward(pose=pose, shape=betas, vertices=False).keypoints
+    kp = kp + 0.01 * torch.randn(kp.shape, generator=g, dtype=kp.dtype)
+    est = estimate_shape(kp, body=smplh64)
+    pairs = segment_pairs("kama26")
+    ref = reference_estimate(smplh64, segment_lengths(kp, pairs), torch.ones(6, len(pairs), dtype=kp.dtype))
+    assert (est - ref).abs().max() < 1e-8 and (est - smplh64.shape_prior()[0]).abs().max() > 0.5
