@@ -615,16 +615,18 @@ class SkinnedBody(torch.nn.Module):
         """
         cache = self.__dict__.setdefault("_rest_model_cache", {})
         pair_key = None if pairs is None else tuple(map(tuple, pairs.tolist()))
+        exact = ("terms64", keypoint_set, pair_key, self.dtype, str(self.device))
+        if exact not in cache:
+            cache[exact] = self._rest_keypoint_terms(keypoint_set, pairs)
         if per_bone:
             key = ("terms", keypoint_set, pair_key, self.dtype, str(self.device))
             if key not in cache:
-                terms = self._rest_keypoint_terms(keypoint_set, pairs)
-                cache[key] = terms[:2] + tuple(t.to(self.dtype) for t in terms[2:])
+                cache[key] = cache[exact][:2] + tuple(t.to(self.dtype) for t in cache[exact][2:])
             return cache[key]
         held = self.mean_shape(1) if shape is None else shape.reshape(1, -1).to(self.dtype)
         key = (keypoint_set, pair_key, tuple(held.flatten().tolist()), self.dtype, str(self.device))
         if key not in cache:
-            bone, row, T0, T = self._rest_keypoint_terms(keypoint_set, pairs)
+            bone, row, T0, T = cache[exact]
             with torch.no_grad():
                 A = self.shape_state(held.to(self.device))[2]
             J = self.num_joints
