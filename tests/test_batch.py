@@ -137,16 +137,15 @@ def test_grouped_fits_match_single_fits(tmp_path):
     body = kama.load_body("anny")
     for it in items:
         a, b = _params(tmp_path / "alone" / it.key), _params(tmp_path / "grouped" / it.key)
-        for k in a:
-            if k == "shape":
-                continue
-            # float32 sums over a different batch: rounding, not a different fit
-            np.testing.assert_allclose(b[k], a[k], rtol=0, atol=2e-3, err_msg=f"{it.key} {k}")
-        # the shape by what it does: the damped Gauss-Newton solves of the shape estimate and the
-        # refinement amplify that rounding to a few 1e-3 on a [0, 1] phenotype, a fraction of a
-        # millimetre on the body (measured: 0.0022 on one phenotype, 0.47 mm on the rest keypoints)
-        rest = [body.rest_keypoints("kama26", torch.as_tensor(p["shape"]).to(body.dtype)) for p in (a, b)]
-        assert float((rest[0] - rest[1]).norm(dim=-1).max()) < 1e-3, it.key
+        assert sorted(a) == sorted(b)
+        # float32 sums over a different batch round differently; the damped Gauss-Newton solves
+        # of the shape estimate and the refinement amplify that along what the keypoints leave
+        # loose (a few 1e-3 on a [0, 1] phenotype, up to 1e-2 rad about a weakly held bone axis,
+        # scale against height): the fits compared by what they do, a fraction of a millimetre
+        # on the body
+        posed = [body(**{k: torch.as_tensor(p[k]).to(body.dtype) for k in ("pose", "shape", "scale", "translation")},
+                      vertices=False).keypoints for p in (a, b)]
+        assert float((posed[0] - posed[1]).norm(dim=-1).max()) < 1e-3, it.key
         sa = json.loads((tmp_path / "alone" / it.key / "summary.json").read_text())
         sb = json.loads((tmp_path / "grouped" / it.key / "summary.json").read_text())
         assert sb["frames"] == sa["frames"]
