@@ -198,7 +198,9 @@ def test_bone_alignment_float32_and_after_a_dtype_change(anny64):
     """The tables follow .to(): float32 alignments agree with float64 ones to rounding."""
     import kama
 
-    body = kama.load_body("anny", dtype=torch.float64)
+    # a body of its own: .to() converts in place, and a float32 round trip would leave the
+    # shared float64 body with float32-rounded tables for the tests after this one
+    body = kama.load_body("anny", dtype=torch.float64, cache=False)
     shape = torch.rand(5, 6, generator=torch.Generator().manual_seed(16), dtype=torch.float64)
     A64 = body.bone_alignment(body.blend_coefficients(shape))
     body.to(torch.float32)

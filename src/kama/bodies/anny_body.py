@@ -112,28 +112,32 @@ class _RecentResults:
     build no autograd graph: the refinement asks for the same shape's blend coefficients and
     bone alignments again and again (a held shape's stages, the robust rounds' forward passes,
     the final fit), each costing dozens to hundreds of ops. An input matches by dtype, device,
-    size and exact values (torch.equal). The pairs are private copies and a repeat gets a copy
+    size, exact values (torch.equal) and torch's thread count. The pairs are private copies and a repeat gets a copy
     of its output, so no caller sees another's in-place edits (inside inference mode too, where
     tensors keep no version counter). Batches above `max_rows` are not kept (their copies cost
     more than the refinement's repeats save)."""
 
     def __init__(self, size: int = 4, max_rows: int = 1024) -> None:
         self.size, self.max_rows = size, max_rows
-        self.entries: list[tuple[torch.Tensor, torch.Tensor]] = []
+        self.entries: list[tuple[torch.Tensor, int, torch.Tensor]] = []
         self.lock = threading.Lock()  # one body may serve several threads
 
     def __call__(self, fn, x: torch.Tensor) -> torch.Tensor:
         if ((torch.is_grad_enabled() and x.requires_grad) or fwAD._current_level >= 0 or x.dim() == 0
                 or x.shape[0] > self.max_rows or torch._C._functorch.is_functorch_wrapped_tensor(x)):
             return fn(x)  # a graph, a dual, a transformed tensor or a large batch: always computed
+        # the thread count too: reductions split over threads round differently, and a result
+        # recalled from a call on other threads would differ from a fresh one in the last bits
+        threads = torch.get_num_threads()
         with self.lock:
-            for i, (key, out) in enumerate(self.entries):
-                if key.shape == x.shape and key.dtype == x.dtype and key.device == x.device and torch.equal(key, x):
+            for i, (key, n, out) in enumerate(self.entries):
+                if (n == threads and key.shape == x.shape and key.dtype == x.dtype and key.device == x.device
+                        and torch.equal(key, x)):
                     self.entries.insert(0, self.entries.pop(i))
                     return out.clone()
         out = fn(x)
         with self.lock:
-            self.entries.insert(0, (x.detach().clone(), out.detach().clone()))
+            self.entries.insert(0, (x.detach().clone(), threads, out.detach().clone()))
             del self.entries[self.size :]
         return out
 
