@@ -43,7 +43,7 @@ import roma
 import torch
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
-from common import machine, timeit  # noqa: E402
+from common import interleaved, machine, module_at, timeit  # noqa: E402
 
 import kama  # noqa: E402
 from kama.eval.data import make_test_set  # noqa: E402
@@ -137,39 +137,7 @@ def throughput() -> None:
 def _baseline(rev: str):
     """The articulation module as of git revision `rev`, loaded beside the current one (None
     when git or the revision is not there)."""
-    import types
-
-    root = pathlib.Path(__file__).resolve().parent.parent
-    res = subprocess.run(["git", "-C", str(root), "show", f"{rev}:src/kama/articulate.py"], capture_output=True, text=True)
-    if res.returncode != 0:
-        print(f"(no baseline: git show {rev} failed: {res.stderr.strip()})")
-        return None
-    mod = types.ModuleType("kama_articulate_baseline")
-    sys.modules[mod.__name__] = mod
-    exec(compile(res.stdout, f"articulate@{rev}", "exec"), mod.__dict__)
-    return mod
-
-
-def _interleaved(fns: dict, min_time: float, device: str = "cpu") -> dict:
-    """Median wall and CPU seconds per call of each function, calls interleaved round-robin so
-    that a changing machine load hits them alike (a CUDA device synchronised around each)."""
-    cuda = torch.device(device).type == "cuda"
-    if cuda:
-        fns = {k: (lambda f=f: (f(), torch.cuda.synchronize())) for k, f in fns.items()}
-    for f in fns.values():
-        f()
-    wall = {k: [] for k in fns}
-    cpu = {k: [] for k in fns}
-    start = time.perf_counter()
-    while time.perf_counter() - start < min_time or min(len(v) for v in wall.values()) < 5:
-        for k, f in fns.items():
-            t0, c0 = time.perf_counter(), time.process_time()
-            f()
-            wall[k].append(time.perf_counter() - t0)
-            cpu[k].append(time.process_time() - c0)
-    med = lambda v: sorted(v)[len(v) // 2]  # noqa: E731
-    return {k: (med(wall[k]), med(cpu[k])) for k in fns}
-
+    return module_at(rev, "src/kama/articulate.py", "kama_articulate_baseline", missing_ok=True)
 
 def speed(rev: str, device: str = "cpu", torsos: list[str] | None = None) -> None:
     body = kama.load_body("anny", dtype=torch.float32, device=device)
@@ -204,7 +172,7 @@ def speed(rev: str, device: str = "cpu", torsos: list[str] | None = None) -> Non
         if B == 4096:
             shapes = random_shape(body, B, gen).float().to(device)
             fns["current, 4096 distinct shapes"] = lambda: kama.articulate(X, body=body, shape=shapes)
-        res = _interleaved(fns, min_time=3.0 if B == 1 else 6.0, device=device)
+        res = interleaved(fns, min_time=3.0 if B == 1 else 6.0, device=device)
         for label, (w, c) in res.items():
             print(f"| {B} | {label} | {w * 1000:.2f} | {c * 1000:.2f} | {B / w:,.0f} |")
     load = os.getloadavg()

@@ -4,10 +4,10 @@
         [--batch 256] [--threads N] [--singles 8] [--photos 8] [--accuracy 128] [--jacobians]
         [--baseline-rev REV] [--rounds 5]
 
-With --baseline-rev only the current default (staged LM) against the staged LM of git revision
-REV (its kama/refine/lm.py and SkinnedBody.keypoint_jacobian, read from git and run in this
-process), calls interleaved round-robin at B = --batch and B = 1, with the largest differences
-of the results (the same bodies, float32 and float64).
+With --baseline-rev the sections asked for run --rounds times in alternation on the library of
+git revision REV (its src/ exported to a temporary folder and put on PYTHONPATH) and on the
+current one, one process each: whole libraries compared, the same benchmark code (which must only
+use what REV has; the sections here run on revisions from bfd74f7 on).
 
 Solvers: "adam" (100 steps, Adam's weights), "lm" (the default: staged LM, its own weights),
 "lm-joint" (the previous LM path: one joint solve of at most 10 iterations with Adam's weights).
@@ -30,13 +30,12 @@ process (one torch thread) and the ratios measured in the same run are what is r
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import pathlib
 import subprocess
 import sys
+import tempfile
 import time
-import types
 
 import roma
 import torch
@@ -99,96 +98,30 @@ def run_solver(solver, fit, X, uv=None, cam=None, **kw):
                         extras={"iterations": res.iterations, "converged": res.converged}, template=fit)
 
 
-def _module_at(rev: str, path: str, name: str):
-    """The module at `path` (relative to the repository) as of git revision `rev`, loaded
-    beside the current one."""
+def compare(rev: str, rounds: int) -> None:
+    """This script's other sections (as asked, less --baseline-rev), run `rounds` times in
+    alternation on the library of git revision `rev` (its src/ exported to a temporary folder,
+    on PYTHONPATH) and on the current one, one process each: the whole library of each side, the
+    same benchmark code (which must only use what `rev` has)."""
     root = pathlib.Path(__file__).resolve().parent.parent
-    res = subprocess.run(["git", "-C", str(root), "show", f"{rev}:{path}"], capture_output=True, text=True)
-    if res.returncode != 0:
-        raise SystemExit(f"git show {rev}:{path} failed: {res.stderr.strip()}")
-    mod = types.ModuleType(name)
-    sys.modules[name] = mod
-    exec(compile(res.stdout, f"{path}@{rev}", "exec"), mod.__dict__)
-    return mod
-
-
-_BASELINES: dict = {}
-
-
-@contextlib.contextmanager
-def _baseline(rev: str):
-    """refine() running the staged LM and the keypoint Jacobian of revision `rev` inside."""
-    from kama.bodies.base import SkinnedBody
-
-    kr = sys.modules["kama.refine"]  # (kama.refine the attribute is the function)
-    if rev not in _BASELINES:
-        _BASELINES[rev] = (_module_at(rev, "src/kama/refine/lm.py", "kama_lm_baseline"),
-                           _module_at(rev, "src/kama/bodies/base.py", "kama_base_baseline"))
-    lm, base = _BASELINES[rev]
-
-    def staged(*args, **kwargs):
-        result = lm.solve_staged(*args, **kwargs)
-        result.alignment = getattr(result, "alignment", None)  # (older results lack it)
-        return result
-
-    saved = kr.solve_staged, SkinnedBody.keypoint_jacobian
-    kr.solve_staged, SkinnedBody.keypoint_jacobian = staged, base.SkinnedBody.keypoint_jacobian
-    try:
-        yield
-    finally:
-        kr.solve_staged, SkinnedBody.keypoint_jacobian = saved
-
-
-def compare(rev: str, batch: int, rounds: int, singles: int, dev: str) -> None:
-    """Staged LM now against revision `rev`: wall and CPU time, interleaved, and the results'
-    differences."""
-    body = kama.load_body("anny", dtype=torch.float32, device=dev)
-    gt, cam, uv = scene(body, max(batch, singles), 0, dev)
-    X = gt.keypoints
-    fit = kama.articulate(X[:batch], body=body)
-    fits1 = [kama.articulate(X[i : i + 1], body=body) for i in range(singles)]
-
-    def call(old, f, sl):
-        with (_baseline(rev) if old else contextlib.nullcontext()):
-            return refine(f, X[sl], keypoints2d=uv[sl], camera=cam[sl], robust=False)
-
-    for old in (True, False):  # warm-up
-        call(old, fits1[0], slice(0, 1))
-    print(f"\n### Staged LM, now against {rev} (float32, {torch.get_num_threads()} torch threads, {load()})\n")
-    print("| B | path | wall ms / call (median) | CPU ms / call (median) | bodies / s (wall) | bodies / CPU s | iterations / frame |")
-    print("|---|---|---|---|---|---|---|")
-    for B, cases in ((batch, [(fit, slice(0, batch))]), (1, [(f, slice(i, i + 1)) for i, f in enumerate(fits1)])):
-        wall = {True: [], False: []}
-        cpu = {True: [], False: []}
-        its = {}
-        for _ in range(rounds):
-            for f, sl in cases:
-                for old in (True, False):
-                    r, dt, c = timed(lambda: call(old, f, sl), dev)
-                    wall[old].append(dt)
-                    cpu[old].append(c)
-                    its.setdefault(old, []).append(float(r.extras["iterations"].double().mean()))
-        med = lambda v: sorted(v)[len(v) // 2]  # noqa: E731
-        for old in (True, False):
-            w, c = med(wall[old]), med(cpu[old])
-            print(f"| {B} | {rev if old else 'now'} | {1000 * w:.1f} | {1000 * c:.1f} | {B / w:,.0f} | {B / c:,.0f} | "
-                  f"{sum(its[old]) / len(its[old]):.2f} |", flush=True)
-    print(f"({load()})")
-    # the same results: float32 and float64, batched and one body
-    for dt in (torch.float32, torch.float64):
-        b = kama.load_body("anny", dtype=dt, device=dev)
-        gt, cam, uv = scene(b, 32, 3, dev)
-        f = kama.articulate(gt.keypoints, body=b)
-        out = {}
-        for old in (True, False):
-            with (_baseline(rev) if old else contextlib.nullcontext()):
-                out[old] = (refine(f, gt.keypoints, keypoints2d=uv, camera=cam, robust=False),
-                            refine(kama.articulate(gt.keypoints[:1], body=b), gt.keypoints[:1], keypoints2d=uv[:1], camera=cam[:1], robust=False))
-        for i, label in enumerate(("B=32", "B=1")):
-            a, n = out[True][i], out[False][i]
-            print(f"{dt}, {label}: largest difference now - {rev}: pose {float((a.pose - n.pose).abs().max()):.2e} rad, "
-                  f"shape {float((a.shape - n.shape).abs().max()):.2e}, keypoints {1000 * float((a.keypoints - n.keypoints).abs().max()):.2e} mm, "
-                  f"iterations equal: {bool((a.extras['iterations'] == n.extras['iterations']).all())}")
+    argv, skip = [], False
+    for a in sys.argv[1:]:
+        if skip:
+            skip = False
+        elif a in ("--baseline-rev", "--rounds"):
+            skip = True
+        elif not a.startswith(("--baseline-rev=", "--rounds=")):
+            argv.append(a)
+    with tempfile.TemporaryDirectory() as tmp:
+        archive = subprocess.run(["git", "-C", str(root), "archive", rev, "src"], capture_output=True)
+        if archive.returncode != 0:
+            raise SystemExit(f"git archive {rev} failed: {archive.stderr.decode().strip()}")
+        subprocess.run(["tar", "-x", "-C", tmp], input=archive.stdout, check=True)
+        for r in range(rounds):
+            for label, src in ((rev, pathlib.Path(tmp) / "src"), ("now", root / "src")):
+                print(f"\n### round {r + 1}: {label} ({load()})", flush=True)
+                env = {**os.environ, "PYTHONPATH": str(src)}
+                subprocess.run([sys.executable, __file__, *argv], env=env, check=True)
 
 
 def photo_like(body, n: int, dev) -> None:
@@ -237,14 +170,13 @@ def main() -> None:
     ap.add_argument("--photos", type=int, default=8, help="photo-like bodies timed one at a time (0: skip)")
     ap.add_argument("--accuracy", type=int, default=128, help="bodies in the accuracy table (0: skip)")
     ap.add_argument("--jacobians", action="store_true", help="time the analytic Jacobian against torch.func")
-    ap.add_argument("--baseline-rev", default=None, help="compare the staged LM with the one of this git revision (only)")
-    ap.add_argument("--rounds", type=int, default=5, help="with --baseline-rev: interleaved rounds")
+    ap.add_argument("--baseline-rev", default=None, help="run the other sections on this git revision's library and on the current one, in alternation")
+    ap.add_argument("--rounds", type=int, default=2, help="with --baseline-rev: alternated rounds")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.baseline_rev:
-        print(f"machine: {machine()}, device {args.device}; {load()}")
-        compare(args.baseline_rev, args.batch, args.rounds, args.singles, args.device)
+        compare(args.baseline_rev, args.rounds)
         return
     solvers = [s.strip() for s in args.solver.split(",") if s.strip()]
     dev = args.device

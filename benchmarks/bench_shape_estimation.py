@@ -22,11 +22,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
-import pathlib
-import subprocess
-import sys
 import time
-import types
 
 import torch
 
@@ -40,7 +36,7 @@ from kama.refine import refine
 from kama.shape_estimation import estimate_shape
 from kama.synth import random_pose, random_shape
 
-from common import machine
+from common import interleaved, machine, module_at
 
 
 def scores(fit, ts):
@@ -58,16 +54,7 @@ def rest_error_mm(body, a, b) -> float:
 
 def _baseline(rev: str):
     """kama/shape_estimation.py as of git revision `rev`, loaded beside the current one."""
-    root = pathlib.Path(__file__).resolve().parent.parent
-    res = subprocess.run(["git", "-C", str(root), "show", f"{rev}:src/kama/shape_estimation.py"],
-                         capture_output=True, text=True)
-    if res.returncode != 0:
-        raise SystemExit(f"git show {rev}:src/kama/shape_estimation.py failed: {res.stderr.strip()}")
-    mod = types.ModuleType("kama_shape_estimation_baseline")
-    sys.modules[mod.__name__] = mod
-    exec(compile(res.stdout, f"shape_estimation@{rev}", "exec"), mod.__dict__)
-    return mod
-
+    return module_at(rev, "src/kama/shape_estimation.py", "kama_shape_estimation_baseline")
 
 def _inputs(body, B: int, seed: int = 1):
     g = torch.Generator().manual_seed(seed)
@@ -76,22 +63,6 @@ def _inputs(body, B: int, seed: int = 1):
     x = body(pose=pose, shape=shape, vertices=False).keypoints
     x = x + 0.01 * torch.randn(x.shape, generator=g, dtype=x.dtype) + torch.tensor([0.0, 0.0, 4.0], dtype=x.dtype)
     return x, torch.ones(x.shape[:2], dtype=x.dtype)
-
-
-def _interleaved(fns: dict, min_time: float) -> dict:
-    """Median wall and CPU seconds per call of each function, calls interleaved round-robin."""
-    for f in fns.values():
-        f()
-    wall, cpu = {k: [] for k in fns}, {k: [] for k in fns}
-    start = time.perf_counter()
-    while time.perf_counter() - start < min_time or min(len(v) for v in wall.values()) < 5:
-        for k, f in fns.items():
-            t0, c0 = time.perf_counter(), time.process_time()
-            f()
-            wall[k].append(time.perf_counter() - t0)
-            cpu[k].append(time.process_time() - c0)
-    med = lambda v: sorted(v)[len(v) // 2]  # noqa: E731
-    return {k: (med(wall[k]), med(cpu[k])) for k in fns}
 
 
 def speed(batch_sizes, rev, min_time: float, device: str) -> None:
@@ -132,7 +103,7 @@ def speed(batch_sizes, rev, min_time: float, device: str) -> None:
         fns['articulate(shape="estimate")'] = articulate_with(estimate_shape)
         if old is not None:
             fns[f'articulate(shape="estimate"), {rev}'] = articulate_with(old.estimate_shape)
-        for name, (wall, cpu) in _interleaved(fns, min_time).items():
+        for name, (wall, cpu) in interleaved(fns, min_time).items():
             print(f"| {B} | {name} | {wall * 1000:.2f} | {cpu * 1000:.2f} | {B / wall:,.0f} |", flush=True)
     load = os.getloadavg()
     print(f"\n(load average at the end {load[0]:.1f} / {load[1]:.1f})")
