@@ -302,3 +302,34 @@ def test_alignment_facts_are_kept_in_the_cache_folder(tmp_path, monkeypatch):
     # a model with other orientations has other facts, in another file
     ab._alignment_facts(body, orient0 * 1.01, dirs)
     assert len(list(tmp_path.glob("alignment_facts_*.json"))) == 2
+
+
+def test_a_replaced_regressor_replaces_what_was_derived_from_it():
+    """Registering a keypoint set's regressor again drops what the body, the articulation and
+    the shape estimate derived from the old one (no stale plans)."""
+    body = kama.load_body("anny", dtype=torch.float64, cache=False)
+    rest = body(vertices=True)
+    kama.articulate(rest.keypoints, body=body, shape="estimate")  # builds the plans and the segment model
+    coeffs = body.blend_coefficients(body.mean_shape(1))[0]
+
+    def rest_model():  # the rest keypoints through the affine model in the coefficients
+        K0, D = body.rest_keypoint_model("kama26")
+        return K0 + torch.einsum("c,ckx->kx", coeffs.to(D), D)
+
+    K_old = rest_model()
+    assert torch.allclose(K_old, rest.keypoints[0], atol=1e-9)
+    # each keypoint moved onto its regressor's heaviest vertex: another valid regressor
+    W = body._regressors["kama26"]
+    one_hot = torch.zeros_like(W).scatter_(1, W.argmax(1, keepdim=True), 1.0)
+    body.add_keypoint_set("kama26", one_hot)
+    moved = body(vertices=True)
+    assert torch.allclose(moved.keypoints[0], one_hot @ moved.vertices[0], atol=1e-9)
+    assert float((moved.keypoints - rest.keypoints).norm(dim=-1).max()) > 5e-3
+    assert torch.allclose(rest_model(), moved.keypoints[0], atol=1e-9)
+    # the articulation and the shape estimate as on a body that only ever had the new regressor
+    fresh = kama.load_body("anny", dtype=torch.float64, cache=False)
+    fresh.add_keypoint_set("kama26", one_hot)
+    for shape in ("mean", "estimate"):
+        fit, ref = (kama.articulate(moved.keypoints, body=b, shape=shape) for b in (body, fresh))
+        assert torch.allclose(fit.pose, ref.pose, atol=1e-9) and torch.allclose(fit.shape, ref.shape, atol=1e-9), shape
+        assert float(fit.residuals.max()) < (2e-3 if shape == "mean" else 0.02), shape

@@ -173,11 +173,11 @@ class _Plan:
         )
 
 
-_PLANS: dict[tuple[int, str, torch.dtype, str], _Plan] = {}
+_PLANS: dict[tuple[int, str, torch.dtype, str, int], _Plan] = {}
 
 
 def _plan(body: SkinnedBody, keypoint_set: str) -> _Plan:
-    key = (id(body), keypoint_set, body.dtype, str(body.device))
+    key = (id(body), keypoint_set, body.dtype, str(body.device), getattr(body, "keypoint_tables_version", 0))
     if key in _PLANS:
         return _PLANS[key]
     kp = get_keypoint_set(keypoint_set)
@@ -1186,12 +1186,14 @@ def _moments_cf(alpha, beta, P, G):
 def _keypoints_plan(body, active: tuple, keypoint_set: str) -> dict:
     """`_reduced_keypoints_cf`'s view of the body's reduced model over `active` (computed once)."""
     cache = body.__dict__.setdefault("_kama_cf_plans", {})
-    if (active, keypoint_set) not in cache:
+    version = getattr(body, "keypoint_tables_version", 0)  # (bumped when a set's regressor is replaced)
+    key = (active, keypoint_set, version)
+    if key not in cache:
         order, qpos, e, alpha, beta, h0, pos_of = body._reduced_plan(active, keypoint_set)
-        cache[(active, keypoint_set)] = {
+        cache[key] = {
             "levels": _fk_levels(list(enumerate(qpos)), alpha.device), "pos_of": pos_of, "alpha": alpha,
             "e": e.T.unsqueeze(-1).contiguous(), "beta": _flat_beta(beta), "h0": h0.view(3, 1)}
-    return cache[(active, keypoint_set)]
+    return cache[key]
 
 
 def _flat_beta(beta):

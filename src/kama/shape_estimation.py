@@ -239,7 +239,7 @@ def _segment_model(body, keypoint_set) -> _SegmentModel:
     """The body's segment model for SEGMENTS of the keypoint set, built once per body, dtype
     and device."""
     models = _MODELS.setdefault(body, {})
-    key = (keypoint_set, body.dtype, str(body.device))
+    key = (keypoint_set, body.dtype, str(body.device), getattr(body, "keypoint_tables_version", 0))
     if key not in models:
         models[key] = _SegmentModel(body, keypoint_set)
     return models[key]

@@ -403,11 +403,18 @@ class SkinnedBody(torch.nn.Module):
         if self.pose_dirs is not None:
             moments["nP"] = torch.einsum("pv,qvd->qpd", Q, self.pose_dirs.double())
         cast = dict(device=self.device, dtype=self.dtype)
+        replaced = set_name in self._regressors
         self._regressors[set_name] = W.to(**cast)
         self._moments[set_name] = {
             key: (v.to(self.device) if not v.is_floating_point() else v.to(**cast))
             for key, v in moments.items()
         }
+        if replaced:
+            # what was derived from the set's old regressor goes: this body's plans here, and
+            # (through the version in their keys) the articulation's and the shape estimate's
+            for name in ("_rest_model_cache", "_jacobian_plans", "_reduced_plans"):
+                self.__dict__.pop(name, None)
+            self.keypoint_tables_version = getattr(self, "keypoint_tables_version", 0) + 1
 
     def _apply(self, fn, recurse=True):  # keep the non-buffer tensors in step with .to()
         super()._apply(fn, recurse)
