@@ -205,3 +205,20 @@ def test_hinge_twist_recovers_upper_arm_twist(anny32):
         fit = kama.articulate(joints, body=body, keypoint_set="anny_joints", twist=twist)
         errors[twist] = upper_arm_twist_error(body, pose, fit.pose).median().item() * 180 / torch.pi
     assert errors["hinge"] < 8.0 and errors["top-down"] > 2 * errors["hinge"], errors
+
+
+def test_fit_leaves_inference_mode_and_its_body_serves_autograd():
+    """The closed form runs in inference mode: its Fit is made of ordinary tensors (editable in
+    place), and the tables it made the body keep serve gradient-based code afterwards."""
+    from kama.refine import refine
+
+    X = kama.load_body("anny")(vertices=False).keypoints + torch.tensor([0.0, 0.0, 3.0])
+    body = kama.load_body("anny", cache=False)  # a body first used here
+    fit = kama.articulate(X, body=body, shape="estimate")
+    assert not any(t.is_inference() for t in (fit.pose, fit.shape, fit.scale, fit.translation, fit.keypoints, fit.residuals))
+    fit.pose[0, 0] += 0.0
+    shape = torch.full((1, body.num_shape), 0.4, requires_grad=True)
+    body(shape=shape, vertices=False).keypoints.sum().backward()
+    assert torch.isfinite(shape.grad).all()
+    adam = refine(fit, X, solver="adam", iterations=2)
+    assert torch.isfinite(adam.pose).all()

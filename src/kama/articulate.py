@@ -47,6 +47,7 @@ Everything is batched over frames in torch (a loop over the 26 keypoints, never 
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass
@@ -62,7 +63,7 @@ from kama.geometry import (CF_SMALL_BATCH, matmul_cf, matvec_cf, minimal_rotatio
                            rotvec_to_rotmat_cf, similarity_fit, similarity_fit_cf, swing_twist, unitquat_to_rotmat_cf, weighted_kabsch)
 from kama.keypoints import get_keypoint_set, set_lineage
 from kama.rigmaps import HAND_NEIGHBOUR_WEIGHTS, HINGES, rig_map
-from kama.runtime import torch_threads
+from kama.runtime import kept_tables, torch_threads
 from kama.shape_estimation import estimate_shape
 from kama.torso import ARMS, HIPS, NECK, SPINE, TORSO_BONES, shipped_torso_maps, torso_bones_moved, torso_candidates
 
@@ -151,6 +152,7 @@ class _Plan:
     active_bend: list[int]  # `active` with the collar bones
     drives_bend: dict  # `drives` with the torso="bend" fractions
 
+    @kept_tables
     def drive_index(self, device, dtype, bend: bool = False):
         """(source keypoint, bone, fraction) of every driven bone, as tensors (with `bend`, the
         torso="bend" fractions; the rows are the same)."""
@@ -176,6 +178,7 @@ class _Plan:
 _PLANS: dict[tuple[int, str, torch.dtype, str, int], _Plan] = {}
 
 
+@kept_tables
 def _plan(body: SkinnedBody, keypoint_set: str) -> _Plan:
     key = (id(body), keypoint_set, body.dtype, str(body.device), getattr(body, "keypoint_tables_version", 0))
     if key in _PLANS:
@@ -430,8 +433,21 @@ def articulate(
     x, c, valid = prepare_keypoints(keypoints, confidence, kp.num_keypoints, body)
     plan = _plan(body, keypoint_set)
     B = x.shape[0]
-    with torch_threads(1 if body.device.type == "cpu" and B < SMALL_BATCH else None):
-        return _articulate(body, plan, keypoint_set, x, c, valid, mode, chunk_size, shape, torso)
+    # no autograd in the closed form: inference mode skips the per-operation bookkeeping a small
+    # batch's many small operations pay for (the tables kept between calls are built outside
+    # it, kama.runtime.kept_tables); the Fit leaves it made of ordinary tensors
+    with torch_threads(1 if body.device.type == "cpu" and B < SMALL_BATCH else None), torch.inference_mode():
+        fit = _articulate(body, plan, keypoint_set, x, c, valid, mode, chunk_size, shape, torso)
+    return _ordinary_fit(fit)
+
+
+def _ordinary_fit(fit: Fit) -> Fit:
+    """The fit with its tensors (and its extras') copied out of inference mode."""
+    def copy(v):
+        return v.clone() if torch.is_tensor(v) else v
+
+    fields = {f.name: copy(getattr(fit, f.name)) for f in dataclasses.fields(fit) if torch.is_tensor(getattr(fit, f.name))}
+    return dataclasses.replace(fit, extras={k: copy(v) for k, v in fit.extras.items()}, **fields)
 
 
 def _articulate(body, plan, keypoint_set, x, c, valid, mode, chunk_size, shape, torso) -> Fit:
@@ -568,6 +584,7 @@ def _torso_active(body, plan: _Plan) -> list[int]:
     return [0] + sorted((set(plan.active_bend) | set(torso_bones_moved(body.joint_names))) - {0})
 
 
+@kept_tables
 def _torso_plan(body, plan: _Plan, keypoint_set, maps, device, dtype) -> dict:
     """Index data and stacked map weights of `_torso_from_map_fast` (per plan, maps, device and
     dtype, computed once)."""
@@ -830,6 +847,7 @@ class _Level:
     clav_slot: torch.Tensor  # (nc,) their rows in the walk's collar rotations
 
 
+@kept_tables
 def _levels(plan: _Plan, K: int) -> list[_Level]:
     if getattr(plan, "_level_cache", None) is not None:
         return plan._level_cache
@@ -1090,6 +1108,7 @@ def _walk_fast(plan: _Plan, obs, mode, rest, bend=False):
 
 
 
+@kept_tables
 def _fast_plan(plan: _Plan, K: int, device) -> dict:
     """Index tensors of `_walk_fast` (per plan and device, computed once)."""
     cache = plan.__dict__.setdefault("_fast_cache", {})
@@ -1183,6 +1202,7 @@ def _moments_cf(alpha, beta, P, G):
     return out + torch.einsum("xysn,nksy->xkn", G, beta)
 
 
+@kept_tables
 def _keypoints_plan(body, active: tuple, keypoint_set: str) -> dict:
     """`_reduced_keypoints_cf`'s view of the body's reduced model over `active` (computed once)."""
     cache = body.__dict__.setdefault("_kama_cf_plans", {})
@@ -1216,6 +1236,7 @@ def _reduced_keypoints_cf(body, active, R, keypoint_set, terms=None):
     return _moments_cf(kp["alpha"], beta, P, G)
 
 
+@kept_tables
 def _finish_plan(plan: _Plan, device, dtype, bend: bool = False, active: tuple | None = None) -> dict:
     """Where `_finish` finds each active bone's rotation: a row of L_src (whole rotations), the
     identity slot after them, the collar bones' rows (with `bend`), or one of the fractional

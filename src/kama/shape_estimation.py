@@ -31,6 +31,7 @@ import torch
 from kama.bodies import SkinnedBody
 from kama.errors import InputError
 from kama.keypoints import get_keypoint_set
+from kama.runtime import kept_tables
 
 #: keypoint pairs whose distance hardly changes with the pose: limb segments (both sides),
 #: widths across the body, the torso's length, the head and the feet
@@ -235,6 +236,7 @@ class _SegmentModel:
 _MODELS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
+@kept_tables
 def _segment_model(body, keypoint_set) -> _SegmentModel:
     """The body's segment model for SEGMENTS of the keypoint set, built once per body, dtype
     and device."""
@@ -275,7 +277,8 @@ def _solve(body, model, target, w, iterations, prior_scale) -> torch.Tensor:
                 step = torch.where(s + h > upper, -step, step)
             lengths = _probe_lengths(body, model, s, step, own)
             if it == 0:
-                model.first[own] = step, lengths
+                with torch.inference_mode(False):  # kept between calls (kama.runtime.kept_tables)
+                    model.first[own] = step.clone(), lengths.clone()
         else:
             step, lengths = model.first[own]
         L0, L = lengths[0], lengths[1:]

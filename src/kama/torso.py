@@ -36,6 +36,7 @@ import torch
 
 from kama.errors import InputError
 from kama.keypoints import set_lineage
+from kama.runtime import kept_tables
 
 DATA_DIR = pathlib.Path(__file__).resolve().parent / "data"
 #: (body, keypoint set) -> the shipped map (a JSON file written by scripts/fit_torso_map.py)
@@ -115,6 +116,7 @@ def load_torso_maps(path: str | pathlib.Path) -> dict[str, TorsoMap]:
 _LOADED: dict[pathlib.Path, dict[str, TorsoMap]] = {}
 
 
+@kept_tables
 def shipped_torso_maps(body_name: str, keypoint_set: str) -> dict[str, TorsoMap] | None:
     """The shipped maps of (body, keypoint set), or None where there are none. A set built on
     another (kama26+hands on kama26) uses its base's maps: they map bone rotations, and the
