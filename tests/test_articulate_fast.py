@@ -26,11 +26,12 @@ def random_bodies(body, B, seed):
     return X, conf, shape
 
 
-def both_walks(monkeypatch, *args, **kwargs):
+def fast_and_general(monkeypatch, switch: str, *args, **kwargs):
+    """kama.articulate with the module's fast path `switch` on, then off (and back on)."""
     fast = kama.articulate(*args, **kwargs)
-    monkeypatch.setattr(art, "_FAST_WALK", False)
+    monkeypatch.setattr(art, switch, False)
     general = kama.articulate(*args, **kwargs)
-    monkeypatch.setattr(art, "_FAST_WALK", True)
+    monkeypatch.setattr(art, switch, True)
     return fast, general
 
 
@@ -43,7 +44,7 @@ def test_fused_walk_equals_general_walk_float64(anny64, monkeypatch, twist, tors
     conf[5, :] = 0.0
     conf[5, :4] = 1.0  # a sparse frame: neighbourhoods without a rotation, redone by the general walk
     for s in (None, shape):
-        fast, general = both_walks(monkeypatch, X, conf, body=anny64, twist=twist, shape=s, torso=torso)
+        fast, general = fast_and_general(monkeypatch, "_FAST_WALK", X, conf, body=anny64, twist=twist, shape=s, torso=torso)
         assert (fast.pose - general.pose).abs().max() < 1e-9
         assert (fast.keypoints - general.keypoints).abs().max() < 1e-9
         assert (fast.scale - general.scale).abs().max() < 1e-9
@@ -53,7 +54,7 @@ def test_fused_walk_equals_general_walk_float64(anny64, monkeypatch, twist, tors
 
 def test_fused_walk_equals_general_walk_float32(anny32, monkeypatch):
     X, conf, _ = random_bodies(anny32, 300, seed=2)
-    fast, general = both_walks(monkeypatch, X, conf, body=anny32)
+    fast, general = fast_and_general(monkeypatch, "_FAST_WALK", X, conf, body=anny32)
     assert (fast.pose - general.pose).abs().max() < 1e-4  # radians
     assert (fast.keypoints - general.keypoints).abs().max() < 1e-5  # metres
     assert (fast.scale - general.scale).abs().max() < 1e-5
@@ -110,14 +111,6 @@ def test_rotation_maps_equal_roma(dtype, tol):
     assert (unitquat_to_rotmat_cf(q.T).permute(2, 0, 1) - roma.unitquat_to_rotmat(q)).abs().max() < tol
 
 
-def both_torsos(monkeypatch, *args, **kwargs):
-    fast = kama.articulate(*args, **kwargs)
-    monkeypatch.setattr(art, "_FAST_TORSO", False)
-    reference = kama.articulate(*args, **kwargs)
-    monkeypatch.setattr(art, "_FAST_TORSO", True)
-    return fast, reference
-
-
 @pytest.mark.parametrize("shape_kind", ["mean", "given", "one", "estimate"])
 def test_batched_torso_maps_equal_map_by_map_float64(anny64, monkeypatch, shape_kind):
     X, conf, shape = random_bodies(anny64, 120, seed=4)
@@ -126,7 +119,7 @@ def test_batched_torso_maps_equal_map_by_map_float64(anny64, monkeypatch, shape_
     conf[70, :4] = 1.0  # a sparse frame
     X[75] = X[75, :1]  # all points at one place: a refused frame
     s = {"mean": None, "given": shape, "one": shape[3], "estimate": "estimate"}[shape_kind]
-    fast, ref = both_torsos(monkeypatch, X, conf, body=anny64, shape=s)
+    fast, ref = fast_and_general(monkeypatch, "_FAST_TORSO", X, conf, body=anny64, shape=s)
     bend = kama.articulate(X, conf, body=anny64, shape=s, torso="bend")
     resplit = (ref.pose - bend.pose).abs().amax((1, 2)) > 1e-6
     assert resplit[:60].sum() > 10 and resplit[60:].sum() > 10  # the maps won frames on both paths
