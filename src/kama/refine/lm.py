@@ -214,9 +214,10 @@ class _Objective:
             # d r_local / d r = Q^T diag(sign) (r_local = Q^T (sign * r) in the bone's frame)
             self.lim_local = lim.frames.transpose(-1, -2).to(**cast) * lim.mirror_sign.to(**cast).unsqueeze(-2)
             self.lim_lower, self.lim_upper = lim.lower.to(**cast), lim.upper.to(**cast)
-            w = math.sqrt(p.weights.w_pose * p.weights.limit_weight)
-            # the hinge rows' weight, zero for the bones this objective does not move
-            self.lim_weight = w * self.lim_moved.to(**cast)[:, None]
+            # the hinge residuals' scale (kama.refine.terms.limit_residuals), and their rows'
+            # weight: zero for the bones this objective does not move
+            self.lim_scale = math.sqrt(p.weights.w_pose * p.weights.limit_weight)
+            self.lim_weight = self.lim_scale * self.lim_moved.to(**cast)[:, None]
         if self.gmm:
             prior = p.prior
             self.prior_start = 3 * N - prior.dim  # its block: [prior_start, 3 N)
@@ -437,7 +438,7 @@ class _Objective:
         b = excess.shape[0]
         # the rows of the angles outside their ranges
         de = torch.where(excess != 0, self.lim_weight, 0.0).unsqueeze(-1) * (dang @ self.lim_local)
-        e = math.sqrt(self.problem.weights.w_pose * self.problem.weights.limit_weight) * excess
+        e = self.lim_scale * excess
         H.view(b, -1).index_add_(1, self.lim_flat, (de.transpose(-1, -2) @ de).reshape(b, -1).to(H.dtype))
         g.index_add_(1, self.lim_rows, (de.transpose(-1, -2) @ e.unsqueeze(-1)).reshape(b, -1).to(g.dtype))
         return e
