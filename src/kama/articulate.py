@@ -62,6 +62,7 @@ from kama.fit import Fit
 from kama.geometry import (CF_SMALL_BATCH, matmul_cf, matvec_cf, minimal_rotation, minimal_rotation_cf, norm_cf, rotmat_to_rotvec_cf,
                            rotvec_to_rotmat_cf, similarity_fit, similarity_fit_cf, swing_twist, unitquat_to_rotmat_cf, weighted_kabsch)
 from kama.keypoints import get_keypoint_set, set_lineage
+from kama.numerics import atan2
 from kama.rigmaps import HAND_NEIGHBOUR_WEIGHTS, HINGES, rig_map
 from kama.runtime import kept_tables, torch_threads
 from kama.shape_estimation import estimate_shape
@@ -1017,7 +1018,7 @@ def _pelvis_tilt(G, rest, pelvis):
     a = rest[:, l] - rest[:, r]
     a = a / norm_cf(a, keepdim=True)
     s = 0.5 * torch.stack([G[2, 1] - G[1, 2], G[0, 2] - G[2, 0], G[1, 0] - G[0, 1]])
-    phi = 2.0 * torch.atan2(2.0 * (s * a).sum(0), 1.0 + G[0, 0] + G[1, 1] + G[2, 2])
+    phi = 2.0 * atan2(2.0 * (s * a).sum(0), 1.0 + G[0, 0] + G[1, 1] + G[2, 2])
     return matmul_cf(G, rotvec_to_rotmat_cf((PELVIS_TILT_SHARE - 1.0) * phi * a))
 
 
@@ -1557,7 +1558,7 @@ def _hinge_twist(lev, R_loc, G, Gp, v_rest, xp, vp, k, ch, device, dtype, rest, 
     u = _take(xp, gg) - _take(xp, cc)
     ok = _take(vp, kk) & _take(vp, cc) & _take(vp, gg)
     bxa = torch.linalg.cross(b, a, dim=0)
-    t = torch.atan2(-(a * u).sum(0), (bxa * u).sum(0))
+    t = atan2(-(a * u).sum(0), (bxa * u).sum(0))
     a_new = torch.cos(t) * a + torch.sin(t) * bxa
     flex = (torch.linalg.cross(b, u, dim=0) * a_new).sum(0)
     t = torch.where(flex < 0, t - torch.sign(t) * math.pi + (t == 0) * math.pi, t)  # the other root

@@ -10,6 +10,8 @@ from __future__ import annotations
 import roma
 import torch
 
+from kama.numerics import atan2
+
 _EPS = 1e-9
 
 
@@ -169,10 +171,10 @@ def swing_twist_angles(rotvec: torch.Tensor) -> torch.Tensor:
     flip = torch.where(w < 0, -torch.ones_like(w), torch.ones_like(w))
     w, x, y, z = w * flip, x * flip, y * flip, z * flip
     s = torch.sqrt(torch.clamp(w * w + z * z, min=1e-24))
-    twist = 2.0 * torch.atan2(z, w)
+    twist = 2.0 * atan2(z, w)
     sx, sy = (w * x - z * y) / s, (w * y + z * x) / s  # q * conj(twist): its vector part
     n = torch.sqrt(torch.clamp(sx * sx + sy * sy, min=1e-24))
-    factor = 2.0 * torch.atan2(n, s) / n
+    factor = 2.0 * atan2(n, s) / n
     return torch.stack([factor * sx, factor * sy, twist], dim=-1)
 
 
@@ -308,7 +310,7 @@ def rotmat_to_rotvec_cf(R: torch.Tensor) -> torch.Tensor:
     s = vee @ flat  # sin(angle) * axis
     c = (flat[0] + flat[4] + flat[8] - 1.0) * 0.5
     n = (s * s).sum(0).sqrt()
-    angle = torch.atan2(n, c)
+    angle = atan2(n, c)
     factor = torch.where(n > 1e-7, angle / n.clamp_min(1e-30), 1.0 + n * n / 6.0)
     rv = s * factor
     near_pi = c < -0.9

@@ -31,6 +31,7 @@ import torch
 from kama.bodies import SkinnedBody
 from kama.errors import InputError
 from kama.keypoints import get_keypoint_set
+from kama.numerics import frame_matmul, matvec
 from kama.runtime import kept_tables
 
 #: keypoint pairs whose distance hardly changes with the pose: limb segments (both sides),
@@ -208,13 +209,13 @@ class _SegmentModel:
 
     def held_lengths(self, coeffs: torch.Tensor) -> torch.Tensor:
         """(N, C) -> (N, P) segment lengths with the prior mean's alignments."""
-        return torch.addmm(self.d0, coeffs, self.D).view(-1, self.P, 3).norm(dim=-1)
+        return frame_matmul(coeffs, self.D, self.d0).view(-1, self.P, 3).norm(dim=-1)
 
     def own_lengths(self, A: torch.Tensor, coeffs: torch.Tensor) -> torch.Tensor:
         """Alignments A (B, J, 3, 3) and coefficients (B, R, C) of R bodies per frame, all with
         the frame's alignments -> (B, R, P) segment lengths: each term's rest vector turned by
         its bone's alignment, summed per segment (CHUNK_FRAMES frames at a time; every step is
-        per frame, so a frame's lengths do not depend on the frames beside it)."""
+        per frame, so a frame's lengths do not depend on the frames beside it: kama.numerics)."""
         B, R, _ = coeffs.shape
         rows = torch.cat([coeffs.new_ones(B, R, 1), coeffs], -1)  # (B, R, 1 + C)
         eye = torch.eye(3, dtype=A.dtype, device=A.device).expand(B, 1, 3, 3)
@@ -224,10 +225,10 @@ class _SegmentModel:
             Ag = A[i:i + CHUNK_FRAMES].index_select(1, self.gather)
             b = Ag.shape[0]
             Ag = Ag.view(b, 1, 3, 3, -1)  # (b, 1, x, y, N)
-            q = (rows[i:i + CHUNK_FRAMES] @ self.terms).view(b, R, 1, 3, -1)  # (b, R, 1, y, N)
+            q = frame_matmul(rows[i:i + CHUNK_FRAMES], self.terms).view(b, R, 1, 3, -1)  # (b, R, 1, y, N)
             turned = Ag[:, :, :, 0] * q[:, :, :, 0]
             turned = turned.addcmul(Ag[:, :, :, 1], q[:, :, :, 1]).addcmul(Ag[:, :, :, 2], q[:, :, :, 2])
-            d = turned @ self.to_segment  # (b, R, x, P)
+            d = frame_matmul(turned, self.to_segment)  # (b, R, x, P)
             out.append((d[:, :, 0].square() + d[:, :, 1].square() + d[:, :, 2].square()).sqrt())
         return out[0] if len(out) == 1 else torch.cat(out)
 
@@ -285,9 +286,12 @@ def _solve(body, model, target, w, iterations, prior_scale) -> torch.Tensor:
         J = ((L - L0[None]) / (step.T[..., None] * LENGTH_SIGMA_M)).permute(1, 2, 0)  # (n, P, S)
         r = (L0 - target) / LENGTH_SIGMA_M  # (B, P), in units of the lengths' spread
         wr = w * (huber_r / r.abs().clamp_min(1e-12)).clamp(max=1.0)
-        A = J.transpose(1, 2) @ (wr[..., None] * J) + prior
-        g = J.transpose(1, 2) @ (wr * r)[..., None] + ((s - mu) * inv_var)[..., None]
-        s = s - torch.linalg.solve(A, g)[..., 0]
+        # one frame's normal equations by themselves (kama.numerics): the first iteration's
+        # Jacobian is shared, and broadcasting it would sum the frames' products in one block
+        Jt = J.transpose(1, 2).expand(r.shape[0], -1, -1)  # (B, S, P)
+        A = (Jt.unsqueeze(2) * (wr.unsqueeze(1) * Jt).unsqueeze(1)).sum(-1) + prior
+        g = matvec(Jt, wr * r) + (s - mu) * inv_var
+        s = s - torch.linalg.solve(A, g.unsqueeze(-1))[..., 0]
         if upper is not None:
             s = torch.maximum(torch.minimum(s, upper), lower)
     return s

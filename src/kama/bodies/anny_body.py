@@ -28,6 +28,7 @@ import numpy as np
 
 from kama.bodies.anny_limits import ANNY_LIMITS
 from kama.bodies.base import BodyParts, SkinnedBody
+from kama.numerics import frame_matmul, frame_sum, power
 from kama.runtime import kept_tables
 from kama.cache import cache_dir
 from kama.export import ANNY_TO_KAMA as _ANNY_TO_KAMA
@@ -282,19 +283,21 @@ class AnnyBody(SkinnedBody):
         hats = torch.relu(1.0 - (v - self._hat_anchor).abs() / self._hat_spacing)
         R = self._pheno_projection.shape[0]  # blendshapes, each a product of `width` factors
         width = self._factor_constants.shape[0] // R
-        factors = torch.addmm(self._factor_constants, hats, self._factor_dirs).view(shape.shape[0], width, R)
+        # (one product per shape, kama.numerics: a shape's coefficients do not depend on the
+        # shapes asked for beside it)
+        factors = frame_matmul(hats, self._factor_dirs, self._factor_constants).view(shape.shape[0], width, R)
         # a chain of products, not prod(1): its backward, with the many zero hats, is 2x slower
         w, *rest = factors.unbind(1)
         for f in rest:
             w = w * f
-        return w @ self._pheno_projection
+        return frame_matmul(w, self._pheno_projection)
 
     def reference_blend_coefficients(self, shape: torch.Tensor) -> torch.Tensor:
         """anny's own implementation of `blend_coefficients` (slower; kept to test ours)."""
         w = self._reference_coefficients(
             shape, list(PHENOTYPES), self._anchors, self._reference_mask, extrapolate=False
         )
-        return w @ self._pheno_projection
+        return frame_matmul(w, self._pheno_projection)
 
     root_offsets_unaligned = True
 
@@ -317,13 +320,14 @@ class AnnyBody(SkinnedBody):
         # one product forms it, every step of the iteration then runs on 9 rows of n B values
         # (batched 3 x 3 products or cross products of (B, n, 3) rows cost several times more
         # on the CPU)
-        M = torch.addmm(plan["M0"], plan["Mdirs"], coeffs.T)  # (9 n, B)
+        # (one product per shape, kama.numerics)
+        M = frame_matmul(coeffs, plan["Mdirs"], plan["M0"]).T.contiguous()  # (9 n, B)
         n = M.shape[0] // 9
         R = _polar_rows(M.view(9, n * B), plan["iterations"]).view(1, 3, 3, n, B)  # [-, k, j, bone, b]
         A = (plan["U"] * R).sum(2).permute(3, 2, 0, 1)  # A_ik = sum_j U_ij R_kj: (B, n, 3, 3)
         if plan["other"] is None:
             return A.contiguous()
-        M = torch.addmm(plan["P0"], coeffs, plan["Pdirs"]).view(B, len(plan["other"]), 3, 3)
+        M = frame_matmul(coeffs, plan["Pdirs"], plan["P0"]).view(B, len(plan["other"]), 3, 3)
         R = _nearest_rotation_horn(M, plan["q0"], plan["squarings"])
         return torch.cat([A, plan["Uother"] @ R.transpose(-1, -2)], 1).index_select(1, plan["inverse"])
 
@@ -355,8 +359,8 @@ class AnnyBody(SkinnedBody):
         U = self._U.double().cpu()
         plan = {
             "iterations": iterations,
-            "M0": orient0[polar].flatten(-2).T.reshape(-1, 1).to(**cast),  # (9 n, 1) [entry, bone]
-            "Mdirs": dirs[:, polar].flatten(-2).permute(2, 1, 0).reshape(9 * n, C).to(**cast),
+            "M0": orient0[polar].flatten(-2).T.reshape(-1).to(**cast),  # (9 n,) [entry, bone]
+            "Mdirs": dirs[:, polar].flatten(-2).permute(0, 2, 1).reshape(C, 9 * n).contiguous().to(**cast),
             "U": U[polar].permute(1, 2, 0).reshape(3, 1, 3, n, 1).to(**cast),  # [i, -, j, bone, -]
             "polar": polar.to(self.device),
             "other": None,
@@ -491,7 +495,7 @@ def _horn_start(M: torch.Tensor) -> torch.Tensor:
     T = _QUATERNION_TABLE.to(M)
     m = M.reshape(M.numel() // 9, 9)
     eye = torch.eye(4, dtype=M.dtype, device=M.device).view(1, 16)
-    return torch.addcmul(m @ T, m.norm(dim=1, keepdim=True), eye, value=3.0 ** 0.5).view(m.shape[0], 4, 4)
+    return torch.addcmul(frame_matmul(m, T), m.norm(dim=1, keepdim=True), eye, value=3.0 ** 0.5).view(m.shape[0], 4, 4)
 
 
 def _horn_square(P: torch.Tensor) -> torch.Tensor:
@@ -503,7 +507,7 @@ def _horn_rotation(P: torch.Tensor, q0: torch.Tensor, shape) -> torch.Tensor:
     """The rotation R(q) of q = P q0 normalised, shaped `shape` (..., 3, 3)."""
     b = P.shape[0]
     q = torch.nn.functional.normalize(torch.bmm(P, q0.expand(*shape[:-2], 4).reshape(b, 4, 1)), dim=1)
-    return (torch.bmm(q, q.transpose(1, 2)).view(b, 16) @ _QUATERNION_TABLE.to(P).T).view(shape)
+    return frame_matmul(torch.bmm(q, q.transpose(1, 2)).view(b, 16), _QUATERNION_TABLE.to(P).T).view(shape)
 
 
 #: flat indices (row-major 3 x 3) of the four entries whose products form each cofactor:
@@ -527,7 +531,9 @@ def _polar_rows(X: torch.Tensor, iterations: int) -> torch.Tensor:
     for _ in range(iterations):
         a, b, e, f = X.index_select(-2, index).unflatten(-2, (4, 9)).unbind(-3)
         cof = a * b - e * f
-        q = (X * cof).sum(-2, keepdim=True).clamp_min(1e-30).pow(-1.0 / 3.0)
+        # (the sum and the power in orders and formulas a matrix's position does not change:
+        # kama.numerics)
+        q = power(frame_sum(X * cof, -2, keepdim=True).clamp_min(1e-30), -1.0 / 3.0)
         X = (0.5 * c * q) * torch.add(X, q * cof, alpha=c)
     return X
 

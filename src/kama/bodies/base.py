@@ -38,6 +38,7 @@ import torch
 
 from kama.keypoints import get_keypoint_set
 from kama.rigmaps import RIG_MAPS
+from kama.numerics import shared_matmul
 from kama.runtime import kept_tables
 
 
@@ -445,8 +446,13 @@ class SkinnedBody(torch.nn.Module):
         return list(get_keypoint_set(keypoint_set).names)
 
     def keypoints_from_vertices(self, vertices: torch.Tensor, keypoint_set: str = "kama26") -> torch.Tensor:
-        """(B, V, 3) vertices -> (B, K, 3) keypoints."""
-        return torch.einsum("kv,bvd->bkd", self.keypoint_regressor(keypoint_set).to(vertices.dtype), vertices)
+        """(B, V, 3) vertices -> (B, K, 3) keypoints, one (K, V) @ (V, 3) product per frame: a
+        frame's keypoints are the same alone and in a batch (kama.numerics; a product over all
+        frames at once sums the V vertices in a batch-dependent order, 1e-5 m apart in float32)."""
+        W = self.keypoint_regressor(keypoint_set).to(vertices.dtype)
+        if vertices.dim() == 2:
+            return W @ vertices
+        return shared_matmul(W, vertices.reshape(-1, *vertices.shape[-2:])).view(*vertices.shape[:-2], W.shape[0], 3)
 
     def _check_set(self, keypoint_set: str) -> None:
         if keypoint_set not in self._regressors and keypoint_set not in self._joint_sets:

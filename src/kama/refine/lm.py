@@ -55,6 +55,7 @@ from kama.refine.terms import (
     residuals,
     shape_residuals,
 )
+from kama.numerics import atan2, frame_bmm, matvec
 from kama.runtime import kept_tables
 
 _MIN_DEPTH = 1e-3  # the perspective's clamp (kama.refine.terms.perspective)
@@ -133,7 +134,7 @@ def swing_twist_jacobian(rotvec: torch.Tensor, angles: bool = False):
     Dsy = (Dw * y + w * Dy + Dz * x + z * Dx - sy * Ds) / s
     n2 = sx * sx + sy * sy
     n = torch.sqrt(torch.clamp(n2, min=1e-24))
-    F = 2.0 * torch.atan2(n, s) / n
+    F = 2.0 * atan2(n, s) / n
     u2 = n2 / s2
     # G = (dF/dn) / n, by its series for small swings (the closed form cancels there)
     G = torch.where(u2 < 1e-4, (2.0 / (s2 * s)) * (-2.0 / 3.0 + 0.8 * u2),
@@ -142,7 +143,7 @@ def swing_twist_jacobian(rotvec: torch.Tensor, angles: bool = False):
     jac = torch.stack([DF * sx + F * Dsx, DF * sy + F * Dsy, Dtw], -2)
     if not angles:
         return jac
-    return jac, torch.cat([F * sx, F * sy, 2.0 * torch.atan2(z, w)], -1)
+    return jac, torch.cat([F * sx, F * sy, 2.0 * atan2(z, w)], -1)
 
 
 @dataclass
@@ -369,7 +370,9 @@ class _Objective:
         torch.mul(JT[:, :, 0:1], Mk[:, :, 0], out=JM)
         JM.addcmul_(JT[:, :, 1:2], Mk[:, :, 1]).addcmul_(JT[:, :, 2:3], Mk[:, :, 2])
         H = JM.view(b, P, 3 * K) @ JT.view(b, P, 3 * K).transpose(1, 2)
-        g = (JT.view(b, P, 3 * K) @ q.transpose(1, 2).reshape(b, 3 * K, 1)).squeeze(-1)
+        # (a product and a contiguous sum: a batched matrix-vector product rounds differently
+        # at b = 1, kama.numerics)
+        g = matvec(JT.view(b, P, 3 * K), q.transpose(1, 2).reshape(b, 3 * K))
         sq = sum(terms.values())
         const = torch.zeros_like(sq)
 
@@ -386,7 +389,7 @@ class _Objective:
                 # (the matrices are symmetric), then the selected one: far cheaper than b
                 # matrix-vector products
                 d = x.unsqueeze(0) - self.prior_means.unsqueeze(1)
-                g[:, a0 : 3 * N] += torch.bmm(d, self.prior_hessian)[k, torch.arange(b, device=k.device)]
+                g[:, a0 : 3 * N] += frame_bmm(d, self.prior_hessian)[k, torch.arange(b, device=k.device)]
                 const = c0.double()
                 pose_term = pose_term + y.double().square().sum(1)
             sq = sq + pose_term
@@ -575,8 +578,9 @@ def solve_lm(
         Msys.diagonal(dim1=1, dim2=2).add_(damp)
         Lc, info = torch.linalg.cholesky_ex(Msys)
         ok = info == 0
-        y = torch.linalg.solve_triangular(Lc, -g_eff.unsqueeze(-1), upper=False)
-        delta = torch.linalg.solve_triangular(Lc.transpose(-1, -2), y, upper=True).squeeze(-1)
+        # (cholesky_solve: the two triangular solves with one right-hand side take a
+        # batch-size-dependent path, kama.numerics)
+        delta = torch.cholesky_solve(-g_eff.unsqueeze(-1), Lc).squeeze(-1)
         delta = torch.where(ok[:, None], delta, torch.zeros_like(delta))
         # the model's decrease -(2 d^T g + d^T H d), with (H + damping) d = -g
         pred = -(delta * ga).sum(1) - (damp * delta * delta).sum(1)

@@ -46,6 +46,7 @@ import torch
 
 from kama.camera import project_per_frame
 from kama.refine.problem import Problem
+from kama.numerics import frame_bmm
 
 
 def perspective(points: torch.Tensor, cam: torch.Tensor, min_depth: float = 1e-3) -> torch.Tensor:
@@ -209,7 +210,9 @@ def prior_vector_residuals(problem: Problem, x: torch.Tensor) -> tuple[torch.Ten
     # every component's whitened deviation y_m = U_m^T (x - mu_m), then the best one
     # (as one product per component over the batch: einsum's own set-up costs more than the
     # product for one frame)
-    y = torch.bmm((x.unsqueeze(0) - prior.means.to(**cast).unsqueeze(1)), prior.precision_chol.to(**cast)).transpose(0, 1)
+    # (frame_bmm: a frame's deviations, and the component picked from them, do not depend on
+    # the frames beside it)
+    y = frame_bmm((x.unsqueeze(0) - prior.means.to(**cast).unsqueeze(1)), prior.precision_chol.to(**cast)).transpose(0, 1)
     const = prior.log_const.to(**cast)
     k = (0.5 * y.square().sum(-1) + const).argmin(1)
     y_k = y[torch.arange(x.shape[0], device=x.device), k]
