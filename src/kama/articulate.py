@@ -62,7 +62,7 @@ from kama.fit import Fit
 from kama.geometry import (CF_SMALL_BATCH, matmul_cf, matvec_cf, minimal_rotation, minimal_rotation_cf, norm_cf, rotmat_to_rotvec_cf,
                            rotvec_to_rotmat_cf, similarity_fit, similarity_fit_cf, swing_twist, unitquat_to_rotmat_cf, weighted_kabsch)
 from kama.keypoints import get_keypoint_set, set_lineage
-from kama.numerics import atan2
+from kama.numerics import atan2, column_matmul, frame_matmul, frame_mean, frame_sum
 from kama.rigmaps import HAND_NEIGHBOUR_WEIGHTS, HINGES, rig_map
 from kama.runtime import kept_tables, torch_threads
 from kama.shape_estimation import estimate_shape
@@ -728,7 +728,7 @@ def _torso_candidates_fast(pose, tp, c):
     collars = [_chain_cf(R, idx) for idx in tp["collars"]]
     feats = rotmat_to_rotvec_cf(torch.stack([spine, neck, *collars], 2))  # (3, 4, B)
     f = torch.cat([feats.permute(2, 1, 0).reshape(B, -1), feats.new_ones(B, 1)], -1)
-    y = (f @ tp["W"]).view(B, M, nb, 3).permute(3, 2, 1, 0).reshape(3, nb, M * B)
+    y = frame_matmul(f, tp["W"]).view(B, M, nb, 3).permute(3, 2, 1, 0).reshape(3, nb, M * B)
     rep = lambda t: t.repeat(*([1] * (t.dim() - 1)), M)  # noqa: E731
     R_all = R.new_empty(*R.shape[:3], (M + 1) * B)
     R_all[..., :B] = R
@@ -792,7 +792,9 @@ def _torso_from_map_fast(body, plan: _Plan, keypoint_set, maps, x, c, shape, par
     f = s * model_m + t.unsqueeze(1)  # (3, K, M, B)
     fitted_cf = fitted.permute(2, 1, 0)
     d0, d = fitted_cf - x_cf, f - x_cf.unsqueeze(2)
-    cost = torch.cat([(c_cf * (d0 * d0).sum(0)).sum(0, keepdim=True), (c_cf.unsqueeze(1) * (d * d).sum(0)).sum(0)])
+    # (the sums over the keypoints in an order the batch does not change: the maps compete on
+    # these costs, kama.numerics)
+    cost = torch.cat([frame_sum(c_cf * (d0 * d0).sum(0), 0, keepdim=True), frame_sum(c_cf.unsqueeze(1) * (d * d).sum(0), 0)])
     cost = torch.nan_to_num(cost, nan=math.inf)  # (M + 1, B)
     if failed:
         cost[1:, failed] = math.inf
@@ -1068,7 +1070,7 @@ def _walk_fast(plan: _Plan, obs, mode, rest, bend=False):
     rest = torch.cat([rest, rest.new_zeros(rest.shape[0], 1, 3)], 1).permute(2, 1, 0).contiguous()  # (3, K + 1, Bs)
     nbr = fp["multi_nbr"]
     source = _take(rest, nbr)
-    source = source - source.mean(-2, keepdim=True)  # near its centroid: float32 sums keep their digits
+    source = source - frame_mean(source, -2, keepdim=True)  # near its centroid: float32 sums keep their digits
     key = ("neighbour_scale", dtype, bend)
     if key not in fp:
         fp[key] = _neighbour_scale(plan, nbr, fp["multi_k"], K, device, dtype, bend).unsqueeze(-1)
@@ -1196,10 +1198,16 @@ def _moments_cf(alpha, beta, P, G):
     """Keypoints (3, K, N) of the reduced model's sum_s alpha_ks P_s + G_s beta_ks over bones s
     with positions P (3, S, N) and rotations G (3, 3, S, N); beta (K, 3 S) over (y, s), shared
     by the frames, or (N, K, S, 3) per frame. Components first, both sums are one matrix
-    product against all frames."""
-    out = alpha @ P
+    product against all frames (column_matmul: a frame's keypoints do not depend on the frames
+    beside it)."""
+    N = P.shape[-1]
+
+    def shared(W, X):  # (K, Q) @ (3, Q, N) -> (3, K, N)
+        return column_matmul(W, X.permute(1, 0, 2).reshape(X.shape[1], 3 * N)).view(W.shape[0], 3, N).transpose(0, 1)
+
+    out = shared(alpha, P)
     if beta.dim() == 2:
-        return out + beta @ G.reshape(3, -1, G.shape[-1])
+        return out + shared(beta, G.reshape(3, -1, N))
     return out + torch.einsum("xysn,nksy->xkn", G, beta)
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import roma
 import torch
 
-from kama.numerics import atan2
+from kama.numerics import atan2, frame_sum
 
 _EPS = 1e-9
 
@@ -76,8 +76,8 @@ def weighted_kabsch(
     """
     w = weights.clamp_min(0)
     wsum = w.sum(-1, keepdim=True).clamp_min(_EPS)
-    s_bar = (w.unsqueeze(-1) * source).sum(-2, keepdim=True) / wsum.unsqueeze(-1)
-    t_bar = (w.unsqueeze(-1) * target).sum(-2, keepdim=True) / wsum.unsqueeze(-1)
+    s_bar = frame_sum(w.unsqueeze(-1) * source, -2, keepdim=True) / wsum.unsqueeze(-1)
+    t_bar = frame_sum(w.unsqueeze(-1) * target, -2, keepdim=True) / wsum.unsqueeze(-1)
     s = source - s_bar
     t = target - t_bar
     H = (w.unsqueeze(-1) * t).transpose(-1, -2) @ s  # cross-covariance (target x source)
@@ -197,25 +197,24 @@ def norm_cf(v: torch.Tensor, keepdim: bool = False) -> torch.Tensor:
     return (v * v).sum(0, keepdim=keepdim).sqrt()
 
 
-#: below this many matrices a product is one broadcast multiply and a sum (the fewest torch
-#: operations, which is what a few frames cost); from it on, multiply-adds of whole rows (the
-#: fewest passes over memory, up to twice as fast at thousands of frames)
+#: from this many frames the articulation's forward kinematics steps bone by bone on views
+#: (sparing the gathers of a batched step per depth, its larger cost there)
 CF_SMALL_BATCH = 2048
 
 
 def matmul_cf(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """(3, 3, *batch) @ (3, 3, *batch) -> (3, 3, *batch), batches of the same rank broadcast."""
-    if a.numel() < 9 * CF_SMALL_BATCH and b.numel() < 9 * CF_SMALL_BATCH:
-        return (a.unsqueeze(2) * b.unsqueeze(0)).sum(1)
+    """(3, 3, *batch) @ (3, 3, *batch) -> (3, 3, *batch), batches of the same rank broadcast.
+    One formula at every batch size (multiply-adds of whole rows, which the vector units fuse):
+    a broadcast product and sum for small batches rounded differently, so a frame's product
+    changed with the batch's size."""
     out = a[:, 0:1] * b[0:1]
     out = torch.addcmul(out, a[:, 1:2], b[1:2])
     return torch.addcmul(out, a[:, 2:3], b[2:3])
 
 
 def matvec_cf(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """(3, 3, *batch) @ (3, *batch) -> (3, *batch), batches of the same rank broadcast."""
-    if a.numel() < 9 * CF_SMALL_BATCH and v.numel() < 3 * CF_SMALL_BATCH:
-        return (a * v.unsqueeze(0)).sum(1)
+    """(3, 3, *batch) @ (3, *batch) -> (3, *batch), batches of the same rank broadcast (one
+    formula at every batch size, as matmul_cf)."""
     out = a[:, 0] * v[0:1]
     out = torch.addcmul(out, a[:, 1], v[1:2])
     return torch.addcmul(out, a[:, 2], v[2:3])
@@ -325,12 +324,13 @@ def similarity_fit_cf(source: torch.Tensor, target: torch.Tensor, weights: torch
     (batches of the same rank broadcast) -> s (*batch), t (3, *batch). The sums over the K
     points then run over whole batch vectors."""
     w = weights.clamp_min(0)
-    wsum = w.sum(0).clamp_min(_EPS)
-    m = (w * source).sum(1) / wsum
-    y = (w * target).sum(1) / wsum
+    # the sums over the K points in an order the batch does not change (kama.numerics)
+    wsum = frame_sum(w, 0).clamp_min(_EPS)
+    m = frame_sum(w * source, 1) / wsum
+    y = frame_sum(w * target, 1) / wsum
     dm = source - m.unsqueeze(1)
     dy = target - y.unsqueeze(1)
-    num = (w * (dm * dy).sum(0)).sum(0)
-    den = (w * (dm * dm).sum(0)).sum(0).clamp_min(_EPS)
+    num = frame_sum(w * (dm * dy).sum(0), 0)
+    den = frame_sum(w * (dm * dm).sum(0), 0).clamp_min(_EPS)
     s = num / den
     return s, y - s * m

@@ -38,7 +38,7 @@ import torch
 
 from kama.keypoints import get_keypoint_set
 from kama.rigmaps import RIG_MAPS
-from kama.numerics import shared_matmul
+from kama.numerics import frame_matmul, shared_matmul
 from kama.runtime import kept_tables
 
 
@@ -486,7 +486,8 @@ class SkinnedBody(torch.nn.Module):
     def shape_state(self, shape: torch.Tensor, alignment: bool = True):
         """(B, S) shape -> blend coefficients (B, C), rest joints h (B, J, 3), alignment A or None."""
         coeffs = self.blend_coefficients(shape)
-        h = self.template_joints + torch.einsum("bc,cjd->bjd", coeffs, self.joint_dirs)
+        # (frame_matmul: a shape's rest joints do not depend on the shapes beside it)
+        h = self.template_joints + frame_matmul(coeffs, self.joint_dirs.flatten(1)).view(coeffs.shape[0], -1, 3)
         return coeffs, h, self.bone_alignment(coeffs) if alignment else None
 
     @kept_tables
@@ -640,7 +641,7 @@ class SkinnedBody(torch.nn.Module):
         offsets = h - h[:, self._parent_index]
         offsets = (GA_off[:, self._parent_index] @ offsets.unsqueeze(-1)).squeeze(-1)
         offsets[:, 0] = h[:, 0]
-        return GA, torch.einsum("ij,bjd->bid", self._ancestors, offsets)
+        return GA, shared_matmul(self._ancestors, offsets)
 
     @kept_tables
     def rest_keypoint_model(self, keypoint_set: str = "kama26", shape: torch.Tensor | None = None,
@@ -762,20 +763,28 @@ class SkinnedBody(torch.nn.Module):
                 with torch.inference_mode(False):
                     mom[key] = self._dense_m(mom, coeffs[:1], h[:1], K, J).detach()
             m = mom[key]
-            rotated = torch.einsum("bjxy,kjy->bkx", GA, m[0])
+            rotated = self._rotated_moments(GA, m[0])
         elif shared_shape and pose_feat is None:  # one shape for every frame: one moment table
             m = self._dense_m(mom, coeffs[:1], h[:1], K, J)
-            rotated = torch.einsum("bjxy,kjy->bkx", GA, m[0])
+            rotated = self._rotated_moments(GA, m[0])
         else:
             m = self._dense_m(mom, coeffs, h, K, J, pose_feat)
             rotated = torch.einsum("bjxy,bkjy->bkx", GA, m.expand(GA.shape[0], -1, -1, -1))
-        return rotated + torch.einsum("kj,bjd->bkd", a_dense, joints)
+        return rotated + shared_matmul(a_dense, joints)
+
+    @staticmethod
+    def _rotated_moments(GA: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+        """sum_j GA_j m_kj for every frame, (B, J, 3, 3) and (K, J, 3) -> (B, K, 3), with
+        frame_matmul's guarantee (one shared table against all frames)."""
+        B, J = GA.shape[:2]
+        out = frame_matmul(GA.permute(0, 2, 1, 3).reshape(B, 3, J * 3), m.permute(1, 2, 0).reshape(J * 3, -1))
+        return out.transpose(1, 2)
 
     @staticmethod
     def _dense_m(mom, coeffs, h, K, J, pose_feat=None):
         """(B, K, J, 3) m_kc = n_kc - a_kc h_c, zero off the moment pairs."""
         k, c, a = mom["k"], mom["c"], mom["a"]
-        n = mom["n0"] + torch.einsum("bc,cpd->bpd", coeffs, mom["nS"])  # (B, P, 3)
+        n = mom["n0"] + frame_matmul(coeffs, mom["nS"].flatten(1)).view(coeffs.shape[0], -1, 3)  # (B, P, 3)
         if pose_feat is not None:
             n = n + torch.einsum("bq,qpd->bpd", pose_feat, mom["nP"])
         local = n - a[:, None] * h[:, c]
@@ -828,11 +837,12 @@ class SkinnedBody(torch.nn.Module):
                 P[i] = P[q] + (G[q] @ e[i].unsqueeze(-1)).squeeze(-1)
         Gs = torch.stack(G, 1)  # (B, A, 3, 3)
         Ps = torch.stack(P, 1)  # (B, A, 3)
+        # (the products shared by the frames with frame_matmul's guarantee, kama.numerics)
         if terms is not None:
-            return alpha @ Ps + torch.einsum("baxy,bkay->bkx", Gs, beta.expand(B, -1, -1, -1))
+            return shared_matmul(alpha, Ps) + torch.einsum("baxy,bkay->bkx", Gs, beta.expand(B, -1, -1, -1))
         # sum_a alpha_ka P_a + G_a beta_ka, as two matrix products
-        rotated = Gs.permute(0, 2, 1, 3).reshape(B, 3, -1) @ beta.permute(1, 2, 0).reshape(-1, beta.shape[0])
-        return alpha @ Ps + rotated.transpose(1, 2)
+        rotated = frame_matmul(Gs.permute(0, 2, 1, 3).reshape(B, 3, -1), beta.permute(1, 2, 0).reshape(-1, beta.shape[0]))
+        return shared_matmul(alpha, Ps) + rotated.transpose(1, 2)
 
     def reduced_shape_terms(self, active: Sequence[int], shape: torch.Tensor, keypoint_set: str = "kama26"):
         """The shape-dependent parts (e, beta, h0) of `reduced_keypoints`' plan for (B, S) shapes.
@@ -854,14 +864,14 @@ class SkinnedBody(torch.nn.Module):
             A_off = torch.cat([torch.eye(3, dtype=h.dtype, device=h.device).expand(B, 1, 3, 3), A[:, 1:]], 1)
         par = self._parent_index
         d = (A_off[:, par] @ (h - h[:, par]).unsqueeze(-1)).squeeze(-1)  # (B, J, 3); d_0 = 0
-        e_all = torch.einsum("cj,bjd->bcd", sp["path"], d)  # (B, J, 3)
+        e_all = shared_matmul(sp["path"], d)  # (B, J, 3)
         n_act = len(order)
         K = sp["K"]
-        beta = torch.einsum("kic,bcd->bkid", sp["a_passive"], e_all)  # (B, K, A, 3)
+        beta = shared_matmul(sp["a_passive"].flatten(0, 1), e_all).view(B, K, n_act, 3)  # (B, K, A, 3)
         if sp["moments"] is not None:
             k, c, a, slot = sp["moments"]
             mom = self._moments[keypoint_set]
-            n = mom["n0"] + torch.einsum("bc,cpd->bpd", coeffs, mom["nS"])  # (B, P, 3)
+            n = mom["n0"] + frame_matmul(coeffs, mom["nS"].flatten(1)).view(B, -1, 3)  # (B, P, 3)
             local = n - a[:, None] * h[:, c]
             Am = (A[:, c] @ local.unsqueeze(-1)).squeeze(-1)  # (B, P, 3)
             beta = beta.reshape(B, K * n_act, 3).index_add(1, slot, Am).view(B, K, n_act, 3)
