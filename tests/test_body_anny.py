@@ -210,26 +210,22 @@ def test_bone_alignment_float32_and_after_a_dtype_change(anny64):
     body.to(torch.float64)
 
 
-def test_global_rotations_both_schedules_match_the_chain(anny64):
-    """Pointer doubling (small batches) and the level walk (large ones) give the chain
-    product G_c = G_parent R_c, and the same gradients."""
+def test_global_rotations_match_the_chain(anny64):
+    """The level walk gives the chain product G_c = G_parent R_c and its gradients, a frame's
+    rotations bit-identical alone and in a batch."""
     g = torch.Generator().manual_seed(17)
-    for B in (1, 16):  # 104 and 1664 rotations: one schedule each
+    for B in (1, 16):
         R = roma.random_rotmat(B * anny64.num_joints, generator=g, dtype=torch.float64).view(B, -1, 3, 3)
         chain = []
         for j, p in enumerate(anny64.parents):
             chain.append(R[:, j] if p < 0 else chain[p] @ R[:, j])
         assert (anny64.global_rotations(R) - torch.stack(chain, 1)).abs().max() < 1e-13
+        assert torch.equal(anny64.global_rotations(R[-1:]), anny64.global_rotations(R)[-1:])
     R = R.requires_grad_(True)
     weights = torch.randn(R.shape, generator=g, dtype=torch.float64)
-    grads = []
-    for threshold in (0, 10**9):  # force the level walk, then the doubling
-        anny64._DOUBLING_BELOW = threshold
-        try:
-            grads.append(torch.autograd.grad((anny64.global_rotations(R) * weights).sum(), R)[0])
-        finally:
-            del anny64._DOUBLING_BELOW
-    assert (grads[0] - grads[1]).abs().max() < 1e-12
+    grad = torch.autograd.grad((anny64.global_rotations(R) * weights).sum(), R)[0]
+    ref = torch.autograd.grad((torch.stack(chain, 1) * weights).sum(), R)[0]
+    assert (grad - ref).abs().max() < 1e-12
 
 
 def test_repeated_shape_state_is_recalled_safely(anny64):

@@ -62,7 +62,7 @@ from kama.fit import Fit
 from kama.geometry import (CF_SMALL_BATCH, matmul_cf, matvec_cf, minimal_rotation, minimal_rotation_cf, norm_cf, rotmat_to_rotvec_cf,
                            rotvec_to_rotmat_cf, similarity_fit, similarity_fit_cf, swing_twist, unitquat_to_rotmat_cf, weighted_kabsch)
 from kama.keypoints import get_keypoint_set, set_lineage
-from kama.numerics import atan2, column_matmul, frame_matmul, frame_mean, frame_sum
+from kama.numerics import atan2, column_matmul, frame_einsum, frame_matmul, frame_mean, frame_sum
 from kama.rigmaps import HAND_NEIGHBOUR_WEIGHTS, HINGES, rig_map
 from kama.runtime import kept_tables, torch_threads
 from kama.shape_estimation import estimate_shape
@@ -1208,7 +1208,7 @@ def _moments_cf(alpha, beta, P, G):
     out = shared(alpha, P)
     if beta.dim() == 2:
         return out + shared(beta, G.reshape(3, -1, N))
-    return out + torch.einsum("xysn,nksy->xkn", G, beta)
+    return out + frame_einsum("xysn,nksy->xkn", G, beta)
 
 
 @kept_tables
@@ -1399,24 +1399,26 @@ def _kabsch(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor):
     # float64 from here: the rank test below must see the covariance of collinear points as
     # rank one, which float32 sums blur by more than its threshold
     s, t, w = source.double(), target.double(), weights.double().clamp_min(0)
-    wsum = w.sum(-2)
+    # (the sums over the points, and over a matrix's entries, in an order the batch does not
+    # change: frame_sum, kama.numerics)
+    wsum = frame_sum(w, -2)
     # centring the target suffices: then sum w (s - s_bar) t^T = sum w s t^T
-    t = t - (w * t).sum(-2, keepdim=True) / wsum.clamp_min(1e-9).unsqueeze(-2)
+    t = t - frame_sum(w * t, -2, keepdim=True) / wsum.clamp_min(1e-9).unsqueeze(-2)
     wt = w * t
     if s.shape[-1] == 1:  # M_ab = sum_i s_ia (w_i t_ib), sw = sum_i w_i s_i, sum_i w_i |s_i|^2
-        s = s[..., 0]
-        M = torch.einsum("anp,bnpf->abnf", s, wt)
-        sw = torch.einsum("anp,npf->anf", s, w)
-        wss = torch.einsum("np,npf->nf", (s * s).sum(0), w)
+        s = s[..., 0].unsqueeze(-1)
+        M = frame_sum(s.unsqueeze(1) * wt.unsqueeze(0), -2)
+        sw = frame_sum(s * w, -2)
+        wss = frame_sum((s * s).sum(0) * w, -2)
     else:
-        M = (s.unsqueeze(1) * wt.unsqueeze(0)).sum(-2)
+        M = frame_sum(s.unsqueeze(1) * wt.unsqueeze(0), -2)
         ws = w * s
-        sw, wss = ws.sum(-2), (ws * s).sum((0, -2))
+        sw, wss = frame_sum(ws, -2), frame_sum(ws * s, (0, -2))
     ga = wss - (sw * sw).sum(0) / wsum.clamp_min(1e-9)  # sum w |s - s_bar|^2
-    gb = (wt * t).sum((0, -2))
-    f2 = (M * M).sum((0, 1))
+    gb = frame_sum(wt * t, (0, -2))
+    f2 = frame_sum(M * M, (0, 1))
     MtM = matmul_cf(M.transpose(0, 1), M)
-    minors2 = 0.5 * (f2 * f2 - (MtM * MtM).sum((0, 1)))  # sum of squared 2x2 minors
+    minors2 = 0.5 * (f2 * f2 - frame_sum(MtM * MtM, (0, 1)))  # sum of squared 2x2 minors
     (xx, xy, xz), (yx, yy, yz), (zx, zy, zz) = M
     # Horn's N, quaternion order (w, x, y, z); symmetric, entries n_ij
     n00, n01, n02, n03 = xx + yy + zz, yz - zy, zx - xz, xy - yx
@@ -1429,13 +1431,17 @@ def _kabsch(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor):
     c0 = _det4_sym(n00, n01, n02, n03, n11, n12, n13, n22, n23, n33)
     # both bound the largest eigenvalue (the second up to the rounding of ga, gb: hence the margin)
     lam = torch.minimum((3.0 * f2).sqrt(), 0.5 * (ga + gb) * (1.0 + 1e-5) + 1e-30)
+    # a matrix stops once its step is at round-off (and keeps its root while the others go on:
+    # its answer does not depend on which matrices share the batch)
+    going = torch.ones_like(lam, dtype=torch.bool)
     for i in range(60):
         l2 = lam * lam
         p = (l2 + c2) * l2 + c1 * lam + c0
         dp = (4.0 * l2 + 2.0 * c2) * lam + c1
         step = p / torch.where(dp > 0, dp, torch.ones_like(dp))
-        lam = lam - step
-        if i % 2 == 1 and bool((step.abs() <= 1e-13 * lam.abs().clamp_min(1e-300)).all()):
+        lam = torch.where(going, lam - step, lam)
+        going = going & (step.abs() > 1e-13 * lam.abs().clamp_min(1e-300))
+        if i % 2 == 1 and not bool(going.any()):
             break
     q = _top_adjugate_row(n00 - lam, n01, n02, n03, n11 - lam, n12, n13, n22 - lam, n23, n33 - lam)
     q = q / norm_cf(q, keepdim=True).clamp_min(1e-300)

@@ -24,7 +24,8 @@ all but exactly, in float64 to 1e-16), so a frame's result is the same alone, in
 chunk and on any number of threads, on one CPU and capability (other vector units round
 differently, which the tests allow for by tolerances derived from the dtype):
 
-- `frame_matmul(x, W)`, `column_matmul(W, X)`, `shared_matmul(W, x)`, `frame_bmm`: frames (rows, columns
+- `frame_matmul(x, W)`, `column_matmul(W, X)`, `shared_matmul(W, x)`, `frame_bmm`,
+  `frame_einsum`: frames (rows, columns
   or matrices) times a shared matrix, through BLAS in float64 for float32 data (BLAS's
   per-row order cannot be fixed: see `frame_matmul`);
 - `matvec(A, v)`: batched matrix-vector products as a product and a contiguous sum;
@@ -62,11 +63,22 @@ def frame_matmul(x: torch.Tensor, W: torch.Tensor, bias: torch.Tensor | None = N
 
 
 def frame_bmm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """torch.bmm(a, b) where frames sit in the rows of the batch's matrices (a (C, B, n), b
-    (C, n, m): one product per component over all frames), with `frame_matmul`'s guarantee."""
+    """torch.matmul(a, b) (batched or broadcast) with `frame_matmul`'s guarantee, for products
+    whose BLAS call spans the frames: frames in the rows of the batch's matrices (a (C, B, n)
+    by b (C, n, m): one product per prior component over all frames), in their columns, or as
+    the batch of many small products."""
     if a.dtype == torch.float32:
-        return torch.bmm(a.double(), b.double()).to(torch.float32)
-    return torch.bmm(a, b)
+        return torch.matmul(a.double(), b.double()).to(torch.float32)
+    return torch.matmul(a, b)
+
+
+def frame_einsum(equation: str, *operands: torch.Tensor) -> torch.Tensor:
+    """torch.einsum with `frame_matmul`'s guarantee (float32 operands contracted in float64):
+    for contractions whose BLAS call spans the frames (a batched product over frames, or the
+    frames folded into a matrix dimension)."""
+    if operands[0].dtype == torch.float32:
+        return torch.einsum(equation, *(o.double() for o in operands)).to(torch.float32)
+    return torch.einsum(equation, *operands)
 
 
 def column_matmul(W: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
@@ -125,4 +137,4 @@ def power(x: torch.Tensor, p: float) -> torch.Tensor:
     return torch.exp(p * torch.log(x))
 
 
-__all__ = ["atan2", "column_matmul", "frame_bmm", "frame_matmul", "frame_mean", "frame_sum", "matvec", "power", "shared_matmul"]
+__all__ = ["atan2", "column_matmul", "frame_bmm", "frame_einsum", "frame_matmul", "frame_mean", "frame_sum", "matvec", "power", "shared_matmul"]

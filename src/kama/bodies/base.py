@@ -38,7 +38,7 @@ import torch
 
 from kama.keypoints import get_keypoint_set
 from kama.rigmaps import RIG_MAPS
-from kama.numerics import frame_matmul, shared_matmul
+from kama.numerics import column_matmul, frame_bmm, frame_einsum, frame_matmul, shared_matmul
 from kama.runtime import kept_tables
 
 
@@ -305,13 +305,6 @@ class SkinnedBody(torch.nn.Module):
         buf("_parent_index", parents_t, float_=False)
         buf("_chain_order", order, float_=False)
         buf("_chain_inverse", torch.argsort(order), float_=False)
-        # 2^i-th ancestors (the index J: a virtual identity bone above the root), i < log2(depth)
-        jumps = []
-        hop = [self.num_joints if p < 0 else p for p in self.parents] + [self.num_joints]
-        while len(jumps) == 0 or (1 << len(jumps)) < len(self._levels):
-            jumps.append(hop)
-            hop = [hop[a] for a in hop]
-        buf("_jump_ancestors", torch.tensor(jumps), float_=False)
         # ancestor matrix: p = ancestors @ offsets sums each bone's chain of offsets
         anc = torch.zeros(self.num_joints, self.num_joints)
         for j in range(self.num_joints):
@@ -515,27 +508,15 @@ class SkinnedBody(torch.nn.Module):
         return shape
 
     # ---------------------------------------------------------------- forward
-    #: below this many (batch x bone) rotations `global_rotations` takes the doubling path
-    _DOUBLING_BELOW = 1024
-
     def global_rotations(self, local_rotations: torch.Tensor) -> torch.Tensor:
         """(B, J, 3, 3) parent-relative -> (B, J, 3, 3) global rotations G_c = G_p R_c.
 
-        Two schedules of the same products, whichever is cheaper on the CPU at this size:
-        small batches (the one-body refinement calls this every step) by pointer doubling, the
-        product of each bone's 2^i nearest ancestors' rotations from that of 2^(i-1), log2 of
-        the depth steps of one batched product each (5 for anny's 17 levels, a few dozen ops
-        instead of ~130: each op costs microseconds there); large ones level by level with the
-        entries outermost, (3, 3, bones, B), where a level's 3 x 3 products are elementwise
-        over long rows (batched 3 x 3 products through matmul cost ~2x more).
+        Level by level with the entries outermost, (3, 3, bones, B): a level's 3 x 3 products
+        are elementwise over long rows. One schedule at every batch size: pointer doubling (a
+        bone's 2^i nearest ancestors' product from that of 2^(i-1)), 3.6x quicker for one body,
+        associates the products otherwise, so a frame's rotations (and every fit decision
+        downstream) changed with the batch's size.
         """
-        B, J = local_rotations.shape[:2]
-        if B * J < self._DOUBLING_BELOW:
-            eye = torch.eye(3, dtype=local_rotations.dtype, device=local_rotations.device).expand(B, 1, 3, 3)
-            X = torch.cat([local_rotations, eye], 1)  # the virtual bone J above the root: I
-            for ancestors in self._jump_ancestors:
-                X = X.index_select(1, ancestors) @ X
-            return X[:, :J]
         R = local_rotations.index_select(1, self._chain_order).permute(2, 3, 1, 0).contiguous()
         levels = [R[:, :, :1]]
         for (first, last), parent_pos in zip(self._chain_slices[1:], self._chain_parent_pos[1:]):
@@ -769,7 +750,7 @@ class SkinnedBody(torch.nn.Module):
             rotated = self._rotated_moments(GA, m[0])
         else:
             m = self._dense_m(mom, coeffs, h, K, J, pose_feat)
-            rotated = torch.einsum("bjxy,bkjy->bkx", GA, m.expand(GA.shape[0], -1, -1, -1))
+            rotated = frame_einsum("bjxy,bkjy->bkx", GA, m.expand(GA.shape[0], -1, -1, -1))
         return rotated + shared_matmul(a_dense, joints)
 
     @staticmethod
@@ -839,7 +820,7 @@ class SkinnedBody(torch.nn.Module):
         Ps = torch.stack(P, 1)  # (B, A, 3)
         # (the products shared by the frames with frame_matmul's guarantee, kama.numerics)
         if terms is not None:
-            return shared_matmul(alpha, Ps) + torch.einsum("baxy,bkay->bkx", Gs, beta.expand(B, -1, -1, -1))
+            return shared_matmul(alpha, Ps) + frame_einsum("baxy,bkay->bkx", Gs, beta.expand(B, -1, -1, -1))
         # sum_a alpha_ka P_a + G_a beta_ka, as two matrix products
         rotated = frame_matmul(Gs.permute(0, 2, 1, 3).reshape(B, 3, -1), beta.permute(1, 2, 0).reshape(-1, beta.shape[0]))
         return shared_matmul(alpha, Ps) + rotated.transpose(1, 2)
@@ -1039,7 +1020,7 @@ class SkinnedBody(torch.nn.Module):
                 alpha = (0.5 * vee / step.T[:, :, None, None]).permute(1, 2, 3, 0)  # (B, J, 3, S)
         # (X, C) @ (C, B S) as one product (the broadcast (X, C) @ (B, C, S) runs B small ones)
         C = dcoeffs.shape[1]
-        dhn = (plan["T"].T @ dcoeffs.permute(1, 0, 2).reshape(C, B * S)).view(-1, B, S).permute(1, 0, 2)  # (B, X, S)
+        dhn = column_matmul(plan["T"].T, dcoeffs.permute(1, 0, 2).reshape(C, B * S)).view(-1, B, S).permute(1, 0, 2)  # (B, X, S)
         dh = dhn[:, : 3 * J].reshape(B, J, 3, S)
         if not plan["moments"]:
             return ShapeTangents(shape, alignment, alpha, dh, dh.new_zeros(B, K, Pmax, 3, S))
@@ -1091,7 +1072,9 @@ class SkinnedBody(torch.nn.Module):
         B, J = rotations.shape[0], self.num_joints
         shape = self._shape_or_mean(shape, B).expand(B, -1)
         coeffs = self.blend_coefficients(shape) if coefficients is None else coefficients
-        hn = torch.addmm(plan["T0"], coeffs, plan["T"])  # (B, X): rest joints, then moments
+        # (the products that span the frames with frame_matmul's guarantee, kama.numerics: the
+        # refinement's steps must not depend on the frames solved beside them)
+        hn = frame_matmul(coeffs, plan["T"], plan["T0"])  # (B, X): rest joints, then moments
         h = hn[:, : 3 * J].view(B, J, 3)
         A = self.bone_alignment(coeffs) if alignment is None else alignment.expand(B, -1, -1, -1)
         G = self.global_rotations(rotations)
@@ -1120,7 +1103,7 @@ class SkinnedBody(torch.nn.Module):
         # whole batch (a broadcast matmul would copy the table B times); the result keeps the
         # (K, N, B, 3) memory order
         N = plan["carry"].shape[1]
-        carried = torch.bmm(plan["carry"], padded.permute(1, 2, 0, 3).reshape(K, Pmax, B * 3)).view(K, N, B, 3).permute(2, 0, 1, 3)
+        carried = frame_bmm(plan["carry"], padded.permute(1, 2, 0, 3).reshape(K, Pmax, B * 3)).view(K, N, B, 3).permute(2, 0, 1, 3)
         # the root carries the whole keypoint
         keypoints = carried[:, :, plan["root_pos"]].contiguous() if plan["root_pos"] is not None else padded.sum(2)
         # v_kn = carried_kn - alpha_kn p_n, laid out (B, N, 3, K) in memory (the contiguous
@@ -1147,11 +1130,11 @@ class SkinnedBody(torch.nn.Module):
                 w_off = torch.cat([torch.zeros_like(w[:, :1]), w[:, 1:]], 1) if self.root_offsets_unaligned else w
                 turned = _cross_columns(w_off, off, self._parent_index)
                 d = d + torch.cat([torch.zeros_like(turned[:, :1]), turned[:, 1:]], 1)
-            dshape = (plan["a_anc"] @ d.reshape(B, J, 3 * S)).view(B, K, 3, S)
+            dshape = shared_matmul(plan["a_anc"], d.reshape(B, J, 3 * S)).view(B, K, 3, S)
             if plan["moments"]:
                 GAp = GA.index_select(1, plan["c_pad"].view(-1)).view(B, K, Pmax, 3, 3)
                 GAp = GAp.permute(0, 1, 3, 2, 4).reshape(B * K, 3, Pmax * 3)
-                dshape = dshape + (GAp @ dm.reshape(B * K, Pmax * 3, S)).view(B, K, 3, S)
+                dshape = dshape + frame_bmm(GAp, dm.reshape(B * K, Pmax * 3, S)).view(B, K, 3, S)
                 if tan.alignment_rate is not None and A is not None:
                     dsk = _cross_columns(w, skin, c)  # (B, P, 3, S): w_c x skin per moment pair
                     dshape = dshape + dsk.new_zeros(B, K, 3, S).index_add(1, k, dsk)
@@ -1163,7 +1146,7 @@ class SkinnedBody(torch.nn.Module):
         (h_c - h_p), and the turned offsets G_p A_p (h_c - h_p) (B, J, 3) (the root's: h_0)."""
         d = _vec3(GA_parent, h - h.index_select(1, self._parent_index))
         d = torch.cat([h[:, :1], d[:, 1:]], 1)
-        return self._ancestors @ d, d
+        return shared_matmul(self._ancestors, d), d
 
     def _pose_corrective_jacobian(self, rotations, G, GA, plan) -> torch.Tensor:
         """(B, K, 3, N, 3) the pose-corrective blend shapes' share of d keypoint / d w: a world

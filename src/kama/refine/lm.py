@@ -55,7 +55,7 @@ from kama.refine.terms import (
     residuals,
     shape_residuals,
 )
-from kama.numerics import atan2, frame_bmm, matvec
+from kama.numerics import atan2, frame_bmm, frame_einsum, matvec
 from kama.runtime import kept_tables
 
 _MIN_DEPTH = 1e-3  # the perspective's clamp (kama.refine.terms.perspective)
@@ -329,9 +329,9 @@ class _Objective:
         # (w_i x v)_x = sum_z (T_z W)_xi v_z with T_z[x, y] = eps_xyz, per bone one
         # (9, 3) @ (3, K) product over its keypoints, already in JT's order
         TW = _hat((s.view(b, 1, 1, 1) * W).transpose(-1, -2)).reshape(b, N, 9, 3)  # [w_i]x per column i
-        JT[:, : 3 * N].view(b, N, 9, K).copy_(TW @ kj.lever.permute(0, 2, 3, 1))
+        JT[:, : 3 * N].view(b, N, 9, K).copy_(frame_bmm(TW, kj.lever.permute(0, 2, 3, 1)))
         if kj.rotation_extra is not None:
-            JT[:, : 3 * N].view(b, N, 3, 3, K).add_(s.view(b, 1, 1, 1, 1) * torch.einsum("bkxnj,bnji->bnixk", kj.rotation_extra, W))
+            JT[:, : 3 * N].view(b, N, 3, 3, K).add_(s.view(b, 1, 1, 1, 1) * frame_einsum("bkxnj,bnji->bnixk", kj.rotation_extra, W))
         if self.S:
             JT[:, 3 * N : 3 * N + self.S] = (s.unsqueeze(-1) * kj.shape).permute(0, 3, 2, 1)
         JT[:, -4] = skp.transpose(1, 2)
