@@ -224,6 +224,9 @@ def test_global_rotations_match_the_chain(anny64):
     R = R.requires_grad_(True)
     weights = torch.randn(R.shape, generator=g, dtype=torch.float64)
     grad = torch.autograd.grad((anny64.global_rotations(R) * weights).sum(), R)[0]
+    chain = []
+    for j, p in enumerate(anny64.parents):
+        chain.append(R[:, j] if p < 0 else chain[p] @ R[:, j])
     ref = torch.autograd.grad((torch.stack(chain, 1) * weights).sum(), R)[0]
     assert (grad - ref).abs().max() < 1e-12
 

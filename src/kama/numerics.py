@@ -107,7 +107,7 @@ def frame_sum(x: torch.Tensor, dim: int | tuple[int, ...], keepdim: bool = False
     dims = tuple(d % x.dim() for d in dims)
     kept = [d for d in range(x.dim()) if d not in dims]
     y = x.permute(*kept, *dims).contiguous()
-    out = y.view(*y.shape[: len(kept)], -1).sum(-1)
+    out = y.view(*y.shape[: len(kept)], math.prod(x.shape[d] for d in dims)).sum(-1)
     if keepdim:
         for d in sorted(dims):
             out = out.unsqueeze(d)

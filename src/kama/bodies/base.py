@@ -1010,12 +1010,18 @@ class SkinnedBody(torch.nn.Module):
             dcoeffs = torch.eye(S, dtype=shape.dtype, device=shape.device).expand(B, -1, -1)
         else:
             dcoeffs = ((c[B:].view(S, B, -1) - c[:B]) / step.T.unsqueeze(-1)).permute(1, 2, 0)
-        A_all = alignment if alignment is not None and not alignment_rates else self.bone_alignment(c if alignment_rates else c[:B])
+        # the alignments at the shape from the shape's own coefficients (as every other caller
+        # computes them), not from the probes' batch: a product over more rows rounds
+        # differently (in float64 BLAS's order is left as it is: kama.numerics), and the
+        # refinement's damped steps grow that 1e-16 to 1e-10 in two iterations
+        own = alignment if alignment is not None else self.bone_alignment(self.blend_coefficients(shape)) if self.aligns_bones else None
+        A_all = self.bone_alignment(c) if alignment_rates and own is not None else own
         alignment = alpha = None
         if A_all is not None:
-            alignment = A_all[:B]
+            alignment = own
             if alignment_rates:
-                W = alignment.unsqueeze(0).transpose(-1, -2) @ A_all[B:].view(S, B, J, 3, 3)  # A^T A(s + h e_i)
+                # the rates by differences within the probes' own batch (their rounding alike)
+                W = A_all[:B].unsqueeze(0).transpose(-1, -2) @ A_all[B:].view(S, B, J, 3, 3)  # A^T A(s + h e_i)
                 vee = torch.stack([W[..., 2, 1] - W[..., 1, 2], W[..., 0, 2] - W[..., 2, 0], W[..., 1, 0] - W[..., 0, 1]], -1)
                 alpha = (0.5 * vee / step.T[:, :, None, None]).permute(1, 2, 3, 0)  # (B, J, 3, S)
         # (X, C) @ (C, B S) as one product (the broadcast (X, C) @ (B, C, S) runs B small ones)

@@ -1,0 +1,85 @@
+"""A frame's fit with `kama fit`'s defaults does not depend on the frames fitted beside it, on
+the chunk it falls in or on the thread count, and the same call twice gives the same bits.
+
+The defaults are the articulation with the estimated shape, then the refinement from two
+starts with robust terms: two damped solves, a clamp at the shape bounds, the torso maps' and
+the two starts' choices on the objective. A batch-dependent kernel used to turn rounding into
+0.02 mm between a frame alone and in a batch, and into another minimum (41 mm) where the
+choices were near ties (benchmarks/bench_reproducibility.py, BENCHMARKS.md).
+"""
+
+import numpy as np
+import pytest
+import torch
+
+import kama
+from kama.cli import build_parser
+from kama.commands.fit import fit_chunk
+from kama.eval.data import make_test_set
+from kama.io.keypoint_file import KeypointData
+
+pytestmark = pytest.mark.numerics
+
+#: the bar (metres): a frame's keypoints alone and in a batch; the forms of kama.numerics make
+#: them bit-identical on the machines measured, and a float32 product could still differ by one
+#: rounding step in an entry whose float64 sum lies on a rounding boundary (about once in 1e7
+#: entries), which the refinement's damped solves can grow to micrometres, not to this
+TOLERANCE_M = 1e-5
+
+
+@pytest.fixture(scope="module")
+def data():
+    body = kama.load_body("anny")
+    ts = make_test_set("random", 12, seed=21, body=body)
+    g = torch.Generator().manual_seed(21)
+    kp = ts.keypoints3d.double() + 0.02 * torch.randn(ts.keypoints3d.shape, generator=g, dtype=torch.float64)
+    conf = torch.ones(kp.shape[:2], dtype=torch.float64)
+    conf[torch.rand(conf.shape, generator=g) < 0.05] = 0.0
+    kp[conf == 0] = float("nan")
+    return body, kp.numpy(), conf.numpy()
+
+
+def _fit(body, kp, conf):
+    args = build_parser().parse_args(["fit", "unused.json"])
+    return fit_chunk(args, KeypointData(keypoints=kp, confidence=conf), body, "kama26", None)
+
+
+@pytest.fixture(scope="module")
+def alone(data):
+    body, kp, conf = data
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return [_fit(body, kp[i:i + 1], conf[i:i + 1]) for i in range(len(kp))]
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_the_same_call_twice_is_bit_identical(data):
+    body, kp, conf = data
+    a, b = _fit(body, kp, conf), _fit(body, kp, conf)
+    for k in ("pose", "shape", "scale", "translation", "keypoints"):
+        assert torch.equal(getattr(a, k), getattr(b, k)), k
+    assert a.extras["start"] == b.extras["start"]
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("size", [12, 5])
+def test_a_frame_fits_alike_alone_in_a_batch_and_in_chunks(data, alone, threads, size):
+    body, kp, conf = data
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        parts = [_fit(body, kp[i:i + size], conf[i:i + size]) for i in range(0, len(kp), size)]
+    finally:
+        torch.set_num_threads(before)
+    kps = torch.cat([p.keypoints for p in parts])
+    starts = [s for p in parts for s in p.extras["start"]]
+    for i, one in enumerate(alone):
+        assert starts[i] == one.extras["start"][0], i  # the same of the two starts wins
+        d = float((kps[i] - one.keypoints[0]).norm(dim=-1).max())
+        assert d <= TOLERANCE_M, (i, d)
+    # the fits themselves, not only where they put the keypoints
+    shapes = torch.cat([p.shape for p in parts])
+    assert float((shapes - torch.cat([a.shape for a in alone])).abs().max()) <= 1e-4
+    assert np.isfinite(kps.numpy()).all()
