@@ -10,6 +10,9 @@ import kama
 from kama.geometry import minimal_rotation, minimal_rotation_cf, unitquat_to_rotmat_cf, weighted_kabsch
 from kama.synth import random_global, random_pose, random_shape
 
+#: float comparisons at the dtype's rounding: also run under every CPU capability (tests/test_cpu_capabilities.py)
+pytestmark = pytest.mark.numerics
+
 art = importlib.import_module("kama.articulate")
 
 

@@ -125,6 +125,7 @@ def test_rerun_skips_done_and_retries_failed_on_request(mixed, capsys):
     assert sorted(r["item"] for r in again) == ["clip00", "clip01", "clip02"]
 
 
+@pytest.mark.numerics
 def test_grouped_fits_match_single_fits(tmp_path):
     clips = _clips(tmp_path / "in", frames=(1, 2, 1, 1, 2, 1, 1, 3), seed=1)
     items, kind = discover(str(tmp_path / "in"))
@@ -138,18 +139,18 @@ def test_grouped_fits_match_single_fits(tmp_path):
     for it in items:
         a, b = _params(tmp_path / "alone" / it.key), _params(tmp_path / "grouped" / it.key)
         assert sorted(a) == sorted(b)
-        # float32 sums over a different batch round differently; the damped Gauss-Newton solves
-        # of the shape estimate and the refinement amplify that along what the keypoints leave
-        # loose (a few 1e-3 on a [0, 1] phenotype, up to 1e-2 rad about a weakly held bone axis,
-        # scale against height): the fits compared by what they do, a fraction of a millimetre
-        # on the body
+        # a frame's fit does not depend on the frames fitted beside it (kama.numerics): the
+        # parameters agree to float32 rounding, through the float64 sums of the products that
+        # span the frames (bit-identical on the machines measured; tests/test_reproducibility.py)
+        for k in ("pose", "shape", "scale", "translation"):
+            assert np.abs(np.asarray(a[k], np.float64) - np.asarray(b[k], np.float64)).max() <= 1e-5, (it.key, k)
         posed = [body(**{k: torch.as_tensor(p[k]).to(body.dtype) for k in ("pose", "shape", "scale", "translation")},
                       vertices=False).keypoints for p in (a, b)]
-        assert float((posed[0] - posed[1]).norm(dim=-1).max()) < 1e-3, it.key
+        assert float((posed[0] - posed[1]).norm(dim=-1).max()) < 1e-5, it.key
         sa = json.loads((tmp_path / "alone" / it.key / "summary.json").read_text())
         sb = json.loads((tmp_path / "grouped" / it.key / "summary.json").read_text())
         assert sb["frames"] == sa["frames"]
-        assert sb["mean_residual_mm"] == pytest.approx(sa["mean_residual_mm"], abs=0.05)
+        assert sb["mean_residual_mm"] == pytest.approx(sa["mean_residual_mm"], abs=1e-3)
 
 
 # -- the engine with a runner that costs nothing (in a small module: the worker processes import it)

@@ -1,5 +1,6 @@
 """The anny adapter against anny's own forward, and the generic body interface."""
 
+import pytest
 import roma
 import torch
 
@@ -210,6 +211,7 @@ def test_bone_alignment_float32_and_after_a_dtype_change(anny64):
     body.to(torch.float64)
 
 
+@pytest.mark.numerics
 def test_global_rotations_match_the_chain(anny64):
     """The level walk gives the chain product G_c = G_parent R_c and its gradients, a frame's
     rotations bit-identical alone and in a batch."""

@@ -121,13 +121,17 @@ def test_meshes_option(tmp_path):
     np.testing.assert_allclose(np.asarray(glb.vertices), back.vertices([2])[0].numpy() * [1, -1, -1], atol=1e-6)  # mesh files: OpenGL/glTF camera frame (y, z negated)
 
 
+@pytest.mark.numerics
 def test_streamed_npz_input_in_small_chunks_equals_json_input(tmp_path, articulated):
     data = load_keypoints(SAMPLE)
     save_keypoints(tmp_path / "kp.npz", data)
     code, out = fit(tmp_path, "--no-refine", "--meshes", "none", "--chunk-size", "4", src=tmp_path / "kp.npz")
     assert code == 0
     a, b = load_params(out / "params.npz"), load_params(articulated / "params.npz")
-    np.testing.assert_allclose(a["pose"], b["pose"], atol=1e-6)
+    # a frame's articulation does not depend on its chunk (kama.numerics): float32 rounding of
+    # angles below pi (2.4e-7) at most, a few steps of it allowed
+    np.testing.assert_allclose(a["pose"], b["pose"], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(a["shape"], b["shape"], rtol=0, atol=1e-6)
     np.testing.assert_array_equal(a["target"], b["target"])
     assert a["frame_ids"] == b["frame_ids"] and a["camera"] == b["camera"]
 

@@ -21,16 +21,20 @@ def random_set(body):
     return make_test_set("random", 5, seed=3, body=body, chunk_size=2)
 
 
+@pytest.mark.numerics
 def test_same_seed_same_data_other_seed_differs(body, random_set):
     same = make_test_set("random", 5, seed=3, body=body, chunk_size=2)  # bit-identical for the same seed
     for name in ("pose", "shape", "translation", "keypoints3d", "keypoints2d", "root", "camera", "vertices"):
         assert torch.equal(getattr(random_set, name), getattr(same, name)), name
-    # chunking must not matter beyond float32 round-off (matrix products block differently)
+    # chunking must not matter beyond float32 round-off: the skinning's products block by the
+    # chunk (the mesh is an output, left to BLAS), the keypoints' regression over the 13718
+    # vertices is per frame in float64 (a float32 product over the chunk put them 1.7e-5 m
+    # apart); float32's spacing at the bodies' 2-8 m is 2.4e-7 to 4.8e-7 m, 1e-6 m two steps
     again = make_test_set("random", 5, seed=3, body=body, chunk_size=4)
     for name in ("pose", "shape", "translation", "camera"):
         assert torch.equal(getattr(random_set, name), getattr(again, name)), name
     for name in ("keypoints3d", "root", "vertices"):
-        assert torch.allclose(getattr(random_set, name), getattr(again, name), atol=1e-6), name
+        assert torch.allclose(getattr(random_set, name), getattr(again, name), rtol=0, atol=1e-6), name
     assert torch.allclose(random_set.keypoints2d, again.keypoints2d, atol=1e-3)  # pixels
     other = make_test_set("random", 5, seed=4, body=body)
     assert (other.pose - random_set.pose).abs().max() > 0.1

@@ -1,9 +1,13 @@
 import math
 
 import roma
+import pytest
 import torch
 
 from kama.geometry import minimal_rotation, similarity_fit, swing_twist, twist_angle, weighted_kabsch
+
+#: float comparisons at the dtype's rounding: also run under every CPU capability (tests/test_cpu_capabilities.py)
+pytestmark = pytest.mark.numerics
 
 
 def test_minimal_rotation_maps_directions_with_smallest_angle():

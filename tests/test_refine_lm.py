@@ -24,6 +24,9 @@ sys.path.insert(0, __file__.rsplit("/", 1)[0])
 import smpl_synthetic as synth  # noqa: E402
 from posing import noisy_scene, residual_columns  # noqa: E402
 
+#: float comparisons at the dtype's rounding: also run under every CPU capability (tests/test_cpu_capabilities.py)
+pytestmark = pytest.mark.numerics
+
 lm = importlib.import_module("kama.refine.lm")  # the package exports a function named refine
 
 

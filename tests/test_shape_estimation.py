@@ -9,6 +9,9 @@ from kama.errors import InputError
 from kama.shape_estimation import estimate_shape, segment_lengths, segment_pairs
 from kama.synth import random_pose, random_shape
 
+#: float comparisons at the dtype's rounding: also run under every CPU capability (tests/test_cpu_capabilities.py)
+pytestmark = pytest.mark.numerics
+
 
 def rest_error_mm(body, a, b) -> torch.Tensor:
     """(B,) mean distance between the two shapes' rest meshes, each centred (mm)."""

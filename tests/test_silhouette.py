@@ -61,6 +61,7 @@ def _fit(body, pose, shape, trans, kp):
                keypoints=kp, residuals=torch.zeros(B, n), target=kp, confidence=torch.ones(B, n), method="test")
 
 
+@pytest.mark.numerics
 def test_a_displaced_and_rotated_body_moves_back_to_its_mask(truth):
     body, pose, shape, trans, out, mask, CAM = truth
     assert mask.sum() > 5000  # the body is a real silhouette

@@ -29,6 +29,16 @@ def _any_perpendicular(v: torch.Tensor) -> torch.Tensor:
     return torch.where(n > _EPS, p / n.clamp_min(_EPS), fallback)
 
 
+def _opposite_margin(dtype: torch.dtype) -> float:
+    """How far above -1 the cosine of two directions counts as anti-parallel: 1e-7, or 64
+    rounding steps where the dtype's are coarser (float32: 7.6e-6). The cosine of exactly
+    opposite unit vectors comes out a few steps off -1, so a margin of one step (float32's
+    1.2e-7) left it to the summation order which side it fell: two implementations of the
+    same rotation (or one vector unit against another) then took different branches, an
+    arbitrary perpendicular half turn against the general formula's rounding noise."""
+    return max(1e-7, 64 * torch.finfo(dtype).eps)
+
+
 def minimal_rotation(v_from: torch.Tensor, v_to: torch.Tensor) -> torch.Tensor:
     """(..., 3, 3) the rotation of smallest angle taking direction v_from onto v_to.
 
@@ -52,7 +62,7 @@ def minimal_rotation(v_from: torch.Tensor, v_to: torch.Tensor) -> torch.Tensor:
         -2,
     )
     eye = torch.eye(3, dtype=a.dtype, device=a.device).expand_as(vx)
-    opposite = c < -1.0 + 1e-7
+    opposite = c < -1.0 + _opposite_margin(c.dtype)
     R = eye + vx + (vx @ vx) / torch.where(opposite, torch.ones_like(c), 1.0 + c).unsqueeze(-1)
     if opposite.any():  # rare: skip the work (and the small-batch latency) otherwise
         n = _any_perpendicular(a)
@@ -280,7 +290,7 @@ def minimal_rotation_cf(v_from: torch.Tensor, v_to: torch.Tensor) -> torch.Tenso
     a, b = torch.broadcast_tensors(a, b)
     v = torch.linalg.cross(a, b, dim=0)
     c = (a * b).sum(0)
-    opposite = c < -1.0 + 1e-7
+    opposite = c < -1.0 + _opposite_margin(c.dtype)
     R = _rotation_cf(v, torch.ones_like(c), 1.0 / torch.where(opposite, torch.ones_like(c), 1.0 + c))
     if opposite.any():  # rare: half turns, by the general form
         half = minimal_rotation(a.movedim(0, -1), b.movedim(0, -1)).movedim((-2, -1), (0, 1))

@@ -430,15 +430,10 @@ def _solve(problem, start: State, targets, steps, weights, free_names, history) 
         if history is not None:
             history.append({k: float(v.detach().mean()) for k, v in terms.items()})
 
-    opt = torch.optim.LBFGS(params, lr=1.0, max_iter=steps, max_eval=int(steps * 1.25), history_size=10,
-                            line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-9)
-    evaluations = 0
+    opt = torch.optim.LBFGS(params, lr=1.0, max_iter=NEAREST_REFRESH, max_eval=int(NEAREST_REFRESH * 1.25),
+                            history_size=10, line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-9)
 
     def closure():
-        nonlocal nearest, evaluations
-        if evaluations % NEAREST_REFRESH == 0:
-            nearest = [None] * len(targets)
-        evaluations += 1
         opt.zero_grad(set_to_none=True)
         terms = objective()
         total = sum(t.sum() for t in terms.values())
@@ -446,7 +441,17 @@ def _solve(problem, start: State, targets, steps, weights, free_names, history) 
         record(terms)
         return total
 
-    opt.step(closure)
+    # the contour-to-vertex pairs are found again between rounds of NEAREST_REFRESH iterations,
+    # never inside one: a line search whose trial points met another objective (pairs found
+    # anew at an evaluation count) could end without progress, which stopped L-BFGS altogether
+    # on some vector units (25 steps left a body at IoU 0.63 there, 0.89 elsewhere)
+    done = 0
+    while done < steps:
+        n = min(NEAREST_REFRESH, steps - done)
+        opt.param_groups[0].update(max_iter=n, max_eval=max(n, int(n * 1.25)))
+        nearest = [None] * len(targets)
+        opt.step(closure)
+        done += n
     if bounds is not None:
         with torch.no_grad():
             shape.clamp_(bounds[:, 0], bounds[:, 1])
