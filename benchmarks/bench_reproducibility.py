@@ -99,6 +99,7 @@ def main() -> None:
     p.add_argument("--frames", type=int, default=1024)
     p.add_argument("--alone", type=int, default=64)
     p.add_argument("--capabilities", default=None, help="comma-separated subset of the capabilities to run")
+    p.add_argument("--save", default=None, help="keep each capability's arrays (.npz) in this folder")
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
     a = p.parse_args()
     if a.child:
@@ -114,19 +115,26 @@ def main() -> None:
             subprocess.run([sys.executable, __file__, "--frames", str(a.frames), "--alone", str(a.alone),
                             "--child", str(path)], check=True, env=env)
             results[cap] = dict(np.load(path))
+            if a.save:
+                pathlib.Path(a.save).mkdir(parents=True, exist_ok=True)
+                np.savez(pathlib.Path(a.save) / f"{cap}.npz", **results[cap])
     rows = []
     for cap, r in results.items():
         print(f"\n{cap} (torch reports {r['capability']}): the same call twice bit-identical: {bool(r['twice_equal'])}")
-        print(f"{'configuration':24s} {'keypoints max (mm)':>20s} {'vertices max (mm)':>19s} {'frames not bit-identical':>26s}")
+        print(f"{'configuration':16s} {'keypoints: max':>15s} {'median':>9s} {'> 0.01 mm':>10s} {'not bit-identical':>18s}"
+              f" {'vertices: max':>14s}   (mm, per frame its largest coordinate difference)")
         for key in sorted(k[:-3] for k in r if k.endswith("_kp") and not k.startswith("alone")):
             dk = np.abs(r[key + "_kp"] - r["alone_kp"]).max(axis=(1, 2)) * 1e3
             dv = np.abs(r[key + "_v"] - r["alone_v"]).max(axis=(1, 2)) * 1e3
-            print(f"{key:24s} {dk.max():20.2e} {dv.max():19.2e} {int((dk > 0).sum()):>20d} / {len(dk)}")
+            n = len(dk)
+            print(f"{key:16s} {dk.max():15.2e} {np.median(dk):9.1e} {int((dk > 0.01).sum()):>5d} / {n:<2d} "
+                  f"{int((dk > 0).sum()):>11d} / {n:<3d} {dv.max():14.2e}")
             rows.append({"capability": cap, "configuration": key, "keypoints_mm": float(dk.max()), "vertices_mm": float(dv.max())})
     caps = list(results)
     for c in caps[1:]:
-        dk = np.abs(results[c]["alone_kp"] - results[caps[0]]["alone_kp"]).max() * 1e3
-        print(f"\nalone, {c} against {caps[0]}: keypoints differ by at most {dk:.2e} mm")
+        dk = np.abs(results[c]["alone_kp"] - results[caps[0]]["alone_kp"]).max(axis=(1, 2)) * 1e3
+        print(f"\nalone, {c} against {caps[0]}: keypoints differ by at most {dk.max():.2e} mm (median frame "
+              f"{np.median(dk):.1e}, {int((dk > 0.01).sum())} of {len(dk)} frames over 0.01 mm)")
     print(json.dumps({"worst_keypoints_mm": max(r["keypoints_mm"] for r in rows),
                       "worst_vertices_mm": max(r["vertices_mm"] for r in rows)}))
 

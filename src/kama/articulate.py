@@ -59,7 +59,8 @@ import torch
 from kama.bodies import SkinnedBody, load_body
 from kama.errors import InputError
 from kama.fit import Fit
-from kama.geometry import (CF_SMALL_BATCH, matmul_cf, matvec_cf, minimal_rotation, minimal_rotation_cf, norm_cf, rotmat_to_rotvec_cf,
+from kama.geometry import (CF_SMALL_BATCH, matmul_cf, matvec_cf, minimal_rotation, minimal_rotation_cf, norm_cf, rotmat_to_rotvec,
+                            rotmat_to_rotvec_cf,
                            rotvec_to_rotmat_cf, similarity_fit, similarity_fit_cf, swing_twist, unitquat_to_rotmat_cf, weighted_kabsch)
 from kama.keypoints import get_keypoint_set, set_lineage
 from kama.numerics import atan2, column_matmul, frame_einsum, frame_matmul, frame_mean, frame_sum
@@ -1375,8 +1376,8 @@ def _rotvec_to_rotmat(w: torch.Tensor) -> torch.Tensor:
 
 
 def _rotmat_to_rotvec(R: torch.Tensor) -> torch.Tensor:
-    """(..., 3, 3) rotations -> (..., 3) rotation vectors (kama.geometry.rotmat_to_rotvec_cf)."""
-    return rotmat_to_rotvec_cf(R.movedim((-2, -1), (0, 1))).movedim(0, -1)
+    """(..., 3, 3) rotations -> (..., 3) rotation vectors (kama.geometry.rotmat_to_rotvec)."""
+    return rotmat_to_rotvec(R)
 
 
 def _kabsch(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor):

@@ -230,31 +230,14 @@ def matvec_cf(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return torch.addcmul(out, a[:, 2], v[2:3])
 
 
-_CF_CONSTS: dict = {}
-
-
-def _cf_consts(dtype, device):
-    """(hat (9, 3): [w]x flattened = hat @ w, vee (3, 9): the axial vector of (R - R^T) / 2 =
-    vee @ R flattened, eye (9, 1))."""
-    key = (dtype, str(device))
-    if key not in _CF_CONSTS:
-        hat = torch.zeros(9, 3, dtype=torch.float64)
-        for (r, c, k, s) in ((2, 1, 0, 1.0), (1, 2, 0, -1.0), (0, 2, 1, 1.0), (2, 0, 1, -1.0), (1, 0, 2, 1.0), (0, 1, 2, -1.0)):
-            hat[3 * r + c, k] = s
-        cast = dict(dtype=dtype, device=device)
-        _CF_CONSTS[key] = (hat.to(**cast), (0.5 * hat.T).to(**cast), torch.eye(3, **cast).reshape(9, 1))
-    return _CF_CONSTS[key]
-
-
 def _rotation_cf(w: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """(3, 3, *batch) R = (1 - b |w|^2) I + a [w]x + b w w^T from (3, *batch) w and (*batch,)
     a, b: the form of Rodrigues' formula and of the minimal rotation."""
     R = (b * w).unsqueeze(1) * w.unsqueeze(0)
     aw = a * w
     d = 1.0 - b * (w * w).sum(0)
-    if w.numel() < 3 * CF_SMALL_BATCH:  # the fewest operations: [w]x as one product
-        hat, _, eye = _cf_consts(w.dtype, w.device)
-        return (R.reshape(9, -1) + hat @ aw.reshape(3, -1) + eye * d.reshape(1, -1)).view(R.shape)
+    # entry by entry at every batch size ([w]x as one (9, 3) product with the frames as its
+    # columns, the fewer operations for a few frames, rounded by the batch's size)
     R[0, 0] += d
     R[1, 1] += d
     R[2, 2] += d
@@ -313,10 +296,11 @@ def rotmat_to_rotvec_cf(R: torch.Tensor) -> torch.Tensor:
     """(3, 3, *batch) rotations -> (3, *batch) rotation vectors, angle in [0, pi]: the angle is
     atan2(|axial part|, (trace - 1) / 2); near a half turn, where the axial part vanishes,
     those rotations take roma's quaternion route (rare)."""
-    _, vee, _ = _cf_consts(R.dtype, R.device)
     batch = R.shape[2:]
     flat = R.reshape(9, -1)
-    s = vee @ flat  # sin(angle) * axis
+    # sin(angle) * axis, entry by entry (a (3, 9) product with the frames as its columns would
+    # round by the batch's size)
+    s = 0.5 * torch.stack([flat[7] - flat[5], flat[2] - flat[6], flat[3] - flat[1]])
     c = (flat[0] + flat[4] + flat[8] - 1.0) * 0.5
     n = (s * s).sum(0).sqrt()
     angle = atan2(n, c)
@@ -325,8 +309,20 @@ def rotmat_to_rotvec_cf(R: torch.Tensor) -> torch.Tensor:
     near_pi = c < -0.9
     if near_pi.any():
         cols = near_pi.nonzero().squeeze(1)
-        rv[:, cols] = roma.rotmat_to_rotvec(flat[:, cols].T.reshape(-1, 3, 3)).T
+        # roma's quaternion (elementwise), its angle by kama.numerics' atan2 (torch's rounds
+        # by an element's position, and these few frames are a batch of their own)
+        q = roma.rotmat_to_unitquat(flat[:, cols].T.reshape(-1, 3, 3))
+        q = q * torch.where(q[:, 3:] < 0, -1.0, 1.0)
+        nv = q[:, :3].norm(dim=1, keepdim=True)
+        rv[:, cols] = (q[:, :3] * (2.0 * atan2(nv, q[:, 3:]) / nv.clamp_min(1e-30))).T
     return rv.view(3, *batch)
+
+
+def rotmat_to_rotvec(R: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) rotations -> (..., 3) rotation vectors, angle in [0, pi] (`rotmat_to_rotvec_cf`
+    in the batch-first layout): every step elementwise, so a frame's vector does not depend on
+    the frames beside it (roma's takes torch's atan2, which rounds by an element's position)."""
+    return rotmat_to_rotvec_cf(R.movedim((-2, -1), (0, 1))).movedim(0, -1)
 
 
 def similarity_fit_cf(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

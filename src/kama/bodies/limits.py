@@ -147,7 +147,9 @@ class JointLimits(torch.nn.Module):
             raise ValueError(f"pose must be (B, {self.num_body_joints}, 3), got {tuple(pose.shape)}")
         cast = dict(dtype=pose.dtype, device=pose.device)
         r = pose[:, self.bone_index] * self.mirror_sign.to(**cast)
-        r = torch.einsum("lij,bli->blj", self.frames.to(**cast), r)  # Q^T r: bone-frame rotvec
+        # Q^T r: bone-frame rotvec (r^T Q as a product and a three-term sum per frame: an einsum
+        # over the batch rounds by its size, and the hinges' activity follows these angles)
+        r = (r.unsqueeze(-1) * self.frames.to(**cast)).sum(-2)
         return swing_twist_angles(r)
 
     def pose_from_angles(self, angles: torch.Tensor) -> torch.Tensor:

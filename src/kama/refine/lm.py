@@ -286,6 +286,11 @@ class _Objective:
         the alignments' rates when `rates`). `alignment`: the alignments at `shape` when
         known (not recomputed)."""
         body = self.body
+        # a copy: the shapes are often a view of the iterate, which the solver updates in place
+        # for the frames that move while others have stopped (the model would then claim the
+        # new shape with the old one's tangents, and its alignments lose their first-order
+        # correction: a frame's steps changed with the frames that had converged beside it)
+        shape = shape.clone()
         with torch.no_grad():
             if self.S:
                 return body.shape_tangents(shape, self.problem.keypoint_set, alignment_rates=rates, alignment=alignment)
@@ -360,8 +365,10 @@ class _Objective:
             dz = -fxy * xh[..., :2] * (inv * (z >= _MIN_DEPTH)).unsqueeze(-1)  # weighted d u / d z
             A = xh.new_zeros(b, K, 2, 3)
             A[..., 0, 0], A[..., 1, 1], A[..., :, 2] = fxy[..., 0], fxy[..., 1], dz
-            M += A.transpose(-1, -2) @ A
-            q += (A.transpose(-1, -2) @ res["2d"].unsqueeze(-1)).squeeze(-1)
+            # A^T A and A^T r2 as products and two-term sums (batched 3 x 2 products take a
+            # batch-dependent path: kama.numerics)
+            M += (A.unsqueeze(-1) * A.unsqueeze(-2)).sum(-3)
+            q += (A * res["2d"].unsqueeze(-1)).sum(-2)
         # sum_k Jx_k^T M_k Jx_k as one product: (M_k Jx_k)[:, :, y, k] = sum_x JT[:, :, x, k] M_k[x, y]
         # (M_k symmetric; three broadcast multiply-adds, cheaper than einsum's permuted product
         # at every batch size), then against JT over (y, k)

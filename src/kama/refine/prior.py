@@ -38,6 +38,7 @@ from scipy.linalg import solve_triangular
 from kama.bodies.safe_pickle import safe_load_pickle, to_numpy
 from kama.io import atomic_path
 from kama.mirror import mirror_bone_name, mirror_permutation, mirror_pose_vector, mirror_rotvecs  # noqa: F401
+from kama.numerics import frame_einsum
 
 log = logging.getLogger(__name__)
 
@@ -228,7 +229,7 @@ class GMMPosePrior(torch.nn.Module):
         cast = dict(dtype=x.dtype if x.is_floating_point() else torch.float64, device=x.device)
         x = x.to(**cast)
         d = x[:, None, :] - self.means.to(**cast)[None]  # (B, M, D)
-        y = torch.einsum("bmd,mde->bme", d, self.precision_chol.to(**cast))
+        y = frame_einsum("bmd,mde->bme", d, self.precision_chol.to(**cast))  # (a frame's value alone = in a batch)
         return 0.5 * (y * y).sum(-1) + self.log_const.to(**cast)
 
     def nll(self, pose_vector: torch.Tensor, reduction: str = "min") -> torch.Tensor:

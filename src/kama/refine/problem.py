@@ -22,7 +22,7 @@ from kama.bodies import SkinnedBody, load_body
 from kama.bodies.limits import JointLimits, joint_limits_for
 from kama.errors import InputError
 from kama.fit import Fit
-from kama.geometry import similarity_fit, weighted_kabsch
+from kama.geometry import rotmat_to_rotvec, similarity_fit, weighted_kabsch
 from kama.refine.prior import GMMPosePrior
 from kama.runtime import kept_tables
 
@@ -263,7 +263,7 @@ def procrustes_init(body: SkinnedBody, keypoints, confidence, keypoint_set: str,
     with torch.no_grad():
         rest = body(pose=pose, vertices=False, keypoint_set=keypoint_set).keypoints
         R, _ = weighted_kabsch(rest, keypoints, confidence)
-        pose[:, 0] = roma.rotmat_to_rotvec(R @ roma.rotvec_to_rotmat(pose[:, 0]))
+        pose[:, 0] = rotmat_to_rotvec(R @ roma.rotvec_to_rotmat(pose[:, 0]))
         turned = body(pose=pose, vertices=False, keypoint_set=keypoint_set).keypoints
         s, t = similarity_fit(turned, keypoints, confidence)
     return pose, s, t
