@@ -1,7 +1,7 @@
 """Does a frame's fit depend on its batch, its chunk, the thread count or the CPU's vector unit?
 
-The same noisy frames (synthetic anny bodies with 2 cm keypoint noise and a few missing
-keypoints) are fitted with `kama fit`'s defaults (the articulation with the estimated shape,
+The same noisy frames (synthetic anny bodies with 2 cm noise on the 3D keypoints, a few missing,
+and 2D keypoints with 2 px noise in one camera) are fitted with `kama fit`'s defaults (the articulation with the estimated shape,
 then the refinement from two starts, robust terms) alone (one call per frame), in batches of 8,
 64 and 1024 frames, in chunks of 100 frames, on 1 and 2 torch threads, and, in child processes,
 under each ATEN_CPU_CAPABILITY this CPU supports. Printed: per configuration the largest
@@ -30,29 +30,39 @@ import kama
 from kama.cli import build_parser
 from kama.commands.fit import fit_chunk
 from kama.eval.data import make_test_set
-from kama.io.keypoint_file import KeypointData
+from kama.io.keypoint_file import CameraIntrinsics, KeypointData
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from common import machine  # noqa: E402
 
 
+#: the camera of the frames' 2D keypoints (one per file, as `kama fit` reads it)
+CAMERA = CameraIntrinsics(fx=1100.0, fy=1100.0, cx=500.0, cy=500.0, width=1000, height=1000)
+
+
 def frames(n: int, seed: int = 11):
-    """n noisy frames of random anny bodies: 2 cm Gaussian noise, 5 % of keypoints missing."""
+    """n noisy frames of random anny bodies: 2 cm Gaussian noise on the 3D keypoints, 5 % of the
+    keypoints missing, and the true keypoints' projections with 2 px noise as 2D keypoints."""
     body = kama.load_body("anny")
     ts = make_test_set("random", n, seed=seed, body=body)
     g = torch.Generator().manual_seed(seed)
-    kp = ts.keypoints3d.double() + 0.02 * torch.randn(ts.keypoints3d.shape, generator=g, dtype=torch.float64)
+    truth = ts.keypoints3d.double()
+    kp = truth + 0.02 * torch.randn(truth.shape, generator=g, dtype=torch.float64)
     conf = torch.ones(kp.shape[:2], dtype=torch.float64)
     conf[torch.rand(conf.shape, generator=g) < 0.05] = 0.0
     kp[conf == 0] = float("nan")
-    return kp.numpy(), conf.numpy()
+    c = CAMERA
+    uv = torch.stack([c.fx * truth[..., 0] / truth[..., 2] + c.cx, c.fy * truth[..., 1] / truth[..., 2] + c.cy], -1)
+    uv = uv + 2.0 * torch.randn(uv.shape, generator=g, dtype=torch.float64)
+    return kp.numpy(), conf.numpy(), uv.numpy()
 
 
-def fit(kp: np.ndarray, conf: np.ndarray, body) -> tuple[np.ndarray, np.ndarray]:
-    """`kama fit`'s own chunk fit with its default options: (keypoints (B, K, 3), vertices (B, V, 3))."""
+def fit(kp: np.ndarray, conf: np.ndarray, uv: np.ndarray, body) -> tuple[np.ndarray, np.ndarray]:
+    """`kama fit`'s own chunk fit with its default options on 3D and 2D keypoints:
+    (keypoints (B, K, 3), vertices (B, V, 3))."""
     args = build_parser().parse_args(["fit", "unused.json"])
-    data = KeypointData(keypoints=kp, confidence=conf)
-    f = fit_chunk(args, data, body, "kama26", None)
+    data = KeypointData(keypoints=kp, confidence=conf, keypoints2d=uv, camera=CAMERA)
+    f = fit_chunk(args, data, body, "kama26", CAMERA)
     with torch.no_grad():
         verts = body(pose=f.pose, shape=f.shape, scale=f.scale, translation=f.translation, keypoint_set=None).vertices
     return f.keypoints.double().numpy(), verts.double().numpy()
@@ -60,24 +70,24 @@ def fit(kp: np.ndarray, conf: np.ndarray, body) -> tuple[np.ndarray, np.ndarray]
 
 def run_all(n_frames: int, n_alone: int, out: pathlib.Path) -> None:
     """Every configuration on this process's capability; arrays saved to `out` (.npz)."""
-    kp, conf = frames(n_frames)
+    kp, conf, uv = frames(n_frames)
     body = kama.load_body("anny")
     res = {}
     torch.set_num_threads(1)
-    alone = [fit(kp[i:i + 1], conf[i:i + 1], body) for i in range(n_alone)]
+    alone = [fit(kp[i:i + 1], conf[i:i + 1], uv[i:i + 1], body) for i in range(n_alone)]
     res["alone_kp"] = np.concatenate([a[0] for a in alone])
     res["alone_v"] = np.concatenate([a[1] for a in alone])
-    again = fit(kp[:1], conf[:1], body)
+    again = fit(kp[:1], conf[:1], uv[:1], body)
     res["twice_equal"] = np.array(np.array_equal(again[0], res["alone_kp"][:1]) and np.array_equal(again[1], res["alone_v"][:1]))
     for threads in (1, 2):
         torch.set_num_threads(threads)
         for size in (8, 64, 1024):
             if size > n_frames:
                 continue
-            parts = [fit(kp[i:i + size], conf[i:i + size], body) for i in range(0, max(n_alone, 1), size)]
+            parts = [fit(kp[i:i + size], conf[i:i + size], uv[i:i + size], body) for i in range(0, max(n_alone, 1), size)]
             res[f"batch{size}_t{threads}_kp"] = np.concatenate([p[0] for p in parts])[:n_alone]
             res[f"batch{size}_t{threads}_v"] = np.concatenate([p[1] for p in parts])[:n_alone]
-        chunks = [fit(kp[i:i + 100], conf[i:i + 100], body) for i in range(0, n_alone, 100)]
+        chunks = [fit(kp[i:i + 100], conf[i:i + 100], uv[i:i + 100], body) for i in range(0, n_alone, 100)]
         res[f"chunk100_t{threads}_kp"] = np.concatenate([c[0] for c in chunks])[:n_alone]
         res[f"chunk100_t{threads}_v"] = np.concatenate([c[1] for c in chunks])[:n_alone]
     np.savez(out, capability=torch.backends.cpu.get_cpu_capability(), **res)

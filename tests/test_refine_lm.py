@@ -2,6 +2,7 @@
 differences (float64), it converges on keypoints the body can reach, it is deterministic."""
 
 import importlib
+import pathlib
 import sys
 
 import pytest
@@ -14,7 +15,7 @@ from kama.errors import InputError
 from kama.geometry import swing_twist_angles
 from kama.refine import (
     FRAMES_PER_PART, FRAMES_PER_WORKER, POSE_STAGES, default_weights, frame_parts, initial_state, make_fit, perspective,
-    refine, set_up, solver_threads,
+    State, refine, set_up, solver_threads,
 )
 from kama.runtime import torch_threads
 from kama.refine.terms import loss_terms, residuals
@@ -373,3 +374,31 @@ def test_held_shape_reuses_change_nothing(anny64):
     bogus = torch.eye(3, dtype=anny64.dtype).expand_as(a.alignment)
     x, y = lm.solve_lm(problem, neutral, 2, alignment=bogus), lm.solve_lm(problem, neutral, 2)
     assert torch.allclose(x.state.pose, y.state.pose, rtol=1e-10, atol=1e-10)
+
+
+def test_a_frame_refines_alike_alone_and_beside_frames_that_reject_a_step(anny32):
+    """The sample's frames with their 2D keypoints from the prior's mean pose (a far start):
+    frames accept and reject steps at different iterations, the accepted ones updated in
+    place. Each frame's result is its result alone, to float32 rounding (bit-identical on the
+    machines measured). The held shape model used to alias the iterate, so after such a
+    partial update a frame's model claimed its new shape with the old one's tangents (one
+    frame's shape 0.0096 apart, its keypoints 0.26 mm)."""
+    import numpy as np
+    from kama.io.keypoint_file import load_keypoints
+
+    d = load_keypoints(pathlib.Path(kama.__file__).parent / "data" / "sample_keypoints.json")
+    rng = np.random.default_rng(1)
+    x = torch.as_tensor(d.keypoints + rng.normal(0, 0.003, d.keypoints.shape))
+    c, uv = torch.as_tensor(d.confidence), torch.as_tensor(d.keypoints2d)
+
+    def run(sl):
+        return refine(None, x[sl], c[sl], keypoints2d=uv[sl], camera=d.camera, body=anny32, init="mean",
+                      iterations=15, robust="none")
+
+    with torch_threads(1):
+        together = run(slice(None))
+        for i in range(x.shape[0]):
+            alone = run(slice(i, i + 1))
+            for k in ("pose", "shape", "keypoints"):
+                diff = float((getattr(alone, k) - getattr(together, k)[i:i + 1]).abs().max())
+                assert diff <= 1e-5, (i, k, diff)

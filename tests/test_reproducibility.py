@@ -4,8 +4,11 @@ the chunk it falls in or on the thread count, and the same call twice gives the 
 The defaults are the articulation with the estimated shape, then the refinement from two
 starts with robust terms: two damped solves, a clamp at the shape bounds, the torso maps' and
 the two starts' choices on the objective. A batch-dependent kernel used to turn rounding into
-0.02 mm between a frame alone and in a batch, and into another minimum (41 mm) where the
-choices were near ties (benchmarks/bench_reproducibility.py, BENCHMARKS.md).
+0.02 mm between a frame alone and in a batch, and into another minimum (tens of millimetres)
+where the choices were near ties; and the solver's held shape model followed the iterate's
+in-place updates of the frames still moving once others had stopped, so a frame's steps
+depended on which frames had converged beside it (benchmarks/bench_reproducibility.py,
+BENCHMARKS.md).
 """
 
 import numpy as np
@@ -16,7 +19,7 @@ import kama
 from kama.cli import build_parser
 from kama.commands.fit import fit_chunk
 from kama.eval.data import make_test_set
-from kama.io.keypoint_file import KeypointData
+from kama.io.keypoint_file import CameraIntrinsics, KeypointData
 
 pytestmark = pytest.mark.numerics
 
@@ -27,37 +30,46 @@ pytestmark = pytest.mark.numerics
 TOLERANCE_M = 1e-5
 
 
+CAMERA = CameraIntrinsics(fx=1100.0, fy=1100.0, cx=500.0, cy=500.0, width=1000, height=1000)
+
+
 @pytest.fixture(scope="module")
 def data():
+    """12 noisy frames: 2 cm on the 3D keypoints, 5 % missing, 2 px on their projections."""
     body = kama.load_body("anny")
     ts = make_test_set("random", 12, seed=21, body=body)
     g = torch.Generator().manual_seed(21)
-    kp = ts.keypoints3d.double() + 0.02 * torch.randn(ts.keypoints3d.shape, generator=g, dtype=torch.float64)
+    truth = ts.keypoints3d.double()
+    kp = truth + 0.02 * torch.randn(truth.shape, generator=g, dtype=torch.float64)
     conf = torch.ones(kp.shape[:2], dtype=torch.float64)
     conf[torch.rand(conf.shape, generator=g) < 0.05] = 0.0
     kp[conf == 0] = float("nan")
-    return body, kp.numpy(), conf.numpy()
+    c = CAMERA
+    uv = torch.stack([c.fx * truth[..., 0] / truth[..., 2] + c.cx, c.fy * truth[..., 1] / truth[..., 2] + c.cy], -1)
+    uv = uv + 2.0 * torch.randn(uv.shape, generator=g, dtype=torch.float64)
+    return body, kp.numpy(), conf.numpy(), uv.numpy()
 
 
-def _fit(body, kp, conf):
+def _fit(body, kp, conf, uv):
     args = build_parser().parse_args(["fit", "unused.json"])
-    return fit_chunk(args, KeypointData(keypoints=kp, confidence=conf), body, "kama26", None)
+    data = KeypointData(keypoints=kp, confidence=conf, keypoints2d=uv, camera=CAMERA)
+    return fit_chunk(args, data, body, "kama26", CAMERA)
 
 
 @pytest.fixture(scope="module")
 def alone(data):
-    body, kp, conf = data
+    body, kp, conf, uv = data
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        return [_fit(body, kp[i:i + 1], conf[i:i + 1]) for i in range(len(kp))]
+        return [_fit(body, kp[i:i + 1], conf[i:i + 1], uv[i:i + 1]) for i in range(len(kp))]
     finally:
         torch.set_num_threads(before)
 
 
 def test_the_same_call_twice_is_bit_identical(data):
-    body, kp, conf = data
-    a, b = _fit(body, kp, conf), _fit(body, kp, conf)
+    body, kp, conf, uv = data
+    a, b = _fit(body, kp, conf, uv), _fit(body, kp, conf, uv)
     for k in ("pose", "shape", "scale", "translation", "keypoints"):
         assert torch.equal(getattr(a, k), getattr(b, k)), k
     assert a.extras["start"] == b.extras["start"]
@@ -66,11 +78,11 @@ def test_the_same_call_twice_is_bit_identical(data):
 @pytest.mark.parametrize("threads", [1, 2])
 @pytest.mark.parametrize("size", [12, 5])
 def test_a_frame_fits_alike_alone_in_a_batch_and_in_chunks(data, alone, threads, size):
-    body, kp, conf = data
+    body, kp, conf, uv = data
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        parts = [_fit(body, kp[i:i + size], conf[i:i + size]) for i in range(0, len(kp), size)]
+        parts = [_fit(body, kp[i:i + size], conf[i:i + size], uv[i:i + size]) for i in range(0, len(kp), size)]
     finally:
         torch.set_num_threads(before)
     kps = torch.cat([p.keypoints for p in parts])
