@@ -29,40 +29,26 @@ import torch
 import kama
 from kama.cli import build_parser
 from kama.commands.fit import fit_chunk
-from kama.eval.data import make_test_set
-from kama.io.keypoint_file import CameraIntrinsics, KeypointData
+from kama.eval.data import ONE_CAMERA, one_camera_frames
+from kama.io.keypoint_file import KeypointData
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from common import machine  # noqa: E402
 
 
-#: the camera of the frames' 2D keypoints (one per file, as `kama fit` reads it)
-CAMERA = CameraIntrinsics(fx=1100.0, fy=1100.0, cx=500.0, cy=500.0, width=1000, height=1000)
-
-
 def frames(n: int, seed: int = 11):
-    """n noisy frames of random anny bodies: 2 cm Gaussian noise on the 3D keypoints, 5 % of the
-    keypoints missing, and the true keypoints' projections with 2 px noise as 2D keypoints."""
-    body = kama.load_body("anny")
-    ts = make_test_set("random", n, seed=seed, body=body)
-    g = torch.Generator().manual_seed(seed)
-    truth = ts.keypoints3d.double()
-    kp = truth + 0.02 * torch.randn(truth.shape, generator=g, dtype=torch.float64)
-    conf = torch.ones(kp.shape[:2], dtype=torch.float64)
-    conf[torch.rand(conf.shape, generator=g) < 0.05] = 0.0
-    kp[conf == 0] = float("nan")
-    c = CAMERA
-    uv = torch.stack([c.fx * truth[..., 0] / truth[..., 2] + c.cx, c.fy * truth[..., 1] / truth[..., 2] + c.cy], -1)
-    uv = uv + 2.0 * torch.randn(uv.shape, generator=g, dtype=torch.float64)
-    return kp.numpy(), conf.numpy(), uv.numpy()
+    """n noisy frames of random anny bodies as a keypoint file holds them
+    (kama.eval.data.one_camera_frames: 2 cm 3D noise, 5 % missing, 2 px 2D noise)."""
+    d = one_camera_frames(n, seed=seed, body=kama.load_body("anny"))
+    return d.keypoints, d.confidence, d.keypoints2d
 
 
 def fit(kp: np.ndarray, conf: np.ndarray, uv: np.ndarray, body) -> tuple[np.ndarray, np.ndarray]:
     """`kama fit`'s own chunk fit with its default options on 3D and 2D keypoints:
     (keypoints (B, K, 3), vertices (B, V, 3))."""
     args = build_parser().parse_args(["fit", "unused.json"])
-    data = KeypointData(keypoints=kp, confidence=conf, keypoints2d=uv, camera=CAMERA)
-    f = fit_chunk(args, data, body, "kama26", CAMERA)
+    data = KeypointData(keypoints=kp, confidence=conf, keypoints2d=uv, camera=ONE_CAMERA)
+    f = fit_chunk(args, data, body, "kama26", ONE_CAMERA)
     with torch.no_grad():
         verts = body(pose=f.pose, shape=f.shape, scale=f.scale, translation=f.translation, keypoint_set=None).vertices
     return f.keypoints.double().numpy(), verts.double().numpy()

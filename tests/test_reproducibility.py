@@ -18,8 +18,8 @@ import torch
 import kama
 from kama.cli import build_parser
 from kama.commands.fit import fit_chunk
-from kama.eval.data import make_test_set
-from kama.io.keypoint_file import CameraIntrinsics, KeypointData
+from kama.eval.data import ONE_CAMERA, one_camera_frames
+from kama.io.keypoint_file import KeypointData
 
 pytestmark = pytest.mark.numerics
 
@@ -30,30 +30,18 @@ pytestmark = pytest.mark.numerics
 TOLERANCE_M = 1e-5
 
 
-CAMERA = CameraIntrinsics(fx=1100.0, fy=1100.0, cx=500.0, cy=500.0, width=1000, height=1000)
-
-
 @pytest.fixture(scope="module")
 def data():
     """12 noisy frames: 2 cm on the 3D keypoints, 5 % missing, 2 px on their projections."""
     body = kama.load_body("anny")
-    ts = make_test_set("random", 12, seed=21, body=body)
-    g = torch.Generator().manual_seed(21)
-    truth = ts.keypoints3d.double()
-    kp = truth + 0.02 * torch.randn(truth.shape, generator=g, dtype=torch.float64)
-    conf = torch.ones(kp.shape[:2], dtype=torch.float64)
-    conf[torch.rand(conf.shape, generator=g) < 0.05] = 0.0
-    kp[conf == 0] = float("nan")
-    c = CAMERA
-    uv = torch.stack([c.fx * truth[..., 0] / truth[..., 2] + c.cx, c.fy * truth[..., 1] / truth[..., 2] + c.cy], -1)
-    uv = uv + 2.0 * torch.randn(uv.shape, generator=g, dtype=torch.float64)
-    return body, kp.numpy(), conf.numpy(), uv.numpy()
+    d = one_camera_frames(12, seed=21, body=body)
+    return body, d.keypoints, d.confidence, d.keypoints2d
 
 
 def _fit(body, kp, conf, uv):
     args = build_parser().parse_args(["fit", "unused.json"])
-    data = KeypointData(keypoints=kp, confidence=conf, keypoints2d=uv, camera=CAMERA)
-    return fit_chunk(args, data, body, "kama26", CAMERA)
+    data = KeypointData(keypoints=kp, confidence=conf, keypoints2d=uv, camera=ONE_CAMERA)
+    return fit_chunk(args, data, body, "kama26", ONE_CAMERA)
 
 
 @pytest.fixture(scope="module")

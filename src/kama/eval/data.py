@@ -35,6 +35,7 @@ from kama.cache import cache_dir
 from kama.camera import intrinsics_matrices
 from kama.eval.noise import project_points
 from kama.io import atomic_path
+from kama.io.keypoint_file import CameraIntrinsics, KeypointData
 from kama.mocap.convert import cmu_anny_poses, default_clips
 from kama.synth import random_camera, random_global, random_scene, random_shape
 
@@ -228,4 +229,27 @@ def make_test_set(
     )
 
 
-__all__ = ["TEST_SETS", "TestSet", "cmu_eval_poses", "ground_truth", "make_test_set"]
+#: the camera of `one_camera_frames` (a 1000 x 1000 px image, focal 1100 px)
+ONE_CAMERA = CameraIntrinsics(fx=1100.0, fy=1100.0, cx=500.0, cy=500.0, width=1000, height=1000)
+
+
+def one_camera_frames(size: int, seed: int = 0, body: SkinnedBody | None = None, sigma_3d: float = 0.02,
+                      dropout: float = 0.05, sigma_2d: float = 2.0) -> KeypointData:
+    """Frames of the "random" set as a keypoint file would hold them: noisy 3D keypoints
+    (`sigma_3d` metres per axis, a `dropout` fraction missing, confidence 0 there) and the
+    true keypoints' projections into ONE_CAMERA with `sigma_2d` px noise, float64. What
+    `kama fit` reads, for checks of the fit as the command runs it (deterministic in seed)."""
+    ts = make_test_set("random", size, seed=seed, body=body)
+    g = torch.Generator().manual_seed(seed)
+    truth = ts.keypoints3d.double()
+    kp = truth + sigma_3d * torch.randn(truth.shape, generator=g, dtype=torch.float64)
+    conf = torch.ones(kp.shape[:2], dtype=torch.float64)
+    conf[torch.rand(conf.shape, generator=g) < dropout] = 0.0
+    kp[conf == 0] = float("nan")
+    c = ONE_CAMERA
+    uv = torch.stack([c.fx * truth[..., 0] / truth[..., 2] + c.cx, c.fy * truth[..., 1] / truth[..., 2] + c.cy], -1)
+    uv = uv + sigma_2d * torch.randn(uv.shape, generator=g, dtype=torch.float64)
+    return KeypointData(keypoints=kp.numpy(), confidence=conf.numpy(), keypoints2d=uv.numpy(), camera=c)
+
+
+__all__ = ["ONE_CAMERA", "TEST_SETS", "TestSet", "cmu_eval_poses", "ground_truth", "make_test_set", "one_camera_frames"]
