@@ -201,8 +201,30 @@ def test_estimate_is_the_forward_pass_search(anny64, bodies, monkeypatch, chunke
     assert (est - anny64.shape_prior()[0]).abs().max() > 0.1 and (est == 1.0).any()
     rest = anny64.forward(shape=est, vertices=False).keypoints
     assert (rest - anny64.forward(shape=ref, vertices=False).keypoints).norm(dim=-1).max() < 1e-9
-    one = estimate_shape(kp[3], conf[3], body=anny64)
-    assert (one - est[3]).abs().max() < 1e-10
+    # a frame alone gets the estimate it gets among others: in float64 the products over the
+    # frames are BLAS's, whose order moves a length's sum by ~2e-16 relative; the Jacobian's
+    # forward differences (step 1e-4) in units of the lengths' spread (1 cm) amplify that
+    # 1e6-fold, so ~2e-10 is what the problem allows (float32 is bit-identical:
+    # test_float32_estimate_alone_is_the_batch_estimate)
+    for i in range(kp.shape[0]):
+        one = estimate_shape(kp[i], conf[i], body=anny64)
+        assert (one - est[i]).abs().max() < 1e-9, i
+
+
+def test_float32_estimate_alone_is_the_batch_estimate(anny32, bodies):
+    """The float32 shape estimate (what `kama fit` and `kama image` run) of a frame alone is
+    bit-identical to its estimate among other frames and in other batch sizes: every product
+    over the frames sums in float64 and rounds once, every sum runs in one order
+    (kama.numerics). It used to differ by up to 1e-3 (a frame's Jacobian broadcast into one
+    product with the others', a matrix-vector product through gemv at one frame)."""
+    shape, pose, kp = bodies
+    kp = (kp + 0.01 * torch.randn(kp.shape, generator=torch.Generator().manual_seed(9), dtype=kp.dtype)).float()
+    conf = torch.ones(kp.shape[:2])
+    conf[1, 4] = 0.0
+    est = estimate_shape(kp, conf, body=anny32)
+    for i in range(kp.shape[0]):
+        assert torch.equal(estimate_shape(kp[i], conf[i], body=anny32), est[i:i + 1]), i
+    assert torch.equal(estimate_shape(kp[2:7], conf[2:7], body=anny32), est[2:7])
 
 
 def test_estimate_without_alignments_is_the_forward_pass_search(smplh64):
