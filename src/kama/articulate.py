@@ -63,7 +63,7 @@ from kama.geometry import (CF_SMALL_BATCH, matmul_cf, matvec_cf, minimal_rotatio
                             rotmat_to_rotvec_cf,
                            rotvec_to_rotmat_cf, similarity_fit, similarity_fit_cf, swing_twist, unitquat_to_rotmat_cf, weighted_kabsch)
 from kama.keypoints import get_keypoint_set, set_lineage
-from kama.numerics import atan2, column_matmul, frame_einsum, frame_matmul, frame_mean, frame_sum
+from kama.numerics import atan2, frame_bmm, frame_einsum, frame_matmul, frame_mean, frame_sum
 from kama.rigmaps import HAND_NEIGHBOUR_WEIGHTS, HINGES, rig_map
 from kama.runtime import kept_tables, torch_threads
 from kama.shape_estimation import estimate_shape
@@ -1199,16 +1199,11 @@ def _moments_cf(alpha, beta, P, G):
     """Keypoints (3, K, N) of the reduced model's sum_s alpha_ks P_s + G_s beta_ks over bones s
     with positions P (3, S, N) and rotations G (3, 3, S, N); beta (K, 3 S) over (y, s), shared
     by the frames, or (N, K, S, 3) per frame. Components first, both sums are one matrix
-    product against all frames (column_matmul: a frame's keypoints do not depend on the frames
+    product against all frames (frame_bmm: a frame's keypoints do not depend on the frames
     beside it)."""
-    N = P.shape[-1]
-
-    def shared(W, X):  # (K, Q) @ (3, Q, N) -> (3, K, N)
-        return column_matmul(W, X.permute(1, 0, 2).reshape(X.shape[1], 3 * N)).view(W.shape[0], 3, N).transpose(0, 1)
-
-    out = shared(alpha, P)
+    out = frame_bmm(alpha, P)
     if beta.dim() == 2:
-        return out + shared(beta, G.reshape(3, -1, N))
+        return out + frame_bmm(beta, G.reshape(3, -1, G.shape[-1]))
     return out + frame_einsum("xysn,nksy->xkn", G, beta)
 
 
@@ -1400,26 +1395,26 @@ def _kabsch(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor):
     # float64 from here: the rank test below must see the covariance of collinear points as
     # rank one, which float32 sums blur by more than its threshold
     s, t, w = source.double(), target.double(), weights.double().clamp_min(0)
-    # (the sums over the points, and over a matrix's entries, in an order the batch does not
-    # change: frame_sum, kama.numerics)
-    wsum = frame_sum(w, -2)
+    # (float64 sums in the kernels' own orders: their 1e-16 stays below the float32 answer's
+    # rounding, as kama.numerics.frame_matmul's do)
+    wsum = w.sum(-2)
     # centring the target suffices: then sum w (s - s_bar) t^T = sum w s t^T
-    t = t - frame_sum(w * t, -2, keepdim=True) / wsum.clamp_min(1e-9).unsqueeze(-2)
+    t = t - (w * t).sum(-2, keepdim=True) / wsum.clamp_min(1e-9).unsqueeze(-2)
     wt = w * t
     if s.shape[-1] == 1:  # M_ab = sum_i s_ia (w_i t_ib), sw = sum_i w_i s_i, sum_i w_i |s_i|^2
-        s = s[..., 0].unsqueeze(-1)
-        M = frame_sum(s.unsqueeze(1) * wt.unsqueeze(0), -2)
-        sw = frame_sum(s * w, -2)
-        wss = frame_sum((s * s).sum(0) * w, -2)
+        s = s[..., 0]
+        M = torch.einsum("anp,bnpf->abnf", s, wt)
+        sw = torch.einsum("anp,npf->anf", s, w)
+        wss = torch.einsum("np,npf->nf", (s * s).sum(0), w)
     else:
-        M = frame_sum(s.unsqueeze(1) * wt.unsqueeze(0), -2)
+        M = (s.unsqueeze(1) * wt.unsqueeze(0)).sum(-2)
         ws = w * s
-        sw, wss = frame_sum(ws, -2), frame_sum(ws * s, (0, -2))
+        sw, wss = ws.sum(-2), (ws * s).sum((0, -2))
     ga = wss - (sw * sw).sum(0) / wsum.clamp_min(1e-9)  # sum w |s - s_bar|^2
-    gb = frame_sum(wt * t, (0, -2))
-    f2 = frame_sum(M * M, (0, 1))
+    gb = (wt * t).sum((0, -2))
+    f2 = (M * M).sum((0, 1))
     MtM = matmul_cf(M.transpose(0, 1), M)
-    minors2 = 0.5 * (f2 * f2 - frame_sum(MtM * MtM, (0, 1)))  # sum of squared 2x2 minors
+    minors2 = 0.5 * (f2 * f2 - (MtM * MtM).sum((0, 1)))  # sum of squared 2x2 minors
     (xx, xy, xz), (yx, yy, yz), (zx, zy, zz) = M
     # Horn's N, quaternion order (w, x, y, z); symmetric, entries n_ij
     n00, n01, n02, n03 = xx + yy + zz, yz - zy, zx - xz, xy - yx

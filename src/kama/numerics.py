@@ -29,8 +29,8 @@ differently, which the tests allow for by tolerances derived from the dtype):
   or matrices) times a shared matrix, through BLAS in float64 for float32 data (BLAS's
   per-row order cannot be fixed: see `frame_matmul`);
 - `matvec(A, v)`: batched matrix-vector products as a product and a contiguous sum;
-- `frame_sum(x, dim)`: a sum over `dim` with the reduced entries contiguous, each output's own
-  run summed alone;
+- `frame_sum(x, dim)`: float32 summed in float64 and rounded once, float64 with the reduced
+  entries made contiguous, each output's own run summed alone;
 - `atan2(y, x)` and `power(x, p)`: from atan, exp and log, whose vector and scalar paths agree.
 
 They cost more than the plain kernels (a float64 product is ~2x a float32 one, a contiguous
@@ -83,15 +83,14 @@ def frame_einsum(equation: str, *operands: torch.Tensor) -> torch.Tensor:
 
 def column_matmul(W: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
     """(k, n) @ (n, B) -> (k, B) with each column's result independent of the other columns
-    (frames innermost, the articulation's layout): `frame_matmul` of the transposes."""
-    return frame_matmul(X.T, W.T).T
+    (frames innermost, the articulation's layout), with `frame_matmul`'s guarantee."""
+    return frame_bmm(W, X)
 
 
 def shared_matmul(W: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """(k, n) @ (B, n, m) -> (B, k, m): a shared matrix times each frame's, with `frame_matmul`'s
-    guarantee (the frames' columns side by side)."""
-    B, n, m = x.shape
-    return column_matmul(W, x.permute(1, 0, 2).reshape(n, B * m)).view(W.shape[0], B, m).permute(1, 0, 2)
+    """(k, n) @ (B, n, m) -> (B, k, m): a shared matrix times each frame's, with
+    `frame_matmul`'s guarantee."""
+    return frame_bmm(W, x)
 
 
 def matvec(A: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
@@ -101,10 +100,15 @@ def matvec(A: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
 
 
 def frame_sum(x: torch.Tensor, dim: int | tuple[int, ...], keepdim: bool = False) -> torch.Tensor:
-    """x.sum(dim) in an order that does not depend on the other dimensions' sizes: the reduced
-    dimensions are moved innermost and made contiguous, so each output sums its own run."""
+    """x.sum(dim) with each output independent of the other dimensions' sizes: float32 in
+    float64 (`frame_matmul`'s guarantee), float64 exactly, the reduced dimensions moved
+    innermost and made contiguous so that each output sums its own run."""
     dims = (dim,) if isinstance(dim, int) else tuple(dim)
     dims = tuple(d % x.dim() for d in dims)
+    if x.dtype == torch.float32:
+        # float64 sums in whatever order the kernel takes, rounded once (no copy of x: the
+        # order's 1e-16 stays below float32's rounding, as in frame_matmul)
+        return x.sum(dims, keepdim=keepdim, dtype=torch.float64).to(torch.float32)
     kept = [d for d in range(x.dim()) if d not in dims]
     y = x.permute(*kept, *dims).contiguous()
     out = y.view(*y.shape[: len(kept)], math.prod(x.shape[d] for d in dims)).sum(-1)

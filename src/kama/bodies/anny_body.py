@@ -283,13 +283,14 @@ class AnnyBody(SkinnedBody):
         hats = torch.relu(1.0 - (v - self._hat_anchor).abs() / self._hat_spacing)
         R = self._pheno_projection.shape[0]  # blendshapes, each a product of `width` factors
         width = self._factor_constants.shape[0] // R
-        # (one product per shape, kama.numerics: a shape's coefficients do not depend on the
-        # shapes asked for beside it)
-        factors = frame_matmul(hats, self._factor_dirs, self._factor_constants).view(shape.shape[0], width, R)
+        # (each factor is a constant plus at most one hat: the product's sums have a single
+        # non-zero term, exact in any order, so BLAS's batch-dependent order changes nothing)
+        factors = torch.addmm(self._factor_constants, hats, self._factor_dirs).view(shape.shape[0], width, R)
         # a chain of products, not prod(1): its backward, with the many zero hats, is 2x slower
         w, *rest = factors.unbind(1)
         for f in rest:
             w = w * f
+        # (a shape's coefficients do not depend on the shapes asked for beside it: kama.numerics)
         return frame_matmul(w, self._pheno_projection)
 
     def reference_blend_coefficients(self, shape: torch.Tensor) -> torch.Tensor:
@@ -297,6 +298,7 @@ class AnnyBody(SkinnedBody):
         w = self._reference_coefficients(
             shape, list(PHENOTYPES), self._anchors, self._reference_mask, extrapolate=False
         )
+        # (a shape's coefficients do not depend on the shapes asked for beside it: kama.numerics)
         return frame_matmul(w, self._pheno_projection)
 
     root_offsets_unaligned = True
