@@ -334,7 +334,12 @@ class _Objective:
         # (w_i x v)_x = sum_z (T_z W)_xi v_z with T_z[x, y] = eps_xyz, per bone one
         # (9, 3) @ (3, K) product over its keypoints, already in JT's order
         TW = _hat((s.view(b, 1, 1, 1) * W).transpose(-1, -2)).reshape(b, N, 9, 3)  # [w_i]x per column i
-        JT[:, : 3 * N].view(b, N, 9, K).copy_(frame_bmm(TW, kj.lever.permute(0, 2, 3, 1)))
+        # (the three-term sums as a fixed chain of multiply-adds: a batched product over the
+        # b N small matrices rounds by the batch's size)
+        lev = kj.lever.permute(0, 2, 3, 1)  # (b, N, 3, K)
+        out = JT[:, : 3 * N].view(b, N, 9, K)
+        torch.mul(TW[..., 0:1], lev[:, :, None, 0], out=out)
+        out.addcmul_(TW[..., 1:2], lev[:, :, None, 1]).addcmul_(TW[..., 2:3], lev[:, :, None, 2])
         if kj.rotation_extra is not None:
             JT[:, : 3 * N].view(b, N, 3, 3, K).add_(s.view(b, 1, 1, 1, 1) * frame_einsum("bkxnj,bnji->bnixk", kj.rotation_extra, W))
         if self.S:
