@@ -15,7 +15,7 @@ from kama.errors import InputError
 from kama.geometry import swing_twist_angles
 from kama.refine import (
     FRAMES_PER_PART, FRAMES_PER_WORKER, POSE_STAGES, default_weights, frame_parts, initial_state, make_fit, perspective,
-    State, refine, set_up, solver_threads,
+    refine, set_up, solver_threads,
 )
 from kama.runtime import torch_threads
 from kama.refine.terms import loss_terms, residuals

@@ -60,8 +60,8 @@ from kama.bodies import SkinnedBody, load_body
 from kama.errors import InputError
 from kama.fit import Fit
 from kama.geometry import (CF_SMALL_BATCH, matmul_cf, matvec_cf, minimal_rotation, minimal_rotation_cf, norm_cf, rotmat_to_rotvec,
-                            rotmat_to_rotvec_cf,
-                           rotvec_to_rotmat_cf, similarity_fit, similarity_fit_cf, swing_twist, unitquat_to_rotmat_cf, weighted_kabsch)
+                           rotmat_to_rotvec_cf, rotvec_to_rotmat_cf, similarity_fit, similarity_fit_cf, swing_twist,
+                           unitquat_to_rotmat_cf, weighted_kabsch)
 from kama.keypoints import get_keypoint_set, set_lineage
 from kama.numerics import atan2, frame_bmm, frame_einsum, frame_matmul, frame_mean, frame_sum
 from kama.rigmaps import HAND_NEIGHBOUR_WEIGHTS, HINGES, rig_map
