@@ -174,7 +174,15 @@ def _body_drawn(page: chromium.Page, fit, frame: int, fov: float, size, timeout:
     px = _project(_surface_points(fit, frame), fov, size[0] / size[1], (0, 0, *size))
     end = time.monotonic() + timeout
     while True:
-        img = page.screenshot()
+        try:
+            img = page.screenshot()
+        except RuntimeError as e:
+            # Chromium between two documents (viser's client reconnecting and reloading): the
+            # page is not drawn yet, as when it is still loading
+            if "Not attached to an active page" not in str(e) or time.monotonic() > end:
+                raise
+            time.sleep(0.5)
+            continue
         if _at(_skin(img), px).mean() > 0.75 or time.monotonic() > end:
             return img
         time.sleep(0.5)
