@@ -334,3 +334,19 @@ def test_a_replaced_regressor_replaces_what_was_derived_from_it():
         fit, ref = (kama.articulate(moved.keypoints, body=b, shape=shape) for b in (body, fresh))
         assert torch.allclose(fit.pose, ref.pose, atol=1e-9) and torch.allclose(fit.shape, ref.shape, atol=1e-9), shape
         assert float(fit.residuals.max()) < (2e-3 if shape == "mean" else 0.02), shape
+
+
+def test_articulation_after_a_dtype_change():
+    """A body articulated in float32 and then moved to float64 articulates in float64 (the
+    articulation's plans of the body are kept per dtype: one of the old dtype used to meet the
+    new rotations, "Index put requires the source and destination dtypes match")."""
+    from kama.bodies.anny_body import AnnyBody
+
+    body = AnnyBody(dtype=torch.float32)  # a body of its own (the shared one stays float32)
+    g = torch.Generator().manual_seed(3)
+    pose = 0.3 * torch.randn(2, body.num_joints, 3, generator=g)
+    kp = body(pose=pose, vertices=False).keypoints
+    a = kama.articulate(kp, body=body)
+    body.to(torch.float64)
+    b = kama.articulate(kp.double(), body=body)
+    assert b.pose.dtype == torch.float64 and (b.keypoints - a.keypoints.double()).abs().max() < 1e-4

@@ -1212,7 +1212,9 @@ def _keypoints_plan(body, active: tuple, keypoint_set: str) -> dict:
     """`_reduced_keypoints_cf`'s view of the body's reduced model over `active` (computed once)."""
     cache = body.__dict__.setdefault("_kama_cf_plans", {})
     version = getattr(body, "keypoint_tables_version", 0)  # (bumped when a set's regressor is replaced)
-    key = (active, keypoint_set, version)
+    # the body's dtype and device too: `body.to()` keeps this dict, and a plan of the old dtype
+    # met the new one's rotations
+    key = (active, keypoint_set, version, body.dtype, str(body.device))
     if key not in cache:
         order, qpos, e, alpha, beta, h0, pos_of = body._reduced_plan(active, keypoint_set)
         cache[key] = {
