@@ -7,8 +7,7 @@ import math
 import pytest
 import torch
 
-from kama.numerics import (atan2, column_matmul, frame_bmm, frame_einsum, frame_matmul, frame_mean, frame_sum, matvec,
-                           power, shared_matmul)
+from kama.numerics import atan2, frame_bmm, frame_einsum, frame_matmul, frame_mean, frame_sum, matvec, power
 
 pytestmark = pytest.mark.numerics
 
@@ -75,10 +74,10 @@ def test_frame_products_match_the_plain_products(threads, dtype):
     x = torch.rand(200, 136, generator=g, dtype=dtype)
     assert _close(frame_matmul(x, W, bias), torch.addmm(bias, x, W), dtype, 40.0)
     X = torch.randn(136, 200, generator=g, dtype=dtype)
-    assert _close(column_matmul(W.T, X), W.T @ X, dtype, 40.0)
+    assert _close(frame_bmm(W.T, X), W.T @ X, dtype, 40.0)
     M = torch.randn(200, 136, 3, generator=g, dtype=dtype)
     S = torch.randn(26, 136, generator=g, dtype=dtype)
-    assert _close(shared_matmul(S, M), S @ M, dtype, 40.0)
+    assert _close(frame_bmm(S, M), S @ M, dtype, 40.0)
     a, b = torch.randn(8, 200, 105, generator=g, dtype=dtype), torch.randn(8, 105, 105, generator=g, dtype=dtype)
     assert _close(frame_bmm(a, b), torch.bmm(a, b), dtype, 40.0)
     G, beta = torch.randn(3, 3, 19, 200, generator=g, dtype=dtype), torch.randn(200, 26, 19, 3, generator=g, dtype=dtype)
@@ -99,7 +98,7 @@ def test_float32_frame_products_do_not_depend_on_the_batch(threads):
         _alone_equals_batched(lambda r: frame_matmul(r, W), lambda B: [x[:B]])
     S = torch.randn(26, 600, generator=g)
     V = torch.randn(200, 600, 3, generator=g) + 5.0  # vertices of a body 5 m away
-    _alone_equals_batched(lambda v: shared_matmul(S, v), lambda B: [V[:B]])
+    _alone_equals_batched(lambda v: frame_bmm(S, v), lambda B: [V[:B]])
 
 
 @pytest.mark.parametrize("dtype", DTYPES)

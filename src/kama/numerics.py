@@ -24,9 +24,8 @@ all but exactly, in float64 to 1e-16), so a frame's result is the same alone, in
 chunk and on any number of threads, on one CPU and capability (other vector units round
 differently, which the tests allow for by tolerances derived from the dtype):
 
-- `frame_matmul(x, W)`, `column_matmul(W, X)`, `shared_matmul(W, x)`, `frame_bmm`,
-  `frame_einsum`: frames (rows, columns
-  or matrices) times a shared matrix, through BLAS in float64 for float32 data (BLAS's
+- `frame_matmul(x, W)`, `frame_bmm(a, b)`, `frame_einsum(eq, ...)`: products whose BLAS call
+  spans the frames (frames as rows, columns or the batch), in float64 for float32 data (BLAS's
   per-row order cannot be fixed: see `frame_matmul`);
 - `matvec(A, v)`: batched matrix-vector products as a product and a contiguous sum;
 - `frame_sum(x, dim)`: float32 summed in float64 and rounded once, float64 with the reduced
@@ -48,7 +47,7 @@ def frame_matmul(x: torch.Tensor, W: torch.Tensor, bias: torch.Tensor | None = N
     """(..., n) @ (n, m) [+ bias (m,) or (1, m)] -> (..., m) with each row's result independent
     of the other rows: in float32 the product is formed in float64 and rounded once, so the
     float64 sum's batch-dependent order (1e-16 relative) stays below float32's rounding (a
-    row then comes out bit-identical in all but ~1e-6 of its entries, where the float64 sum
+    row then comes out bit-identical in all but ~1e-7 of its entries, where the float64 sum
     lies within that distance of a float32 rounding boundary). BLAS sums a row's terms in an
     order that depends on how many rows there are and where the row sits among them, and no
     blocking of the rows avoids that; in float64 the 1e-16 differences are left as they are."""
@@ -79,18 +78,6 @@ def frame_einsum(equation: str, *operands: torch.Tensor) -> torch.Tensor:
     if operands[0].dtype == torch.float32:
         return torch.einsum(equation, *(o.double() for o in operands)).to(torch.float32)
     return torch.einsum(equation, *operands)
-
-
-def column_matmul(W: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
-    """(k, n) @ (n, B) -> (k, B) with each column's result independent of the other columns
-    (frames innermost, the articulation's layout), with `frame_matmul`'s guarantee."""
-    return frame_bmm(W, X)
-
-
-def shared_matmul(W: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """(k, n) @ (B, n, m) -> (B, k, m): a shared matrix times each frame's, with
-    `frame_matmul`'s guarantee."""
-    return frame_bmm(W, x)
 
 
 def matvec(A: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
@@ -141,4 +128,4 @@ def power(x: torch.Tensor, p: float) -> torch.Tensor:
     return torch.exp(p * torch.log(x))
 
 
-__all__ = ["atan2", "column_matmul", "frame_bmm", "frame_einsum", "frame_matmul", "frame_mean", "frame_sum", "matvec", "power", "shared_matmul"]
+__all__ = ["atan2", "frame_bmm", "frame_einsum", "frame_matmul", "frame_mean", "frame_sum", "matvec", "power"]

@@ -38,7 +38,7 @@ import torch
 
 from kama.keypoints import get_keypoint_set
 from kama.rigmaps import RIG_MAPS
-from kama.numerics import column_matmul, frame_bmm, frame_einsum, frame_matmul, shared_matmul
+from kama.numerics import frame_bmm, frame_einsum, frame_matmul
 from kama.runtime import kept_tables
 
 
@@ -445,7 +445,7 @@ class SkinnedBody(torch.nn.Module):
         W = self.keypoint_regressor(keypoint_set).to(vertices.dtype)
         if vertices.dim() == 2:
             return W @ vertices
-        return shared_matmul(W, vertices.reshape(-1, *vertices.shape[-2:])).view(*vertices.shape[:-2], W.shape[0], 3)
+        return frame_bmm(W, vertices.reshape(-1, *vertices.shape[-2:])).view(*vertices.shape[:-2], W.shape[0], 3)
 
     def _check_set(self, keypoint_set: str) -> None:
         if keypoint_set not in self._regressors and keypoint_set not in self._joint_sets:
@@ -622,7 +622,7 @@ class SkinnedBody(torch.nn.Module):
         offsets = h - h[:, self._parent_index]
         offsets = (GA_off[:, self._parent_index] @ offsets.unsqueeze(-1)).squeeze(-1)
         offsets[:, 0] = h[:, 0]
-        return GA, shared_matmul(self._ancestors, offsets)
+        return GA, frame_bmm(self._ancestors, offsets)
 
     @kept_tables
     def rest_keypoint_model(self, keypoint_set: str = "kama26", shape: torch.Tensor | None = None,
@@ -751,7 +751,7 @@ class SkinnedBody(torch.nn.Module):
         else:
             m = self._dense_m(mom, coeffs, h, K, J, pose_feat)
             rotated = frame_einsum("bjxy,bkjy->bkx", GA, m.expand(GA.shape[0], -1, -1, -1))
-        return rotated + shared_matmul(a_dense, joints)
+        return rotated + frame_bmm(a_dense, joints)
 
     @staticmethod
     def _rotated_moments(GA: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
@@ -820,10 +820,10 @@ class SkinnedBody(torch.nn.Module):
         Ps = torch.stack(P, 1)  # (B, A, 3)
         # (the products shared by the frames with frame_matmul's guarantee, kama.numerics)
         if terms is not None:
-            return shared_matmul(alpha, Ps) + frame_einsum("baxy,bkay->bkx", Gs, beta.expand(B, -1, -1, -1))
+            return frame_bmm(alpha, Ps) + frame_einsum("baxy,bkay->bkx", Gs, beta.expand(B, -1, -1, -1))
         # sum_a alpha_ka P_a + G_a beta_ka, as two matrix products
         rotated = frame_matmul(Gs.permute(0, 2, 1, 3).reshape(B, 3, -1), beta.permute(1, 2, 0).reshape(-1, beta.shape[0]))
-        return shared_matmul(alpha, Ps) + rotated.transpose(1, 2)
+        return frame_bmm(alpha, Ps) + rotated.transpose(1, 2)
 
     def reduced_shape_terms(self, active: Sequence[int], shape: torch.Tensor, keypoint_set: str = "kama26"):
         """The shape-dependent parts (e, beta, h0) of `reduced_keypoints`' plan for (B, S) shapes.
@@ -845,10 +845,10 @@ class SkinnedBody(torch.nn.Module):
             A_off = torch.cat([torch.eye(3, dtype=h.dtype, device=h.device).expand(B, 1, 3, 3), A[:, 1:]], 1)
         par = self._parent_index
         d = (A_off[:, par] @ (h - h[:, par]).unsqueeze(-1)).squeeze(-1)  # (B, J, 3); d_0 = 0
-        e_all = shared_matmul(sp["path"], d)  # (B, J, 3)
+        e_all = frame_bmm(sp["path"], d)  # (B, J, 3)
         n_act = len(order)
         K = sp["K"]
-        beta = shared_matmul(sp["a_passive"].flatten(0, 1), e_all).view(B, K, n_act, 3)  # (B, K, A, 3)
+        beta = frame_bmm(sp["a_passive"].flatten(0, 1), e_all).view(B, K, n_act, 3)  # (B, K, A, 3)
         if sp["moments"] is not None:
             k, c, a, slot = sp["moments"]
             mom = self._moments[keypoint_set]
@@ -1026,7 +1026,7 @@ class SkinnedBody(torch.nn.Module):
                 alpha = (0.5 * vee / step.T[:, :, None, None]).permute(1, 2, 3, 0)  # (B, J, 3, S)
         # (X, C) @ (C, B S) as one product (the broadcast (X, C) @ (B, C, S) runs B small ones)
         C = dcoeffs.shape[1]
-        dhn = column_matmul(plan["T"].T, dcoeffs.permute(1, 0, 2).reshape(C, B * S)).view(-1, B, S).permute(1, 0, 2)  # (B, X, S)
+        dhn = frame_bmm(plan["T"].T, dcoeffs.permute(1, 0, 2).reshape(C, B * S)).view(-1, B, S).permute(1, 0, 2)  # (B, X, S)
         dh = dhn[:, : 3 * J].reshape(B, J, 3, S)
         if not plan["moments"]:
             return ShapeTangents(shape, alignment, alpha, dh, dh.new_zeros(B, K, Pmax, 3, S))
@@ -1136,7 +1136,7 @@ class SkinnedBody(torch.nn.Module):
                 w_off = torch.cat([torch.zeros_like(w[:, :1]), w[:, 1:]], 1) if self.root_offsets_unaligned else w
                 turned = _cross_columns(w_off, off, self._parent_index)
                 d = d + torch.cat([torch.zeros_like(turned[:, :1]), turned[:, 1:]], 1)
-            dshape = shared_matmul(plan["a_anc"], d.reshape(B, J, 3 * S)).view(B, K, 3, S)
+            dshape = frame_bmm(plan["a_anc"], d.reshape(B, J, 3 * S)).view(B, K, 3, S)
             if plan["moments"]:
                 GAp = GA.index_select(1, plan["c_pad"].view(-1)).view(B, K, Pmax, 3, 3)
                 GAp = GAp.permute(0, 1, 3, 2, 4).reshape(B * K, 3, Pmax * 3)
@@ -1152,7 +1152,7 @@ class SkinnedBody(torch.nn.Module):
         (h_c - h_p), and the turned offsets G_p A_p (h_c - h_p) (B, J, 3) (the root's: h_0)."""
         d = _vec3(GA_parent, h - h.index_select(1, self._parent_index))
         d = torch.cat([h[:, :1], d[:, 1:]], 1)
-        return shared_matmul(self._ancestors, d), d
+        return frame_bmm(self._ancestors, d), d
 
     def _pose_corrective_jacobian(self, rotations, G, GA, plan) -> torch.Tensor:
         """(B, K, 3, N, 3) the pose-corrective blend shapes' share of d keypoint / d w: a world
