@@ -442,10 +442,7 @@ class SkinnedBody(torch.nn.Module):
         """(B, V, 3) vertices -> (B, K, 3) keypoints, one (K, V) @ (V, 3) product per frame: a
         frame's keypoints are the same alone and in a batch (kama.numerics; a product over all
         frames at once sums the V vertices in a batch-dependent order, 1e-5 m apart in float32)."""
-        W = self.keypoint_regressor(keypoint_set).to(vertices.dtype)
-        if vertices.dim() == 2:
-            return W @ vertices
-        return frame_bmm(W, vertices.reshape(-1, *vertices.shape[-2:])).view(*vertices.shape[:-2], W.shape[0], 3)
+        return frame_bmm(self.keypoint_regressor(keypoint_set).to(vertices.dtype), vertices)
 
     def _check_set(self, keypoint_set: str) -> None:
         if keypoint_set not in self._regressors and keypoint_set not in self._joint_sets:
@@ -744,22 +741,14 @@ class SkinnedBody(torch.nn.Module):
                 with torch.inference_mode(False):
                     mom[key] = self._dense_m(mom, coeffs[:1], h[:1], K, J).detach()
             m = mom[key]
-            rotated = self._rotated_moments(GA, m[0])
+            rotated = frame_einsum("bjxy,kjy->bkx", GA, m[0])
         elif shared_shape and pose_feat is None:  # one shape for every frame: one moment table
             m = self._dense_m(mom, coeffs[:1], h[:1], K, J)
-            rotated = self._rotated_moments(GA, m[0])
+            rotated = frame_einsum("bjxy,kjy->bkx", GA, m[0])
         else:
             m = self._dense_m(mom, coeffs, h, K, J, pose_feat)
             rotated = frame_einsum("bjxy,bkjy->bkx", GA, m.expand(GA.shape[0], -1, -1, -1))
         return rotated + frame_bmm(a_dense, joints)
-
-    @staticmethod
-    def _rotated_moments(GA: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
-        """sum_j GA_j m_kj for every frame, (B, J, 3, 3) and (K, J, 3) -> (B, K, 3), with
-        frame_matmul's guarantee (one shared table against all frames)."""
-        B, J = GA.shape[:2]
-        out = frame_matmul(GA.permute(0, 2, 1, 3).reshape(B, 3, J * 3), m.permute(1, 2, 0).reshape(J * 3, -1))
-        return out.transpose(1, 2)
 
     @staticmethod
     def _dense_m(mom, coeffs, h, K, J, pose_feat=None):
